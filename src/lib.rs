@@ -1,0 +1,2 @@
+//! The VADF runtime: config composition, dynamic plugin loading, training,
+//! rollouts and reports. The `vadf` binary is a thin CLI over this library.

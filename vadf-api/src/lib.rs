@@ -1,0 +1,28 @@
+//! # vadf-api
+//!
+//! The traits, core types, error enum, plugin registry and dynamic-plugin ABI
+//! of VADF (Vision-Adaptive Diffusion Policy Framework). Backbones, samplers,
+//! oracles, schedulers, robots and datasets implement these traits in their
+//! own crates and register a factory; the `vadf` runtime composes them from a
+//! TOML config.
+#![warn(missing_docs)]
+
+pub mod abi;
+pub mod data;
+pub mod error;
+pub mod registry;
+pub mod rng;
+mod traits;
+mod types;
+
+pub use async_trait::async_trait;
+pub use data::{EpisodeBuffer, LinearNormalizer, Window};
+pub use error::{Result, VadfError};
+pub use inventory;
+pub use registry::{
+    BuildContext, Constructor, Origin, PluginEntry, PluginKind, Registrar, Registry,
+};
+pub use tch;
+pub use toml;
+pub use traits::*;
+pub use types::*;

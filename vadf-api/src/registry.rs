@@ -1,0 +1,421 @@
+//! The plugin registry: every implementation of a trait is a named factory
+//! that builds it from its TOML table. Built-in crates submit factories with
+//! `inventory`; dynamic libraries add theirs through a [`Registrar`].
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+
+use crate::{
+    Dataset, Denoiser, EpisodeSampler, NoiseScheduler, PolicyDims, Result, RobotIo, Scheduler,
+    StageOracle, TimestepSampler, VadfError, Vlm,
+};
+
+/// The trait a plugin implements; also the config word for it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum PluginKind {
+    /// [`Denoiser`].
+    Denoiser,
+    /// [`NoiseScheduler`].
+    NoiseScheduler,
+    /// [`TimestepSampler`].
+    TimestepSampler,
+    /// [`EpisodeSampler`].
+    EpisodeSampler,
+    /// [`Vlm`].
+    Vlm,
+    /// [`StageOracle`].
+    StageOracle,
+    /// [`Scheduler`].
+    Scheduler,
+    /// [`RobotIo`].
+    RobotIo,
+    /// [`Dataset`].
+    Dataset,
+}
+
+impl PluginKind {
+    /// Every kind, in display order.
+    pub const ALL: [PluginKind; 9] = [
+        PluginKind::Denoiser,
+        PluginKind::NoiseScheduler,
+        PluginKind::TimestepSampler,
+        PluginKind::EpisodeSampler,
+        PluginKind::Vlm,
+        PluginKind::StageOracle,
+        PluginKind::Scheduler,
+        PluginKind::RobotIo,
+        PluginKind::Dataset,
+    ];
+
+    /// Lower-case name used in messages and `vadf plugins`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PluginKind::Denoiser => "denoiser",
+            PluginKind::NoiseScheduler => "noise-scheduler",
+            PluginKind::TimestepSampler => "timestep-sampler",
+            PluginKind::EpisodeSampler => "episode-sampler",
+            PluginKind::Vlm => "vlm",
+            PluginKind::StageOracle => "stage-oracle",
+            PluginKind::Scheduler => "scheduler",
+            PluginKind::RobotIo => "robot",
+            PluginKind::Dataset => "dataset",
+        }
+    }
+}
+
+impl fmt::Display for PluginKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// What a factory gets besides its own table.
+#[derive(Clone)]
+pub struct BuildContext<'a> {
+    /// The registry, so a plugin can build nested components (an oracle's VLM).
+    pub registry: &'a Registry,
+    /// Policy shapes.
+    pub policy: PolicyDims,
+    /// Torch device for networks.
+    pub device: tch::Device,
+    /// The config file (for messages); `<inline>` when there is none.
+    pub file: PathBuf,
+    /// Dotted key path of the table being built, e.g. `train.timestep_sampler`.
+    pub key: String,
+    /// Run seed.
+    pub seed: u64,
+}
+
+impl<'a> BuildContext<'a> {
+    /// Resolves a path from the config relative to the config file's folder.
+    pub fn resolve_path(&self, p: impl AsRef<Path>) -> PathBuf {
+        let p = p.as_ref();
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            self.file.parent().unwrap_or(Path::new(".")).join(p)
+        }
+    }
+
+    /// The same context for a nested table `sub` (e.g. `oracle` → `oracle.vlm`).
+    pub fn nested(&self, sub: &str) -> BuildContext<'a> {
+        BuildContext {
+            key: format!("{}.{sub}", self.key),
+            ..self.clone()
+        }
+    }
+
+    /// A config error at `self.key` + `sub` (sub may be empty).
+    pub fn config_error(&self, sub: &str, message: impl Into<String>) -> VadfError {
+        let key = if sub.is_empty() {
+            self.key.clone()
+        } else {
+            format!("{}.{sub}", self.key)
+        };
+        VadfError::Config {
+            file: self.file.clone(),
+            key,
+            message: message.into(),
+        }
+    }
+
+    /// Errors unless `lo <= value <= hi`.
+    pub fn check_range<T: PartialOrd + fmt::Display>(
+        &self,
+        sub: &str,
+        value: T,
+        lo: T,
+        hi: T,
+    ) -> Result<()> {
+        if value < lo || value > hi {
+            return Err(self.config_error(
+                sub,
+                format!("{value} is out of range; valid: {lo} ..= {hi}"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Parses a plugin's table (the `kind` key removed) into its params
+    /// struct; errors name the file and the full key path. Use
+    /// `#[serde(deny_unknown_fields)]` on `P` so misspelt keys are caught.
+    pub fn parse<P: DeserializeOwned>(&self, table: &toml::Table) -> Result<P> {
+        let mut t = table.clone();
+        t.remove("kind");
+        let v = toml::Value::Table(t);
+        serde_path_to_error::deserialize::<_, P>(v).map_err(|e| {
+            let path = e.path().to_string();
+            let sub = if path == "." { String::new() } else { path };
+            self.config_error(&sub, e.into_inner().to_string())
+        })
+    }
+
+    /// The `kind` of a component table.
+    pub fn kind_of(&self, table: &toml::Table) -> Result<String> {
+        match table.get("kind") {
+            Some(toml::Value::String(s)) => Ok(s.clone()),
+            Some(other) => Err(self.config_error(
+                "kind",
+                format!("expected a string, found {}", other.type_str()),
+            )),
+            None => Err(self.config_error(
+                "kind",
+                "missing; every component table names its plugin with `kind = \"...\"`",
+            )),
+        }
+    }
+}
+
+macro_rules! constructors {
+    ($($variant:ident => $tr:ident),* $(,)?) => {
+        /// A factory function for one kind of plugin.
+        #[derive(Clone, Copy)]
+        pub enum Constructor {
+            $(
+                #[doc = concat!("Builds a [`", stringify!($tr), "`].")]
+                $variant(fn(&BuildContext, &toml::Table) -> Result<Box<dyn $tr>>),
+            )*
+        }
+
+        impl Constructor {
+            /// The kind this constructor builds.
+            pub fn kind(&self) -> PluginKind {
+                match self { $(Constructor::$variant(_) => PluginKind::$variant,)* }
+            }
+        }
+    };
+}
+
+constructors! {
+    Denoiser => Denoiser,
+    NoiseScheduler => NoiseScheduler,
+    TimestepSampler => TimestepSampler,
+    EpisodeSampler => EpisodeSampler,
+    Vlm => Vlm,
+    StageOracle => StageOracle,
+    Scheduler => Scheduler,
+    RobotIo => RobotIo,
+    Dataset => Dataset,
+}
+
+/// One registered plugin.
+#[derive(Clone, Copy)]
+pub struct PluginEntry {
+    /// The name users write as `kind = "..."`.
+    pub name: &'static str,
+    /// One line for `vadf plugins`.
+    pub description: &'static str,
+    /// Checks the table without building anything heavy (no processes, no weights).
+    pub validate: fn(&BuildContext, &toml::Table) -> Result<()>,
+    /// Builds the component.
+    pub build: Constructor,
+}
+
+impl PluginEntry {
+    /// Kind of the plugin.
+    pub fn kind(&self) -> PluginKind {
+        self.build.kind()
+    }
+}
+
+inventory::collect!(PluginEntry);
+
+/// Where a registration came from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Origin {
+    /// Linked into the binary.
+    Builtin,
+    /// Added by a dynamic library.
+    Library(PathBuf),
+}
+
+impl fmt::Display for Origin {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Origin::Builtin => f.write_str("built-in"),
+            Origin::Library(p) => write!(f, "{}", p.display()),
+        }
+    }
+}
+
+/// A registry entry and its origin.
+#[derive(Clone)]
+pub struct Registered {
+    /// The factory.
+    pub entry: PluginEntry,
+    /// Where it came from.
+    pub origin: Origin,
+}
+
+/// All plugins known to this process.
+#[derive(Clone, Default)]
+pub struct Registry {
+    entries: Vec<Registered>,
+}
+
+impl Registry {
+    /// An empty registry.
+    pub fn empty() -> Self {
+        Registry::default()
+    }
+
+    /// Every plugin linked into this binary.
+    pub fn with_builtins() -> Result<Self> {
+        let mut r = Registry::empty();
+        for e in inventory::iter::<PluginEntry> {
+            r.add(*e, Origin::Builtin)?;
+        }
+        Ok(r)
+    }
+
+    /// Adds one plugin; a second plugin of the same kind and name is an error.
+    pub fn add(&mut self, entry: PluginEntry, origin: Origin) -> Result<()> {
+        if let Some(prev) = self.get(entry.kind(), entry.name) {
+            return Err(VadfError::DuplicatePlugin {
+                kind: entry.kind().to_string(),
+                name: entry.name.to_string(),
+                first: prev.origin.to_string(),
+                second: origin.to_string(),
+            });
+        }
+        self.entries.push(Registered { entry, origin });
+        Ok(())
+    }
+
+    /// The plugin of `kind` called `name`.
+    pub fn get(&self, kind: PluginKind, name: &str) -> Option<&Registered> {
+        self.entries
+            .iter()
+            .find(|r| r.entry.kind() == kind && r.entry.name == name)
+    }
+
+    /// All registrations, sorted by kind then name.
+    pub fn list(&self) -> Vec<&Registered> {
+        let mut v: Vec<&Registered> = self.entries.iter().collect();
+        v.sort_by(|a, b| (a.entry.kind(), a.entry.name).cmp(&(b.entry.kind(), b.entry.name)));
+        v
+    }
+
+    /// Names registered for `kind`, sorted.
+    pub fn names(&self, kind: PluginKind) -> Vec<&'static str> {
+        let mut v: Vec<&'static str> = self
+            .entries
+            .iter()
+            .filter(|r| r.entry.kind() == kind)
+            .map(|r| r.entry.name)
+            .collect();
+        v.sort_unstable();
+        v
+    }
+
+    /// Looks up the table's `kind` among plugins of `kind`, or errors with the valid choices.
+    pub fn resolve(
+        &self,
+        ctx: &BuildContext,
+        kind: PluginKind,
+        table: &toml::Table,
+    ) -> Result<&Registered> {
+        let name = ctx.kind_of(table)?;
+        self.get(kind, &name)
+            .ok_or_else(|| VadfError::UnknownPlugin {
+                file: ctx.file.clone(),
+                key: format!("{}.kind", ctx.key),
+                kind: kind.to_string(),
+                name,
+                valid: {
+                    let n = self.names(kind);
+                    if n.is_empty() {
+                        "(none registered)".into()
+                    } else {
+                        n.join(", ")
+                    }
+                },
+            })
+    }
+
+    /// Validates a component table of `kind` without building it.
+    pub fn validate(
+        &self,
+        ctx: &BuildContext,
+        kind: PluginKind,
+        table: &toml::Table,
+    ) -> Result<()> {
+        let r = self.resolve(ctx, kind, table)?;
+        guard(r, || (r.entry.validate)(ctx, table))
+    }
+}
+
+/// Runs a plugin's code, turning a panic in a dynamic plugin into an error.
+fn guard<T>(r: &Registered, f: impl FnOnce() -> Result<T>) -> Result<T> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).unwrap_or_else(|p| {
+        Err(VadfError::Panicked {
+            plugin: format!("{} `{}` ({})", r.entry.kind(), r.entry.name, r.origin),
+            message: crate::error::panic_message(&*p),
+        })
+    })
+}
+
+macro_rules! builders {
+    ($($fn_name:ident => $variant:ident : $tr:ident),* $(,)?) => {
+        impl Registry {
+            $(
+                #[doc = concat!("Builds the [`", stringify!($tr), "`] a component table names.")]
+                pub fn $fn_name(&self, ctx: &BuildContext, table: &toml::Table) -> Result<Box<dyn $tr>> {
+                    let r = self.resolve(ctx, PluginKind::$variant, table)?;
+                    match r.entry.build {
+                        Constructor::$variant(f) => guard(r, || f(ctx, table)),
+                        _ => unreachable!("resolve returns entries of the kind asked for"),
+                    }
+                }
+            )*
+        }
+    };
+}
+
+builders! {
+    build_denoiser => Denoiser: Denoiser,
+    build_noise_scheduler => NoiseScheduler: NoiseScheduler,
+    build_timestep_sampler => TimestepSampler: TimestepSampler,
+    build_episode_sampler => EpisodeSampler: EpisodeSampler,
+    build_vlm => Vlm: Vlm,
+    build_stage_oracle => StageOracle: StageOracle,
+    build_scheduler => Scheduler: Scheduler,
+    build_robot => RobotIo: RobotIo,
+    build_dataset => Dataset: Dataset,
+}
+
+/// Validation for plugins whose only check is that the table parses into `P`.
+pub fn validate_parse<P: DeserializeOwned>(ctx: &BuildContext, table: &toml::Table) -> Result<()> {
+    ctx.parse::<P>(table).map(|_| ())
+}
+
+/// Handed to a dynamic library's register function; collects its plugins.
+pub struct Registrar {
+    pub(crate) entries: Vec<PluginEntry>,
+}
+
+impl Registrar {
+    /// An empty registrar (the host makes one per library).
+    pub fn new() -> Self {
+        Registrar {
+            entries: Vec::new(),
+        }
+    }
+
+    /// Adds a plugin.
+    pub fn add(&mut self, entry: PluginEntry) {
+        self.entries.push(entry);
+    }
+
+    /// The plugins added so far.
+    pub fn into_entries(self) -> Vec<PluginEntry> {
+        self.entries
+    }
+}
+
+impl Default for Registrar {
+    fn default() -> Self {
+        Registrar::new()
+    }
+}

@@ -1,0 +1,176 @@
+//! The plugin traits. Each has built-in implementations in the plugin crates
+//! and may be implemented by third parties, statically or in a dynamic library.
+use async_trait::async_trait;
+use tch::{nn::VarStore, Tensor};
+
+use crate::rng::Rng;
+use crate::{
+    BudgetRanges, ChunkPlan, ComponentState, DemoTrace, EpisodeBuffer, ObsBatch, Observation,
+    PredictionType, Result, RgbFrame, RobotSpec, StageBelief, StageBudget, StageQuery,
+    StageTemplate, StepOutcome, TaskContext, TrainProgress, VlmReply, VlmRequest,
+};
+
+/// The backbone: turns observations into a condition and predicts ε (or x₀)
+/// for a noisy action chunk at a timestep.
+pub trait Denoiser: Send {
+    /// The variables, for optimisers, EMA and checkpoints.
+    fn var_store(&self) -> &VarStore;
+    /// Mutable access to the variables (loading weights).
+    fn var_store_mut(&mut self) -> &mut VarStore;
+    /// Encodes `[B, n_obs_steps, ...]` observations into the condition the
+    /// backbone expects (its shape is the backbone's business).
+    fn encode(&self, obs: &ObsBatch, train: bool) -> Result<Tensor>;
+    /// Predicts for `sample` `[B, horizon, action_dim]` at `timesteps` `[B]`
+    /// (int64) under `cond`; returns a tensor shaped like `sample`.
+    fn predict(
+        &self,
+        sample: &Tensor,
+        timesteps: &Tensor,
+        cond: &Tensor,
+        train: bool,
+    ) -> Result<Tensor>;
+}
+
+/// Forward noising and one reverse step. Pure in the step count: every call
+/// takes `n_denoise_steps`, because HVTS changes it every chunk.
+pub trait NoiseScheduler: Send + Sync {
+    /// Training timesteps K.
+    fn num_train_timesteps(&self) -> usize;
+    /// What the model is trained to predict.
+    fn prediction_type(&self) -> PredictionType;
+    /// β per training timestep.
+    fn betas(&self) -> &[f64];
+    /// ᾱ per training timestep.
+    fn alphas_cumprod(&self) -> &[f64];
+    /// `sqrt(ᾱ_t) x₀ + sqrt(1-ᾱ_t) ε` for per-sample `timesteps` `[B]`.
+    fn add_noise(&self, original: &Tensor, noise: &Tensor, timesteps: &Tensor) -> Result<Tensor>;
+    /// The descending timesteps of an `n_denoise_steps` reverse process.
+    fn timesteps(&self, n_denoise_steps: usize) -> Result<Vec<i64>>;
+    /// One reverse step from `timestep` within an `n_denoise_steps` process.
+    /// `variance_noise` (shaped like `sample`) is required when
+    /// [`NoiseScheduler::needs_variance_noise`] is true and the step adds noise.
+    fn step(
+        &self,
+        model_output: &Tensor,
+        timestep: i64,
+        sample: &Tensor,
+        n_denoise_steps: usize,
+        variance_noise: Option<&Tensor>,
+    ) -> Result<Tensor>;
+    /// Whether `step` draws fresh noise (DDPM) or is deterministic (DDIM, η = 0).
+    fn needs_variance_noise(&self) -> bool;
+}
+
+/// Draws training timesteps and learns from the per-sample losses (ALN).
+pub trait TimestepSampler: Send {
+    /// Draws one timestep per sample.
+    fn sample(&mut self, batch_size: usize, rng: &mut Rng) -> Result<Vec<i64>>;
+    /// Per-sample weights applied to the diffusion loss (1 unless the sampler debiases).
+    fn loss_weights(&self, timesteps: &[i64]) -> Vec<f32> {
+        vec![1.0; timesteps.len()]
+    }
+    /// Feeds back the per-sample losses of the batch just drawn.
+    fn update(&mut self, timesteps: &[i64], losses: &[f32], progress: TrainProgress) -> Result<()>;
+    /// Current distribution π(k) over the training timesteps.
+    fn distribution(&self) -> Vec<f32>;
+    /// State for checkpoints.
+    fn save_state(&self) -> Result<ComponentState>;
+    /// Restores [`TimestepSampler::save_state`]'s output.
+    fn load_state(&mut self, state: &ComponentState) -> Result<()>;
+}
+
+/// Draws which trajectories form a batch and learns from the per-sample losses.
+pub trait EpisodeSampler: Send {
+    /// Called once with the number of training windows of each episode.
+    fn init(&mut self, windows_per_episode: &[usize]) -> Result<()>;
+    /// Draws one episode (index into the list given to `init`) per sample.
+    fn sample(&mut self, batch_size: usize, rng: &mut Rng) -> Result<Vec<usize>>;
+    /// Feeds back the per-sample losses of the batch just drawn.
+    fn update(&mut self, episodes: &[usize], losses: &[f32], progress: TrainProgress)
+        -> Result<()>;
+    /// Current weight per episode.
+    fn weights(&self) -> Vec<f32>;
+    /// State for checkpoints.
+    fn save_state(&self) -> Result<ComponentState>;
+    /// Restores [`EpisodeSampler::save_state`]'s output.
+    fn load_state(&mut self, state: &ComponentState) -> Result<()>;
+}
+
+/// One chat turn with text and images (provider-neutral).
+#[async_trait]
+pub trait Vlm: Send + Sync {
+    /// Provider and model, for logs (`openai/qwen2-vl-7b-instruct`).
+    fn describe(&self) -> String;
+    /// Sends one request and returns the reply text.
+    async fn chat(&self, request: &VlmRequest) -> Result<VlmReply>;
+}
+
+/// Decomposes a task into stages, assigns budgets, and recognises the current stage.
+#[async_trait]
+pub trait StageOracle: Send + Sync {
+    /// Oracle name for logs and schedule tables.
+    fn describe(&self) -> String;
+    /// Splits the task into stage templates, in task order.
+    async fn decompose(&self, task: &TaskContext) -> Result<Vec<StageTemplate>>;
+    /// Gives each stage a budget within `ranges`, exactly one stage hardest.
+    async fn assign(
+        &self,
+        task: &TaskContext,
+        stages: &[StageTemplate],
+        ranges: &BudgetRanges,
+    ) -> Result<Vec<StageBudget>>;
+    /// Ranks the `top_k` most likely current stages from recent history.
+    async fn classify(
+        &self,
+        stages: &[StageTemplate],
+        query: &StageQuery,
+        top_k: usize,
+    ) -> Result<StageBelief>;
+}
+
+/// Chooses the budget of the next chunk. Never blocks the control loop.
+pub trait Scheduler: Send {
+    /// Starts an episode.
+    fn reset(&mut self, seed: u64) -> Result<()>;
+    /// Sees every control step's observation (frames included).
+    fn observe(&mut self, step: usize, obs: &Observation) -> Result<()>;
+    /// The budget of the chunk starting at `step`.
+    fn plan(&mut self, step: usize) -> Result<ChunkPlan>;
+}
+
+/// A robot or simulator the rollout drives.
+pub trait RobotIo: Send {
+    /// Dimensions, rate and limits.
+    fn spec(&self) -> &RobotSpec;
+    /// Starts an episode; the same seed gives the same initial state.
+    fn reset(&mut self, seed: u64) -> Result<Observation>;
+    /// The current observation.
+    fn observe(&mut self) -> Result<Observation>;
+    /// Applies one action (robot units) and advances one control period.
+    fn act(&mut self, action: &[f32]) -> Result<StepOutcome>;
+    /// The current camera frame, when the robot has one.
+    fn frame(&mut self) -> Result<Option<RgbFrame>>;
+    /// Brings the robot to a safe, non-moving state. Called on every exit path.
+    fn safe_stop(&mut self) -> Result<()>;
+}
+
+/// A source of demonstrations.
+pub trait Dataset: Send {
+    /// Where the data comes from, for logs.
+    fn describe(&self) -> String;
+    /// Loads every episode.
+    fn load(&self) -> Result<EpisodeBuffer>;
+    /// One episode as an oracle sees it (frames when the data has them).
+    fn demo(&self, buffer: &EpisodeBuffer, episode: usize) -> DemoTrace {
+        let r = buffer.episode_range(episode);
+        DemoTrace {
+            frames: buffer
+                .frames
+                .as_ref()
+                .map(|f| f[r.clone()].to_vec())
+                .unwrap_or_default(),
+            states: r.clone().map(|t| buffer.state_row(t).to_vec()).collect(),
+            actions: r.map(|t| buffer.action_row(t).to_vec()).collect(),
+        }
+    }
+}
