@@ -1,1 +1,78 @@
-fn main() {}
+//! The `vadf` command line.
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use vadf::{error_chain, Composition};
+use vadf_api::{Registry, Result};
+
+#[derive(Parser)]
+#[command(
+    name = "vadf",
+    version,
+    about = "VADF: adaptive training (ALN) and inference (HVTS) for diffusion policies"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the registered plugins (built-in and, with --config or --load, dynamic).
+    Plugins {
+        /// Also load the `[plugins]` libraries of this config.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Also load this plugin library.
+        #[arg(long)]
+        load: Vec<PathBuf>,
+    },
+    /// Check a run config without running anything.
+    Validate {
+        /// The TOML config.
+        config: PathBuf,
+    },
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Plugins { config, load } => {
+            let mut registry = match &config {
+                Some(c) => Composition::load(c)?.registry,
+                None => Registry::with_builtins()?,
+            };
+            for lib in &load {
+                vadf::dynamic::load_library(lib, &mut registry)?;
+            }
+            print!("{}", vadf::plugins_table(&registry));
+            Ok(())
+        }
+        Command::Validate { config } => {
+            let comp = Composition::load(&config)?;
+            for line in comp.validate()? {
+                println!("ok  {line}");
+            }
+            println!("{}: valid", config.display());
+            Ok(())
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("VADF_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", error_chain(&e));
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -47,6 +47,25 @@ impl FfiStr {
         }
     }
 
+    /// The null string (success of a register call).
+    pub const fn null() -> Self {
+        FfiStr {
+            ptr: std::ptr::null(),
+            len: 0,
+        }
+    }
+
+    /// Leaks a message so it outlives the call (error paths only).
+    pub fn leak(s: String) -> Self {
+        let s: &'static str = Box::leak(s.into_boxed_str());
+        FfiStr::new(s)
+    }
+
+    /// Whether this is the null string.
+    pub fn is_null(&self) -> bool {
+        self.ptr.is_null()
+    }
+
     /// Reads it back; invalid UTF-8 reads as a marker so a check fails cleanly.
     ///
     /// # Safety
@@ -60,8 +79,10 @@ impl FfiStr {
     }
 }
 
-/// Signature of a plugin's register function.
-pub type RegisterFn = unsafe extern "C-unwind" fn(registrar: *mut Registrar);
+/// Signature of a plugin's register function. It returns a null [`FfiStr`] on
+/// success, or the message of a panic it caught: a panic cannot unwind into
+/// the host, whose Rust runtime is another copy and would abort on it.
+pub type RegisterFn = unsafe extern "C" fn(registrar: *mut Registrar) -> FfiStr;
 
 /// The static header a plugin library exports.
 #[repr(C)]
@@ -209,10 +230,15 @@ pub fn api_compatible(host: &str, plugin: &str) -> bool {
 macro_rules! export_plugin {
     ($name:expr, $register:path) => {
         #[doc(hidden)]
-        unsafe extern "C-unwind" fn __vadf_register(registrar: *mut $crate::Registrar) {
+        unsafe extern "C" fn __vadf_register(
+            registrar: *mut $crate::Registrar,
+        ) -> $crate::abi::FfiStr {
             // SAFETY: the host passes a valid, exclusive registrar.
             let r = unsafe { &mut *registrar };
-            $register(r)
+            match ::std::panic::catch_unwind(::std::panic::AssertUnwindSafe(|| $register(r))) {
+                Ok(()) => $crate::abi::FfiStr::null(),
+                Err(p) => $crate::abi::FfiStr::leak($crate::error::panic_message(&*p)),
+            }
         }
 
         #[doc(hidden)]

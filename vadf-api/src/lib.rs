@@ -10,6 +10,7 @@
 pub mod abi;
 pub mod data;
 pub mod error;
+pub mod guard;
 pub mod registry;
 pub mod rng;
 mod traits;

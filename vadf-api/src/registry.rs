@@ -346,8 +346,13 @@ impl Registry {
     }
 }
 
-/// Runs a plugin's code, turning a panic in a dynamic plugin into an error.
+/// Runs a built-in plugin's code, turning a panic into an error. A dynamic
+/// plugin's panics cannot be caught here (its Rust runtime is another copy):
+/// its code catches them itself, with [`crate::guard`].
 fn guard<T>(r: &Registered, f: impl FnOnce() -> Result<T>) -> Result<T> {
+    if r.origin != Origin::Builtin {
+        return f();
+    }
     std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).unwrap_or_else(|p| {
         Err(VadfError::Panicked {
             plugin: format!("{} `{}` ({})", r.entry.kind(), r.entry.name, r.origin),

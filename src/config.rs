@@ -1,0 +1,305 @@
+//! One TOML file composes a run. Component tables name their plugin with
+//! `kind = "..."` and carry that plugin's parameters; everything is checked
+//! up front with errors that name the file, the key path and the valid choices.
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use vadf_api::{BuildContext, PluginKind, PolicyDims, Registry, Result, VadfError};
+
+/// The top level of a run config. Component tables stay raw TOML until the
+/// registry resolves their `kind`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Run name; outputs go to `runs/<name>/`.
+    #[serde(default = "default_name")]
+    pub name: String,
+    /// Seed of everything random in the run.
+    #[serde(default)]
+    pub seed: u64,
+    /// Torch device: `cpu`, `cuda` or `cuda:N`.
+    #[serde(default = "default_device")]
+    pub device: String,
+    /// Task instruction given to stage oracles.
+    #[serde(default)]
+    pub task: String,
+    /// Policy shapes.
+    pub policy: PolicyDims,
+    /// `Denoiser` table.
+    pub backbone: Option<toml::Table>,
+    /// `NoiseScheduler` table.
+    pub noise: Option<toml::Table>,
+    /// Training options plus `timestep_sampler` and `episode_sampler` tables.
+    pub train: Option<toml::Table>,
+    /// `Dataset` table.
+    pub dataset: Option<toml::Table>,
+    /// `RobotIo` table.
+    pub robot: Option<toml::Table>,
+    /// `Scheduler` table (an HVTS scheduler nests its `oracle` table).
+    pub scheduler: Option<toml::Table>,
+    /// Evaluation options.
+    pub eval: Option<toml::Table>,
+    /// Dynamic plugin libraries.
+    #[serde(default)]
+    pub plugins: PluginsSection,
+}
+
+/// `[plugins]`: dynamic libraries to load before anything is resolved.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PluginsSection {
+    /// Paths of plugin libraries, relative to the config file.
+    #[serde(default)]
+    pub load: Vec<PathBuf>,
+}
+
+fn default_name() -> String {
+    "run".into()
+}
+
+fn default_device() -> String {
+    "cpu".into()
+}
+
+/// The component tables of a config and the plugin kind each holds.
+pub const COMPONENTS: [(&str, PluginKind); 7] = [
+    ("backbone", PluginKind::Denoiser),
+    ("noise", PluginKind::NoiseScheduler),
+    ("train.timestep_sampler", PluginKind::TimestepSampler),
+    ("train.episode_sampler", PluginKind::EpisodeSampler),
+    ("dataset", PluginKind::Dataset),
+    ("robot", PluginKind::RobotIo),
+    ("scheduler", PluginKind::Scheduler),
+];
+
+/// A parsed config with its registry (built-ins plus the libraries it loads).
+pub struct Composition {
+    /// The config file.
+    pub file: PathBuf,
+    /// The config as written.
+    pub source: String,
+    /// Parsed top level.
+    pub config: RunConfig,
+    /// Plugins available to this run.
+    pub registry: Registry,
+}
+
+impl Composition {
+    /// Reads, parses and loads the plugin libraries of a config file.
+    pub fn load(file: &Path) -> Result<Self> {
+        let source = std::fs::read_to_string(file).map_err(|e| VadfError::io(file, e))?;
+        Self::from_str(file, &source)
+    }
+
+    /// Parses a config given as text (`file` is used for messages and relative paths).
+    pub fn from_str(file: &Path, source: &str) -> Result<Self> {
+        let cfg_err = |key: String, message: String| VadfError::Config {
+            file: file.to_path_buf(),
+            key,
+            message,
+        };
+        let value: toml::Table = toml::from_str(source).map_err(|e| {
+            let msg = e.message().to_string();
+            let at = e
+                .span()
+                .map(|s| {
+                    let line = source[..s.start].matches('\n').count() + 1;
+                    format!(" (line {line})")
+                })
+                .unwrap_or_default();
+            cfg_err("<toml>".into(), format!("not valid TOML{at}: {msg}"))
+        })?;
+        let config: RunConfig = serde_path_to_error::deserialize(toml::Value::Table(value))
+            .map_err(|e| {
+                let path = e.path().to_string();
+                cfg_err(
+                    if path == "." {
+                        "<top level>".into()
+                    } else {
+                        path
+                    },
+                    e.into_inner().to_string(),
+                )
+            })?;
+        let mut registry = Registry::with_builtins()?;
+        for lib in &config.plugins.load {
+            let path = if lib.is_absolute() {
+                lib.clone()
+            } else {
+                file.parent().unwrap_or(Path::new(".")).join(lib)
+            };
+            crate::dynamic::load_library(&path, &mut registry)?;
+        }
+        let comp = Composition {
+            file: file.to_path_buf(),
+            source: source.to_string(),
+            config,
+            registry,
+        };
+        comp.check_policy()?;
+        Ok(comp)
+    }
+
+    /// A build context for the component at `key`.
+    pub fn context(&self, key: &str) -> Result<BuildContext<'_>> {
+        Ok(BuildContext {
+            registry: &self.registry,
+            policy: self.config.policy.clone(),
+            device: self.device()?,
+            file: self.file.clone(),
+            key: key.into(),
+            seed: self.config.seed,
+        })
+    }
+
+    /// The torch device the config names.
+    pub fn device(&self) -> Result<tch::Device> {
+        parse_device(&self.config.device).ok_or_else(|| VadfError::Config {
+            file: self.file.clone(),
+            key: "device".into(),
+            message: format!(
+                "unknown device `{}`; valid: cpu, cuda, cuda:N",
+                self.config.device
+            ),
+        })
+    }
+
+    /// The component table at a dotted key (`train.timestep_sampler`), if present.
+    pub fn table(&self, key: &str) -> Option<&toml::Table> {
+        let mut parts = key.split('.');
+        let first = parts.next()?;
+        let mut t = match first {
+            "backbone" => self.config.backbone.as_ref(),
+            "noise" => self.config.noise.as_ref(),
+            "train" => self.config.train.as_ref(),
+            "dataset" => self.config.dataset.as_ref(),
+            "robot" => self.config.robot.as_ref(),
+            "scheduler" => self.config.scheduler.as_ref(),
+            "eval" => self.config.eval.as_ref(),
+            _ => None,
+        }?;
+        for p in parts {
+            t = t.get(p)?.as_table()?;
+        }
+        Some(t)
+    }
+
+    /// The component table at `key`, or an error saying it is required.
+    pub fn require(&self, key: &str, what: &str) -> Result<&toml::Table> {
+        self.table(key).ok_or_else(|| VadfError::Config {
+            file: self.file.clone(),
+            key: key.into(),
+            message: format!("missing; {what} needs a `[{key}]` table with `kind = \"...\"`"),
+        })
+    }
+
+    /// Checks every component table present (kinds resolve, parameters parse,
+    /// ranges hold) without building anything heavy.
+    pub fn validate(&self) -> Result<Vec<String>> {
+        let mut checked = Vec::new();
+        if let Some(train) = &self.config.train {
+            for (k, v) in train {
+                if matches!(k.as_str(), "timestep_sampler" | "episode_sampler") && !v.is_table() {
+                    return Err(VadfError::Config {
+                        file: self.file.clone(),
+                        key: format!("train.{k}"),
+                        message: format!(
+                            "expected a table with `kind = \"...\"`, found {}",
+                            v.type_str()
+                        ),
+                    });
+                }
+            }
+        }
+        for (key, kind) in COMPONENTS {
+            if let Some(table) = self.table(key) {
+                let ctx = self.context(key)?;
+                if kind == PluginKind::Scheduler {
+                    check_action_steps(&ctx, table, "")?;
+                }
+                self.registry.validate(&ctx, kind, table)?;
+                checked.push(format!("{key}: {} `{}`", kind, ctx.kind_of(table)?));
+            }
+        }
+        self.device()?;
+        Ok(checked)
+    }
+
+    fn check_policy(&self) -> Result<()> {
+        let p = &self.config.policy;
+        let err = |key: &str, message: String| VadfError::Config {
+            file: self.file.clone(),
+            key: format!("policy.{key}"),
+            message,
+        };
+        if p.state_dim == 0 || p.action_dim == 0 {
+            return Err(err(
+                "state_dim",
+                "state_dim and action_dim must be at least 1".into(),
+            ));
+        }
+        if p.n_obs_steps == 0 || p.n_obs_steps > p.horizon {
+            return Err(err(
+                "n_obs_steps",
+                format!(
+                    "{} is out of range; valid: 1 ..= horizon ({})",
+                    p.n_obs_steps, p.horizon
+                ),
+            ));
+        }
+        let max = p.max_action_steps();
+        if p.n_action_steps == 0 || p.n_action_steps > max {
+            return Err(err(
+                "n_action_steps",
+                format!(
+                    "{} is out of range; valid: 1 ..= horizon - n_obs_steps + 1 = {max}",
+                    p.n_action_steps
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Parses `cpu`, `cuda`, `cuda:N`.
+pub fn parse_device(s: &str) -> Option<tch::Device> {
+    match s {
+        "cpu" => Some(tch::Device::Cpu),
+        "cuda" => Some(tch::Device::Cuda(0)),
+        _ => s.strip_prefix("cuda:")?.parse().ok().map(tch::Device::Cuda),
+    }
+}
+
+/// Any `n_action_steps` in a scheduler table (a number or a `[min, max]`
+/// range, at any depth) must fit the policy: at most `horizon - n_obs_steps + 1`.
+fn check_action_steps(ctx: &BuildContext, table: &toml::Table, prefix: &str) -> Result<()> {
+    let max = ctx.policy.max_action_steps() as i64;
+    for (k, v) in table {
+        let key = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        match v {
+            toml::Value::Table(t) => check_action_steps(ctx, t, &key)?,
+            _ if k == "n_action_steps" => {
+                let values: Vec<i64> = match v {
+                    toml::Value::Integer(i) => vec![*i],
+                    toml::Value::Array(a) => a.iter().filter_map(|x| x.as_integer()).collect(),
+                    _ => vec![],
+                };
+                if let Some(bad) = values.iter().find(|&&x| x < 1 || x > max) {
+                    return Err(ctx.config_error(
+                        &key,
+                        format!(
+                            "{bad} is out of range; valid: 1 ..= horizon - n_obs_steps + 1 = {max} (policy.horizon {}, policy.n_obs_steps {})",
+                            ctx.policy.horizon, ctx.policy.n_obs_steps
+                        ),
+                    ));
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}

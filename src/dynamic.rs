@@ -1,0 +1,79 @@
+//! Loading dynamic plugin libraries. Every header field is checked before
+//! anything in the library runs beyond its entry function; a refused library
+//! is reported and the process carries on. Libraries are never unloaded:
+//! their code backs trait objects that may live until exit.
+use std::path::Path;
+
+use vadf_api::abi::{check_header, HeaderFields, PluginHeader, ENTRY_SYMBOL};
+use vadf_api::{Origin, PluginKind, Registrar, Registry, Result, VadfError};
+
+/// What a loaded library added.
+#[derive(Debug, Clone)]
+pub struct LoadedLibrary {
+    /// The header as read.
+    pub header: HeaderFields,
+    /// `(kind, name)` of each plugin it registered.
+    pub plugins: Vec<(PluginKind, &'static str)>,
+}
+
+/// Loads one plugin library into `registry`.
+pub fn load_library(path: &Path, registry: &mut Registry) -> Result<LoadedLibrary> {
+    let refuse = |field: &str, expected: &str, found: String| VadfError::PluginRefused {
+        library: path.to_path_buf(),
+        field: field.into(),
+        expected: expected.into(),
+        found,
+    };
+    if !path.is_file() {
+        return Err(refuse(
+            "file",
+            "an existing shared library file",
+            "no such file (build the plugin with `cargo build`, then point `[plugins] load` at target/<profile>/lib<name>.so)".into(),
+        ));
+    }
+    // SAFETY: loading runs the library's initialisers; that is the one thing
+    // we must trust before the header can be read. Rust cdylibs have none
+    // beyond what their own crates register.
+    let lib = unsafe { libloading::Library::new(path) }.map_err(|e| {
+        refuse(
+            "library",
+            "a loadable shared library (ELF .so for this target)",
+            crate::error_chain(&e),
+        )
+    })?;
+    let header_ptr = {
+        // SAFETY: the symbol's type is fixed by the ABI (header version 1).
+        let entry: libloading::Symbol<'_, extern "C" fn() -> *const PluginHeader> =
+            unsafe { lib.get(ENTRY_SYMBOL) }.map_err(|e| {
+                refuse(
+                    "entry symbol",
+                    "an exported `vadf_plugin_entry_v1` (use vadf_api::export_plugin!)",
+                    crate::error_chain(&e),
+                )
+            })?;
+        entry()
+    };
+    // SAFETY: check_header reads only magic and version until both match ours.
+    let header = unsafe { check_header(path, header_ptr)? };
+    let mut registrar = Registrar::new();
+    // SAFETY: the header was checked: same ABI, same compiler, same vadf-api.
+    let register = unsafe { (*header_ptr).register };
+    // SAFETY: as above; the register function catches its own panics.
+    let failure = unsafe { register(&mut registrar) };
+    if !failure.is_null() {
+        return Err(VadfError::Panicked {
+            plugin: format!("plugin library {} (register)", path.display()),
+            // SAFETY: a leaked, never-freed string from the library.
+            message: unsafe { failure.as_str() }.to_string(),
+        });
+    }
+    let mut plugins = Vec::new();
+    for entry in registrar.into_entries() {
+        plugins.push((entry.kind(), entry.name));
+        registry.add(entry, Origin::Library(path.to_path_buf()))?;
+    }
+    // Never unload: factories and vtables point into the library.
+    std::mem::forget(lib);
+    tracing::info!(library = %path.display(), plugin = %header.plugin_name, count = plugins.len(), "loaded plugin library");
+    Ok(LoadedLibrary { header, plugins })
+}

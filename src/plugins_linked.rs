@@ -1,0 +1,2 @@
+//! Links every built-in plugin crate into the runtime so their `inventory`
+//! registrations are present in the `vadf` binary.

@@ -1,0 +1,74 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// Repository root.
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Builds a cdylib crate with cargo (same toolchain and target dir as the
+/// tests) and returns the path of the library it produced.
+pub fn build_cdylib(manifest: &Path, features: &[&str], envs: &[(&str, &str)]) -> PathBuf {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.args([
+        "build",
+        "--quiet",
+        "--message-format=json",
+        "--manifest-path",
+    ])
+    .arg(manifest);
+    if !features.is_empty() {
+        cmd.arg("--features").arg(features.join(","));
+    }
+    for (k, _) in std::env::vars().filter(|(k, _)| k.starts_with("TAMPER_")) {
+        cmd.env_remove(k);
+    }
+    for (k, v) in envs {
+        cmd.env(k, v);
+    }
+    let out = cmd.output().expect("run cargo");
+    assert!(
+        out.status.success(),
+        "building {} failed:\n{}",
+        manifest.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    for line in stdout.lines() {
+        let Ok(msg) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
+        };
+        if msg["reason"] == "compiler-artifact"
+            && msg["target"]["kind"]
+                .as_array()
+                .is_some_and(|k| k.iter().any(|x| x == "cdylib"))
+        {
+            if let Some(f) = msg["filenames"]
+                .as_array()
+                .and_then(|f| f.iter().find_map(|x| x.as_str()))
+            {
+                return PathBuf::from(f);
+            }
+        }
+    }
+    panic!(
+        "no cdylib artifact in cargo's output for {}",
+        manifest.display()
+    );
+}
+
+/// The example MLP denoiser plugin, built once per test process.
+pub fn example_plugin() -> PathBuf {
+    static LIB: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    LIB.get_or_init(|| {
+        build_cdylib(
+            &root().join("examples/plugin-mlp-denoiser/Cargo.toml"),
+            &[],
+            &[],
+        )
+    })
+    .clone()
+}
