@@ -4,6 +4,7 @@
 
 pub mod config;
 pub mod dynamic;
+pub mod rollout;
 mod plugins_linked;
 
 pub use config::{Composition, RunConfig};
