@@ -4,8 +4,9 @@
 
 pub mod config;
 pub mod dynamic;
-pub mod rollout;
+pub mod inspect;
 mod plugins_linked;
+pub mod rollout;
 
 pub use config::{Composition, RunConfig};
 

@@ -28,8 +28,22 @@ enum Command {
         #[arg(long)]
         load: Vec<PathBuf>,
     },
+    /// Look inside a configured model.
+    Inspect {
+        #[command(subcommand)]
+        what: InspectCommand,
+    },
     /// Check a run config without running anything.
     Validate {
+        /// The TOML config.
+        config: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum InspectCommand {
+    /// Parameter count of the config's backbone, total and per module.
+    Params {
         /// The TOML config.
         config: PathBuf,
     },
@@ -46,6 +60,21 @@ fn run(cli: Cli) -> Result<()> {
                 vadf::dynamic::load_library(lib, &mut registry)?;
             }
             print!("{}", vadf::plugins_table(&registry));
+            Ok(())
+        }
+        Command::Inspect {
+            what: InspectCommand::Params { config },
+        } => {
+            let comp = Composition::load(&config)?;
+            let count = vadf::inspect::param_count(&comp)?;
+            for (module, n) in &count.by_module {
+                println!("{module:<32} {:>14}", vadf::inspect::thousands(*n));
+            }
+            println!(
+                "{} parameters: {}",
+                count.backbone,
+                vadf::inspect::thousands(count.total)
+            );
             Ok(())
         }
         Command::Validate { config } => {

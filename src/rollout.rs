@@ -67,7 +67,11 @@ impl EpisodeRecord {
         if self.chunks.is_empty() {
             return 0.0;
         }
-        self.chunks.iter().map(|c| c.n_denoise_steps as f64).sum::<f64>() / self.chunks.len() as f64
+        self.chunks
+            .iter()
+            .map(|c| c.n_denoise_steps as f64)
+            .sum::<f64>()
+            / self.chunks.len() as f64
     }
 }
 
@@ -100,7 +104,9 @@ fn episode_inner(
     max_steps: Option<usize>,
 ) -> Result<EpisodeRecord> {
     let spec = robot.spec().clone();
-    let limit = max_steps.unwrap_or(spec.max_steps).min(spec.max_steps.max(1));
+    let limit = max_steps
+        .unwrap_or(spec.max_steps)
+        .min(spec.max_steps.max(1));
     let n_obs = policy.n_obs_steps();
     scheduler.reset(seed)?;
     let first = robot.reset(seed)?;
