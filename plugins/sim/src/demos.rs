@@ -1,0 +1,215 @@
+//! Expert demonstrations, episodes under any policy, and frame rendering.
+use rand::Rng as _;
+use vadf_api::rng::{seeded, Rng};
+use vadf_api::{EpisodeBuffer, RgbFrame};
+
+use crate::env::{ImageSize, SimConfig, SimEnv};
+use crate::task::TaskKind;
+use crate::SimError;
+
+/// What to generate (the CLI's `vadf sim demos` options).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoOptions {
+    /// Simulator settings (task, step limit, tolerances, frame size).
+    pub sim: SimConfig,
+    /// Successful episodes wanted.
+    pub episodes: usize,
+    /// First episode seed; episode seeds are `seed, seed + 1, ...`
+    /// (an expert failure skips its seed).
+    pub seed: u64,
+    /// Render one frame per step into the buffer.
+    pub with_frames: bool,
+}
+
+impl DemoOptions {
+    /// `episodes` demos of `task` from `seed`, defaults otherwise, no frames.
+    pub fn new(task: TaskKind, episodes: usize, seed: u64) -> Self {
+        DemoOptions {
+            sim: SimConfig::new(task),
+            episodes,
+            seed,
+            with_frames: false,
+        }
+    }
+}
+
+/// Generated demonstrations and what is known about them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Demos {
+    /// Observations (state, optional frames) and actions, DP layout.
+    pub buffer: EpisodeBuffer,
+    /// Reset seed of each episode, in buffer order.
+    pub seeds: Vec<u64>,
+    /// Ground-truth stage of every step (same length as the buffer), for evaluation only.
+    pub stages: Vec<usize>,
+    /// Seeds on which the expert failed and that were skipped.
+    pub skipped: Vec<u64>,
+}
+
+/// One finished episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    /// State before each action.
+    pub states: Vec<Vec<f32>>,
+    /// Action taken at each step.
+    pub actions: Vec<Vec<f32>>,
+    /// Ground-truth stage of each recorded state.
+    pub stages: Vec<usize>,
+    /// Frame of each recorded state, when asked for.
+    pub frames: Vec<RgbFrame>,
+    /// Reward after each action.
+    pub rewards: Vec<f32>,
+    /// Whether the episode ended in success.
+    pub success: bool,
+}
+
+/// The seed of the expert's own choices (route, speed) for an episode seed.
+fn expert_seed(seed: u64) -> u64 {
+    seed ^ 0x9E37_79B9_7F4A_7C15
+}
+
+/// Runs one episode from `seed` with `policy` (state → action) until success
+/// or the step limit, recording states, actions, stages and (optionally) frames.
+pub fn run_episode(
+    env: &mut SimEnv,
+    seed: u64,
+    with_frames: bool,
+    mut policy: impl FnMut(&[f32]) -> Vec<f32>,
+) -> Result<Episode, SimError> {
+    use vadf_api::RobotIo;
+    let mut ep = Episode {
+        states: Vec::new(),
+        actions: Vec::new(),
+        stages: Vec::new(),
+        frames: Vec::new(),
+        rewards: Vec::new(),
+        success: false,
+    };
+    // RobotIo::reset on the simulator cannot fail.
+    let _ = env.reset(seed);
+    loop {
+        let s = env.state();
+        let a = policy(&s);
+        ep.stages.push(env.stage());
+        if with_frames {
+            ep.frames.push(env.render());
+        }
+        let out = env.step(&a)?;
+        ep.states.push(s);
+        ep.actions.push(a);
+        ep.rewards.push(out.reward);
+        if out.done {
+            ep.success = out.success;
+            return Ok(ep);
+        }
+    }
+}
+
+/// Runs the scripted expert of the env's task for one episode.
+pub fn expert_episode(env: &mut SimEnv, seed: u64, with_frames: bool) -> Result<Episode, SimError> {
+    let mut rng = seeded(expert_seed(seed));
+    let mut expert = env.config().task.expert(&mut rng);
+    run_episode(env, seed, with_frames, |s| expert.act(s))
+}
+
+/// Runs a policy drawing every action uniformly within the action limits.
+pub fn random_episode(env: &mut SimEnv, seed: u64) -> Result<Episode, SimError> {
+    let (low, high) = env.config().task.action_limits();
+    let mut rng: Rng = seeded(expert_seed(seed).rotate_left(17));
+    run_episode(env, seed, false, |_| {
+        low.iter()
+            .zip(&high)
+            .map(|(l, h)| rng.random_range(*l..=*h))
+            .collect()
+    })
+}
+
+/// Generates successful expert demonstrations (the `sim-expert` dataset and
+/// `vadf sim demos`). Deterministic in the options.
+pub fn generate_demos(opts: &DemoOptions) -> Result<Demos, SimError> {
+    if opts.episodes == 0 {
+        return Err(SimError::Param {
+            name: "episodes",
+            value: "0".into(),
+            valid: "1 or more",
+        });
+    }
+    let mut env = SimEnv::new(opts.sim.clone(), opts.seed)?;
+    let task = opts.sim.task;
+    let mut buffer = EpisodeBuffer {
+        state_dim: task.state_dim(),
+        action_dim: task.action_dim(),
+        frames: opts.with_frames.then(Vec::new),
+        ..Default::default()
+    };
+    let mut demos = Demos {
+        buffer: EpisodeBuffer::default(),
+        seeds: Vec::new(),
+        stages: Vec::new(),
+        skipped: Vec::new(),
+    };
+    let tries = opts.episodes * 2 + 20;
+    for k in 0..tries {
+        if demos.seeds.len() == opts.episodes {
+            break;
+        }
+        let seed = opts.seed.wrapping_add(k as u64);
+        let ep = expert_episode(&mut env, seed, opts.with_frames)?;
+        if !ep.success {
+            demos.skipped.push(seed);
+            continue;
+        }
+        buffer
+            .push_episode(&ep.states, &ep.actions)
+            .expect("episode rows have the task's sizes");
+        if let Some(f) = buffer.frames.as_mut() {
+            f.extend(ep.frames);
+        }
+        demos.stages.extend(ep.stages);
+        demos.seeds.push(seed);
+    }
+    if demos.seeds.len() < opts.episodes {
+        return Err(SimError::ExpertFailed {
+            task: task.name(),
+            got: demos.seeds.len(),
+            wanted: opts.episodes,
+            tries,
+        });
+    }
+    demos.buffer = buffer;
+    Ok(demos)
+}
+
+/// `n_episodes` successful expert demos of `task` (default settings, no
+/// frames) from episode seed `seed` on.
+pub fn expert_demos(
+    task: TaskKind,
+    n_episodes: usize,
+    seed: u64,
+) -> Result<EpisodeBuffer, SimError> {
+    generate_demos(&DemoOptions::new(task, n_episodes, seed)).map(|d| d.buffer)
+}
+
+/// Renders step `step` of a buffer of `task` states (for saving images of a
+/// demo; the state vector holds everything drawn).
+pub fn render_step(
+    task: TaskKind,
+    buffer: &EpisodeBuffer,
+    step: usize,
+    size: ImageSize,
+) -> Result<RgbFrame, SimError> {
+    if step >= buffer.len() {
+        return Err(SimError::StepOutOfRange {
+            step,
+            len: buffer.len(),
+        });
+    }
+    if buffer.state_dim != task.state_dim() {
+        return Err(SimError::StateLen {
+            task: task.name(),
+            expected: task.state_dim(),
+            found: buffer.state_dim,
+        });
+    }
+    task.render_state(buffer.state_row(step), size.width, size.height)
+}
