@@ -5,7 +5,7 @@ use serde::de::{self, Deserializer, Visitor};
 use serde::Deserialize;
 use vadf_api::{Observation, Result, RgbFrame, RobotIo, RobotSpec, StepOutcome};
 
-use crate::task::{Task, TaskKind, CONTROL_DT};
+use crate::task::{Task, TaskKind, CONTROL_HZ};
 use crate::SimError;
 
 /// What to do with an out-of-range action.
@@ -161,6 +161,17 @@ pub struct SimEnv {
     done: bool,
 }
 
+impl fmt::Debug for SimEnv {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("SimEnv")
+            .field("config", &self.cfg)
+            .field("steps", &self.steps)
+            .field("done", &self.done)
+            .field("state", &self.task.state())
+            .finish()
+    }
+}
+
 impl SimEnv {
     /// Builds the task and resets it with `seed`.
     pub fn new(cfg: SimConfig, seed: u64) -> std::result::Result<Self, SimError> {
@@ -170,7 +181,7 @@ impl SimEnv {
             name: format!("sim/{}", cfg.task),
             state_dim: cfg.task.state_dim(),
             action_dim: cfg.task.action_dim(),
-            control_hz: 1.0 / CONTROL_DT as f64,
+            control_hz: CONTROL_HZ,
             action_low: low,
             action_high: high,
             max_steps: cfg.max_steps(),

@@ -36,4 +36,4 @@ pub use demos::{
 pub use env::{ImageSize, OnBadAction, SimConfig, SimEnv};
 pub use error::SimError;
 pub use plugin::SimExpertDataset;
-pub use task::{Expert, TaskKind, CONTROL_DT, SUBSTEPS};
+pub use task::{Expert, TaskKind, CONTROL_DT, CONTROL_HZ, SUBSTEPS};

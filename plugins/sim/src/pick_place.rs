@@ -206,13 +206,13 @@ pub fn render_state(s: &[f32], w: u32, h: u32) -> RgbFrame {
     c.ring(zone, ZONE_R, 0.008, [40, 140, 40]);
     c.rect(WALL, [90, 90, 96]);
     let object = V2::new(s[4], s[5]);
-    c.disc(object, OBJECT_R, [235, 120, 30], 1.0);
     let g = V2::new(s[0], s[1]);
     let aperture = s[2].clamp(0.0, 1.0);
-    let closed = aperture >= 0.5;
-    if closed {
+    if aperture >= 0.5 {
         c.disc(g, GRIPPER_R * 0.6, [30, 60, 170], 0.85);
     }
+    // The object stays visible inside a closed gripper that holds it.
+    c.disc(object, OBJECT_R, [235, 120, 30], 1.0);
     c.ring(g, GRIPPER_R, 0.006, [30, 60, 170]);
     // Jaws: two bars left and right of the centre, gap shrinking as it closes.
     let gap = GRIPPER_R * (1.0 - 0.7 * aperture);

@@ -8,7 +8,9 @@ use vadf_api::RgbFrame;
 
 use crate::{pick_place, push, SimError};
 
-/// Control period (10 Hz, as Push-T).
+/// Control rate (as Push-T).
+pub const CONTROL_HZ: f64 = 10.0;
+/// Control period, seconds.
 pub const CONTROL_DT: f32 = 0.1;
 /// Physics substeps per control period (100 Hz).
 pub const SUBSTEPS: usize = 10;
