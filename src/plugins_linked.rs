@@ -1,2 +1,3 @@
 //! Links every built-in plugin crate into the runtime so their `inventory`
 //! registrations are present in the `vadf` binary.
+use vadf_sim as _;
