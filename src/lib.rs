@@ -4,6 +4,7 @@
 
 pub mod config;
 pub mod dynamic;
+pub mod eval;
 pub mod inspect;
 mod plugins_linked;
 pub mod rollout;

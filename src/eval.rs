@@ -1,0 +1,203 @@
+//! Evaluation statistics over many episodes: the columns of the paper's
+//! tables (success, early success, mean N_d, latency, frequency, speedup).
+use serde::{Deserialize, Serialize};
+
+use crate::rollout::EpisodeRecord;
+
+/// Mean and sample standard deviation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct MeanStd {
+    /// Mean.
+    pub mean: f64,
+    /// Sample standard deviation (0 for fewer than two values).
+    pub std: f64,
+}
+
+impl MeanStd {
+    /// Of a list of values (0 ± 0 when empty).
+    pub fn of(values: &[f64]) -> Self {
+        let n = values.len();
+        if n == 0 {
+            return MeanStd::default();
+        }
+        let mean = values.iter().sum::<f64>() / n as f64;
+        let std = if n > 1 {
+            (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt()
+        } else {
+            0.0
+        };
+        MeanStd { mean, std }
+    }
+}
+
+impl std::fmt::Display for MeanStd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let p = f.precision().unwrap_or(3);
+        write!(f, "{:.p$} ± {:.p$}", self.mean, self.std)
+    }
+}
+
+/// Aggregates of one configuration (schedule × noise scheduler) over episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalSummary {
+    /// Row label, e.g. `DDPM fixed`.
+    pub label: String,
+    /// Episodes evaluated.
+    pub episodes: usize,
+    /// Fraction of episodes that succeeded.
+    pub success_rate: f64,
+    /// Fraction that succeeded within the first half of the step limit.
+    pub early_success_rate: f64,
+    /// Mean denoising steps per chunk, over all chunks.
+    pub mean_denoise_steps: f64,
+    /// Mean executed actions per chunk.
+    pub mean_action_steps: f64,
+    /// Policy latency per chunk, milliseconds (mean ± std over chunks).
+    pub chunk_latency_ms: MeanStd,
+    /// Policy time per episode, milliseconds (mean ± std over episodes).
+    pub episode_latency_ms: MeanStd,
+    /// Chunks per second of policy time (1 / mean chunk latency).
+    pub chunk_hz: f64,
+    /// Executed actions per second of policy time.
+    pub action_hz: f64,
+    /// Control steps per episode (mean).
+    pub mean_steps: f64,
+    /// Baseline chunk latency / this chunk latency (the paper's speedup), once compared.
+    pub speedup: Option<f64>,
+    /// Baseline episode policy time / this one, once compared.
+    pub episode_speedup: Option<f64>,
+}
+
+impl EvalSummary {
+    /// Summarises episodes under a label.
+    pub fn from_episodes(label: impl Into<String>, episodes: &[EpisodeRecord]) -> Self {
+        let n = episodes.len().max(1) as f64;
+        let chunks: Vec<_> = episodes.iter().flat_map(|e| e.chunks.iter()).collect();
+        let nc = chunks.len().max(1) as f64;
+        let lat: Vec<f64> = chunks.iter().map(|c| c.latency_ms).collect();
+        let chunk_latency_ms = MeanStd::of(&lat);
+        let total_ms: f64 = lat.iter().sum();
+        let executed: usize = episodes.iter().map(|e| e.steps).sum();
+        EvalSummary {
+            label: label.into(),
+            episodes: episodes.len(),
+            success_rate: episodes.iter().filter(|e| e.success).count() as f64 / n,
+            early_success_rate: episodes.iter().filter(|e| e.early_success).count() as f64 / n,
+            mean_denoise_steps: chunks.iter().map(|c| c.n_denoise_steps as f64).sum::<f64>() / nc,
+            mean_action_steps: chunks.iter().map(|c| c.n_action_steps as f64).sum::<f64>() / nc,
+            chunk_latency_ms,
+            episode_latency_ms: MeanStd::of(
+                &episodes
+                    .iter()
+                    .map(|e| e.inference_ms())
+                    .collect::<Vec<_>>(),
+            ),
+            chunk_hz: if chunk_latency_ms.mean > 0.0 {
+                1e3 / chunk_latency_ms.mean
+            } else {
+                0.0
+            },
+            action_hz: if total_ms > 0.0 {
+                executed as f64 * 1e3 / total_ms
+            } else {
+                0.0
+            },
+            mean_steps: executed as f64 / n,
+            speedup: None,
+            episode_speedup: None,
+        }
+    }
+
+    /// Fills the speedup columns against a baseline row.
+    pub fn compare_to(&mut self, baseline: &EvalSummary) {
+        if self.chunk_latency_ms.mean > 0.0 {
+            self.speedup = Some(baseline.chunk_latency_ms.mean / self.chunk_latency_ms.mean);
+        }
+        if self.episode_latency_ms.mean > 0.0 {
+            self.episode_speedup =
+                Some(baseline.episode_latency_ms.mean / self.episode_latency_ms.mean);
+        }
+    }
+}
+
+/// The paper-style Markdown table of several summaries.
+pub fn markdown_table(rows: &[EvalSummary]) -> String {
+    let mut s = String::from(
+        "| schedule | episodes | success | early success | mean N_d | mean N_a | latency / chunk (ms) | policy time / episode (ms) | chunk Hz | action Hz | speedup | episode speedup |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for r in rows {
+        let x = |v: Option<f64>| v.map(|v| format!("{v:.2}×")).unwrap_or_else(|| "–".into());
+        s.push_str(&format!(
+            "| {} | {} | {:.1}% | {:.1}% | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} | {:.1} | {} | {} |\n",
+            r.label,
+            r.episodes,
+            100.0 * r.success_rate,
+            100.0 * r.early_success_rate,
+            r.mean_denoise_steps,
+            r.mean_action_steps,
+            r.chunk_latency_ms,
+            r.episode_latency_ms,
+            r.chunk_hz,
+            r.action_hz,
+            x(r.speedup),
+            x(r.episode_speedup),
+        ));
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rollout::ChunkRecord;
+
+    fn ep(success: bool, early: bool, chunks: &[(usize, f64)]) -> EpisodeRecord {
+        EpisodeRecord {
+            seed: 0,
+            success,
+            early_success: early,
+            steps: chunks.len() * 8,
+            max_reward: 1.0,
+            chunks: chunks
+                .iter()
+                .map(|&(nd, ms)| ChunkRecord {
+                    step: 0,
+                    stage: None,
+                    true_stage: None,
+                    n_action_steps: 8,
+                    n_denoise_steps: nd,
+                    latency_ms: ms,
+                    note: None,
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn summary_columns() {
+        let base = EvalSummary::from_episodes(
+            "ddpm",
+            &[
+                ep(true, true, &[(100, 10.0), (100, 10.0)]),
+                ep(false, false, &[(100, 10.0)]),
+            ],
+        );
+        assert!((base.success_rate - 0.5).abs() < 1e-12);
+        assert!((base.mean_denoise_steps - 100.0).abs() < 1e-12);
+        assert!((base.chunk_hz - 100.0).abs() < 1e-9);
+        let mut fast =
+            EvalSummary::from_episodes("hvts", &[ep(true, true, &[(25, 2.5), (40, 4.0)])]);
+        fast.compare_to(&base);
+        assert!((fast.speedup.unwrap() - 10.0 / 3.25).abs() < 1e-9);
+        let table = markdown_table(&[base, fast]);
+        assert!(table.contains("| hvts | 1 | 100.0% |"), "{table}");
+    }
+
+    #[test]
+    fn mean_std() {
+        let m = MeanStd::of(&[1.0, 2.0, 3.0]);
+        assert_eq!(m.mean, 2.0);
+        assert!((m.std - 1.0).abs() < 1e-12);
+        assert_eq!(format!("{m:.1}"), "2.0 ± 1.0");
+    }
+}

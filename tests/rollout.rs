@@ -1,0 +1,210 @@
+//! The receding-horizon loop: chunk indexing, budgets, safe stop on every exit path.
+use vadf::rollout::{run_episode, ChunkPolicy};
+use vadf_api::{
+    ActionChunk, Budget, ChunkPlan, Observation, Result, RgbFrame, RobotIo, RobotSpec, Scheduler,
+    StepOutcome, VadfError,
+};
+
+/// Test double of a robot: a 1-D integrator that records every action.
+struct LineRobot {
+    spec: RobotSpec,
+    pos: f32,
+    actions: Vec<f32>,
+    stops: usize,
+}
+
+impl LineRobot {
+    fn new(max_steps: usize) -> Self {
+        LineRobot {
+            spec: RobotSpec {
+                name: "line".into(),
+                state_dim: 1,
+                action_dim: 1,
+                control_hz: 10.0,
+                action_low: vec![-1.0],
+                action_high: vec![1.0],
+                max_steps,
+                frame_size: None,
+            },
+            pos: 0.0,
+            actions: vec![],
+            stops: 0,
+        }
+    }
+}
+
+impl RobotIo for LineRobot {
+    fn spec(&self) -> &RobotSpec {
+        &self.spec
+    }
+    fn reset(&mut self, seed: u64) -> Result<Observation> {
+        self.pos = seed as f32;
+        self.actions.clear();
+        self.observe()
+    }
+    fn observe(&mut self) -> Result<Observation> {
+        Ok(Observation {
+            state: vec![self.pos],
+            ..Default::default()
+        })
+    }
+    fn act(&mut self, action: &[f32]) -> Result<StepOutcome> {
+        self.actions.push(action[0]);
+        self.pos += action[0];
+        Ok(StepOutcome {
+            observation: self.observe()?,
+            reward: (self.pos / 100.0).min(1.0),
+            done: self.pos >= 100.0,
+            success: self.pos >= 100.0,
+            true_stage: Some((self.pos >= 50.0) as usize),
+        })
+    }
+    fn frame(&mut self) -> Result<Option<RgbFrame>> {
+        Ok(None)
+    }
+    fn safe_stop(&mut self) -> Result<()> {
+        self.stops += 1;
+        Ok(())
+    }
+}
+
+/// Chunk `i` holds action value `i` (so the executed slice is visible), and
+/// checks the history it is given.
+struct IndexPolicy {
+    horizon: usize,
+    fail_at: Option<usize>,
+    calls: usize,
+}
+
+impl ChunkPolicy for IndexPolicy {
+    fn n_obs_steps(&self) -> usize {
+        2
+    }
+    fn predict(&mut self, history: &[Observation], budget: Budget) -> Result<ActionChunk> {
+        assert_eq!(history.len(), 2);
+        self.calls += 1;
+        if Some(self.calls) == self.fail_at {
+            return Err(VadfError::invalid("policy", "scripted failure"));
+        }
+        Ok(ActionChunk {
+            actions: (0..self.horizon).map(|i| vec![i as f32]).collect(),
+            budget,
+        })
+    }
+}
+
+struct Fixed(Budget, usize);
+
+impl Scheduler for Fixed {
+    fn reset(&mut self, _seed: u64) -> Result<()> {
+        self.1 = 0;
+        Ok(())
+    }
+    fn observe(&mut self, _step: usize, _obs: &Observation) -> Result<()> {
+        self.1 += 1;
+        Ok(())
+    }
+    fn plan(&mut self, _step: usize) -> Result<ChunkPlan> {
+        Ok(ChunkPlan {
+            budget: self.0,
+            stage: Some("only".into()),
+            note: None,
+        })
+    }
+}
+
+#[test]
+fn executes_n_action_steps_from_index_n_obs_minus_one() {
+    let mut robot = LineRobot::new(10);
+    let mut policy = IndexPolicy {
+        horizon: 16,
+        fail_at: None,
+        calls: 0,
+    };
+    let budget = Budget {
+        n_action_steps: 4,
+        n_denoise_steps: 10,
+    };
+    let mut sched = Fixed(budget, 0);
+    let rec = run_episode(&mut robot, &mut policy, &mut sched, 0, None).unwrap();
+    // indices [1, 5) of each chunk, step limit 10 cuts the third chunk
+    assert_eq!(
+        robot.actions,
+        vec![1.0, 2.0, 3.0, 4.0, 1.0, 2.0, 3.0, 4.0, 1.0, 2.0]
+    );
+    assert_eq!(rec.steps, 10);
+    assert_eq!(rec.chunks.len(), 3);
+    assert!(rec
+        .chunks
+        .iter()
+        .all(|c| c.n_denoise_steps == 10 && c.stage.as_deref() == Some("only")));
+    assert_eq!(
+        sched.1, 11,
+        "scheduler saw the reset observation and every step"
+    );
+    assert!(!rec.success);
+    assert_eq!(robot.stops, 1, "safe stop at the end of the episode");
+}
+
+#[test]
+fn success_and_early_success() {
+    let mut robot = LineRobot::new(300);
+    let mut policy = IndexPolicy {
+        horizon: 16,
+        fail_at: None,
+        calls: 0,
+    };
+    let mut sched = Fixed(
+        Budget {
+            n_action_steps: 8,
+            n_denoise_steps: 5,
+        },
+        0,
+    );
+    let rec = run_episode(&mut robot, &mut policy, &mut sched, 60, None).unwrap();
+    assert!(rec.success && rec.early_success);
+    assert!(rec.max_reward >= 1.0);
+    assert_eq!(rec.chunks[0].true_stage, None);
+    assert_eq!(rec.chunks[1].true_stage, Some(1));
+}
+
+#[test]
+fn policy_error_still_stops_the_robot() {
+    let mut robot = LineRobot::new(100);
+    let mut policy = IndexPolicy {
+        horizon: 16,
+        fail_at: Some(2),
+        calls: 0,
+    };
+    let mut sched = Fixed(
+        Budget {
+            n_action_steps: 4,
+            n_denoise_steps: 5,
+        },
+        0,
+    );
+    let e = run_episode(&mut robot, &mut policy, &mut sched, 0, None).unwrap_err();
+    assert!(e.to_string().contains("scripted failure"));
+    assert_eq!(robot.stops, 1);
+}
+
+#[test]
+fn a_budget_that_does_not_fit_the_chunk_is_an_error() {
+    let mut robot = LineRobot::new(100);
+    let mut policy = IndexPolicy {
+        horizon: 8,
+        fail_at: None,
+        calls: 0,
+    };
+    let mut sched = Fixed(
+        Budget {
+            n_action_steps: 8,
+            n_denoise_steps: 5,
+        },
+        0,
+    );
+    let e = run_episode(&mut robot, &mut policy, &mut sched, 0, None).unwrap_err();
+    assert!(e.to_string().contains("does not fit"), "{e}");
+    assert_eq!(robot.stops, 1);
+    assert!(robot.actions.is_empty());
+}
