@@ -2,6 +2,7 @@
 //! rollouts and reports. The `vadf` binary is a thin CLI over this library.
 #![warn(missing_docs)]
 
+pub mod bench;
 pub mod config;
 pub mod dynamic;
 pub mod eval;
