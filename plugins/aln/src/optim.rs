@@ -1,0 +1,193 @@
+//! Adam / AdamW written out in tensor ops, with the exact update of
+//! `torch.optim.AdamW` (decoupled weight decay, bias correction,
+//! `denom = sqrt(v)/sqrt(1−β₂ᵗ) + ε`). tch's optimiser wrapper hides its
+//! moment buffers, so a checkpoint could not restore it; this one exposes
+//! them, which makes resumed training continue exactly.
+use serde::{Deserialize, Serialize};
+use tch::{nn::VarStore, Tensor};
+
+use crate::AlnError;
+
+/// Hyper-parameters of [`Adam`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdamConfig {
+    /// Learning rate.
+    pub lr: f64,
+    /// β₁.
+    pub beta1: f64,
+    /// β₂.
+    pub beta2: f64,
+    /// ε.
+    pub eps: f64,
+    /// Decoupled weight decay (0 gives plain Adam).
+    pub weight_decay: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.0,
+        }
+    }
+}
+
+/// Adam(W) over the trainable variables of one VarStore, in name order.
+#[derive(Debug)]
+pub struct Adam {
+    /// Hyper-parameters (the learning rate may be changed per step).
+    pub config: AdamConfig,
+    step: u64,
+    names: Vec<String>,
+    params: Vec<Tensor>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+}
+
+impl Adam {
+    /// An optimiser over every trainable variable of `vs`.
+    pub fn new(vs: &VarStore, config: AdamConfig) -> Self {
+        let mut vars: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| t.requires_grad())
+            .collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let m = vars.iter().map(|(_, t)| t.zeros_like()).collect();
+        let v = vars.iter().map(|(_, t)| t.zeros_like()).collect();
+        let (names, params) = vars.into_iter().unzip();
+        Adam {
+            config,
+            step: 0,
+            names,
+            params,
+            m,
+            v,
+        }
+    }
+
+    /// Optimiser steps taken.
+    pub fn step_count(&self) -> u64 {
+        self.step
+    }
+
+    /// Sets the learning rate for the next steps.
+    pub fn set_lr(&mut self, lr: f64) {
+        self.config.lr = lr;
+    }
+
+    /// Clears the gradients of every parameter.
+    pub fn zero_grad(&mut self) {
+        for p in &mut self.params {
+            p.zero_grad();
+        }
+    }
+
+    /// Global L2 norm of the gradients; when above `max_norm` every gradient
+    /// is scaled by `max_norm / (norm + 1e-6)` (torch's `clip_grad_norm_`).
+    /// Returns the norm before clipping.
+    pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
+        tch::no_grad(|| {
+            let grads: Vec<Tensor> = self
+                .params
+                .iter()
+                .map(|p| p.grad())
+                .filter(|g| g.defined())
+                .collect();
+            if grads.is_empty() {
+                return 0.0;
+            }
+            let total: f64 = grads
+                .iter()
+                .map(|g| {
+                    g.pow_tensor_scalar(2)
+                        .sum(tch::Kind::Double)
+                        .double_value(&[])
+                })
+                .sum::<f64>()
+                .sqrt();
+            let coef = max_norm / (total + 1e-6);
+            if coef < 1.0 {
+                for mut g in grads {
+                    let _ = g.f_mul_scalar_(coef);
+                }
+            }
+            total
+        })
+    }
+
+    /// One update from the current gradients (parameters without a gradient are skipped).
+    pub fn step(&mut self) {
+        self.step += 1;
+        let c = self.config;
+        let bc1 = 1.0 - c.beta1.powi(self.step as i32);
+        let bc2 = 1.0 - c.beta2.powi(self.step as i32);
+        let step_size = c.lr / bc1;
+        let bc2_sqrt = bc2.sqrt();
+        tch::no_grad(|| {
+            for ((p, m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
+                let g = p.grad();
+                if !g.defined() {
+                    continue;
+                }
+                if c.weight_decay != 0.0 {
+                    let _ = p.f_mul_scalar_(1.0 - c.lr * c.weight_decay);
+                }
+                let _ = m.f_mul_scalar_(c.beta1);
+                let _ = m.f_add_(&(&g * (1.0 - c.beta1)));
+                let _ = v.f_mul_scalar_(c.beta2);
+                let _ = v.f_add_(&(&g * &g * (1.0 - c.beta2)));
+                let denom = v.sqrt() / bc2_sqrt + c.eps;
+                let upd = &*m / &denom * step_size;
+                let _ = p.f_sub_(&upd);
+            }
+        });
+    }
+
+    /// Moment buffers as named tensors (`{prefix}m.{var}`, `{prefix}v.{var}`).
+    pub fn state_tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let mut out = Vec::with_capacity(2 * self.names.len());
+        for (n, t) in self.names.iter().zip(&self.m) {
+            out.push((format!("{prefix}m.{n}"), t.shallow_clone()));
+        }
+        for (n, t) in self.names.iter().zip(&self.v) {
+            out.push((format!("{prefix}v.{n}"), t.shallow_clone()));
+        }
+        out
+    }
+
+    /// Restores the step count and the moment buffers saved by
+    /// [`Adam::state_tensors`]; a missing buffer or a shape that differs is an error.
+    pub fn load_state(
+        &mut self,
+        step: u64,
+        tensors: &[(String, Tensor)],
+        prefix: &str,
+    ) -> Result<(), AlnError> {
+        let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t);
+        for (i, n) in self.names.iter().enumerate() {
+            for (kind, buf) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
+                let key = format!("{prefix}{kind}.{n}");
+                let t = find(&key).ok_or_else(|| {
+                    AlnError::State(format!(
+                        "optimiser buffer `{key}` is missing from the checkpoint"
+                    ))
+                })?;
+                if t.size() != buf.size() {
+                    return Err(AlnError::State(format!(
+                        "optimiser buffer `{key}`: expected shape {:?}, found {:?}",
+                        buf.size(),
+                        t.size()
+                    )));
+                }
+                tch::no_grad(|| buf.copy_(t));
+            }
+        }
+        self.step = step;
+        Ok(())
+    }
+}

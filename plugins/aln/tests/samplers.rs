@@ -1,0 +1,441 @@
+//! Behaviour of the ALN samplers on synthetic loss landscapes.
+use rand::Rng as _;
+use rand_distr_free::normal;
+use vadf_aln::*;
+use vadf_api::{rng::seeded, EpisodeSampler, TimestepSampler, TrainProgress};
+
+mod rand_distr_free {
+    /// Box–Muller standard normal (keeps the test free of extra crates).
+    pub fn normal(rng: &mut vadf_api::rng::Rng) -> f32 {
+        use rand::Rng as _;
+        let u1: f64 = rng.random::<f64>().max(1e-12);
+        let u2: f64 = rng.random();
+        ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+    }
+}
+
+const K: usize = 100;
+
+/// Small ops on a shared 2-core machine: one intra-op thread is far faster.
+fn one_thread() {
+    tch::set_num_threads(1);
+}
+const BAND: std::ops::Range<usize> = 60..80;
+
+/// Loss 5 inside the band, 1 outside, plus noise.
+fn landscape(t: i64, rng: &mut vadf_api::rng::Rng) -> f32 {
+    let base = if BAND.contains(&(t as usize)) {
+        5.0
+    } else {
+        1.0
+    };
+    (base + 0.3 * normal(rng)).max(0.0)
+}
+
+fn band_mass(p: &[f32]) -> f32 {
+    p[BAND].iter().sum()
+}
+
+fn train_aln(params: AlnParams, steps: usize) -> AlnSampler {
+    let mut s = AlnSampler::new(params, 3).unwrap();
+    let mut rng = seeded(11);
+    for step in 0..steps {
+        let ts = s.sample(64, &mut rng).unwrap();
+        let losses: Vec<f32> = ts.iter().map(|&t| landscape(t, &mut rng)).collect();
+        s.update(
+            &ts,
+            &losses,
+            TrainProgress {
+                step,
+                total_steps: steps,
+            },
+        )
+        .unwrap();
+    }
+    s
+}
+
+fn params(lambda: f64, sign: RewardSign) -> AlnParams {
+    AlnParams {
+        num_train_timesteps: K,
+        entropy_coef: lambda,
+        warmup_steps: 20,
+        reward_sign: sign,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn aln_moves_mass_to_the_high_loss_band_and_away_with_the_sign_flipped() {
+    one_thread();
+    let uniform = BAND.len() as f32 / K as f32;
+    // paper default λ = 10: the optimum π ∝ exp(r̄/λ) is a mild tilt
+    let hi = train_aln(params(10.0, RewardSign::HighLoss), 300);
+    let m = band_mass(&hi.distribution());
+    assert!(m > uniform * 1.08, "λ=10 high-loss band mass {m}");
+    let lo = train_aln(params(10.0, RewardSign::LowLoss), 300);
+    let m = band_mass(&lo.distribution());
+    assert!(m < uniform / 1.08, "λ=10 low-loss band mass {m}");
+    // a weaker entropy bonus gives a strong shift
+    let hi = train_aln(params(1.0, RewardSign::HighLoss), 300);
+    let m = band_mass(&hi.distribution());
+    assert!(m > 0.5, "λ=1 high-loss band mass {m}");
+    let lo = train_aln(params(1.0, RewardSign::LowLoss), 300);
+    let m = band_mass(&lo.distribution());
+    assert!(m < 0.08, "λ=1 low-loss band mass {m}");
+    let p = lo.distribution();
+    assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+}
+
+#[test]
+fn warmup_samples_uniformly_and_debias_weights_are_inverse_probabilities() {
+    one_thread();
+    let mut s = AlnSampler::new(
+        AlnParams {
+            num_train_timesteps: K,
+            warmup_steps: 5,
+            learn_during_warmup: false,
+            debias: true,
+            entropy_coef: 1.0,
+            ..Default::default()
+        },
+        1,
+    )
+    .unwrap();
+    let p0 = s.distribution();
+    let mut rng = seeded(2);
+    for step in 0..5 {
+        let ts = s.sample(32, &mut rng).unwrap();
+        assert!(
+            s.loss_weights(&ts).iter().all(|&w| w == 1.0),
+            "warm-up is unweighted"
+        );
+        let losses: Vec<f32> = ts.iter().map(|&t| landscape(t, &mut rng)).collect();
+        s.update(
+            &ts,
+            &losses,
+            TrainProgress {
+                step,
+                total_steps: 100,
+            },
+        )
+        .unwrap();
+    }
+    assert_eq!(
+        s.distribution(),
+        p0,
+        "no learning during warm-up when disabled"
+    );
+    for step in 5..60 {
+        let ts = s.sample(64, &mut rng).unwrap();
+        let losses: Vec<f32> = ts.iter().map(|&t| landscape(t, &mut rng)).collect();
+        s.update(
+            &ts,
+            &losses,
+            TrainProgress {
+                step,
+                total_steps: 100,
+            },
+        )
+        .unwrap();
+    }
+    let p = s.probs().to_vec();
+    let ts = s.sample(16, &mut rng).unwrap();
+    for (t, w) in ts.iter().zip(s.loss_weights(&ts)) {
+        let want = 1.0 / (K as f64 * p[*t as usize]);
+        assert!(((w as f64) - want).abs() < 1e-4 * want, "{w} vs {want}");
+    }
+}
+
+#[test]
+fn aln_rejects_bad_feedback() {
+    one_thread();
+    let mut s = AlnSampler::new(params(10.0, RewardSign::HighLoss), 0).unwrap();
+    let pr = TrainProgress {
+        step: 0,
+        total_steps: 10,
+    };
+    let e = s
+        .update(&[0, 100], &[1.0, 1.0], pr)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("timestep 100") && e.contains("0..100"), "{e}");
+    let e = s.update(&[0, 1], &[1.0], pr).unwrap_err().to_string();
+    assert!(e.contains("2 samples but 1 losses"), "{e}");
+    let e = s
+        .update(&[0, 1], &[1.0, f32::NAN], pr)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("NaN"), "{e}");
+}
+
+#[test]
+fn aln_state_round_trips_including_the_optimiser() {
+    one_thread();
+    let a = train_aln(params(1.0, RewardSign::HighLoss), 60);
+    let st = a.save_state().unwrap();
+    let mut b = AlnSampler::new(params(1.0, RewardSign::HighLoss), 999).unwrap();
+    assert_ne!(a.distribution(), b.distribution());
+    b.load_state(&st).unwrap();
+    assert_eq!(a.distribution(), b.distribution());
+    // the same feedback afterwards gives the same π: Adam moments and step were restored
+    let mut a = a;
+    let (mut ra, mut rb, mut rl) = (seeded(5), seeded(5), seeded(6));
+    for step in 60..70 {
+        let ta = a.sample(64, &mut ra).unwrap();
+        let tb = b.sample(64, &mut rb).unwrap();
+        assert_eq!(ta, tb);
+        let l: Vec<f32> = ta.iter().map(|&t| landscape(t, &mut rl)).collect();
+        let pr = TrainProgress {
+            step,
+            total_steps: 100,
+        };
+        a.update(&ta, &l, pr).unwrap();
+        b.update(&tb, &l, pr).unwrap();
+    }
+    assert_eq!(a.distribution(), b.distribution());
+    // a sampler of another shape refuses the state
+    let mut c = AlnSampler::new(
+        AlnParams {
+            hidden: 32,
+            ..params(1.0, RewardSign::HighLoss)
+        },
+        0,
+    )
+    .unwrap();
+    let e = c.load_state(&st).unwrap_err().to_string();
+    assert!(
+        e.contains("hidden") && e.contains("32") && e.contains("256"),
+        "{e}"
+    );
+    let mut u = UniformTimesteps::new(K);
+    let e = u.load_state(&st).unwrap_err().to_string();
+    assert!(e.contains("`aln`") && e.contains("`uniform`"), "{e}");
+}
+
+#[test]
+fn importance_follows_q_star() {
+    one_thread();
+    let betas = schedule::betas(schedule::BetaSchedule::Linear, 50, 1e-4, 0.02);
+    let mut s = ImportanceSampler::from_betas(&betas, true).unwrap();
+    let q = s.distribution();
+    let mut rng = seeded(4);
+    let ts = s.sample(200_000, &mut rng).unwrap();
+    let mut counts = vec![0usize; 50];
+    for &t in &ts {
+        counts[t as usize] += 1;
+    }
+    for k in [0usize, 25, 49] {
+        let f = counts[k] as f32 / ts.len() as f32;
+        assert!(
+            (f - q[k]).abs() < 0.01 + 0.1 * q[k],
+            "k={k}: {f} vs {}",
+            q[k]
+        );
+    }
+    let w = s.loss_weights(&[0, 49]);
+    assert!((w[0] - 1.0 / (50.0 * q[0])).abs() < 1e-3 * w[0]);
+    assert!(ImportanceSampler::from_betas(&[0.1, 1.5], false).is_err());
+}
+
+/// Episodes 0..5 are "noisy demos": their windows have high loss.
+fn episode_loss(e: usize, rng: &mut vadf_api::rng::Rng) -> f32 {
+    let base = if e < 5 { 3.0 } else { 1.0 };
+    (base + 0.5 * normal(rng)).max(0.0)
+}
+
+#[test]
+fn reweight_raises_noisy_episodes_above_clean_ones() {
+    one_thread();
+    let n = 20;
+    let windows: Vec<usize> = (0..n).map(|i| 10 + i % 3).collect();
+    let mut s = AlnReweight::new(AlnReweightParams::default());
+    s.init(&windows).unwrap();
+    let mut rng = seeded(8);
+    let total = 300;
+    for step in 0..total {
+        let eps = s.sample(32, &mut rng).unwrap();
+        let l: Vec<f32> = eps.iter().map(|&e| episode_loss(e, &mut rng)).collect();
+        s.update(
+            &eps,
+            &l,
+            TrainProgress {
+                step,
+                total_steps: total,
+            },
+        )
+        .unwrap();
+    }
+    let w = s.weights();
+    let noisy_min = w[..5].iter().cloned().fold(f32::INFINITY, f32::min);
+    let clean_max = w[5..].iter().cloned().fold(0.0, f32::max);
+    assert!(
+        noisy_min > clean_max,
+        "noisy {:?} clean {:?}",
+        &w[..5],
+        &w[5..]
+    );
+    assert!(
+        (w.iter().sum::<f32>() / n as f32 - 1.0).abs() < 1e-4,
+        "mean 1"
+    );
+    assert!(w.iter().all(|&x| x >= 1e-4 as f32 * 0.99));
+    // sampling follows the weights: noisy episodes now drawn more often than their window share
+    let eps = s.sample(20_000, &mut rng).unwrap();
+    let frac = eps.iter().filter(|&&e| e < 5).count() as f32 / eps.len() as f32;
+    let share = windows[..5].iter().sum::<usize>() as f32 / windows.iter().sum::<usize>() as f32;
+    assert!(
+        frac > share * 1.3,
+        "noisy fraction {frac} vs window share {share}"
+    );
+}
+
+#[test]
+fn reweight_alpha_anneals_and_state_round_trips() {
+    one_thread();
+    let mut s = AlnReweight::new(AlnReweightParams {
+        alpha_max: 0.2,
+        alpha_min: 0.02,
+        ..Default::default()
+    });
+    let a0 = s.alpha(TrainProgress {
+        step: 0,
+        total_steps: 100,
+    });
+    let a1 = s.alpha(TrainProgress {
+        step: 50,
+        total_steps: 100,
+    });
+    let a2 = s.alpha(TrainProgress {
+        step: 100,
+        total_steps: 100,
+    });
+    assert!((a0 - 0.2).abs() < 1e-12 && (a1 - 0.11).abs() < 1e-12 && (a2 - 0.02).abs() < 1e-12);
+    s.init(&[5, 6, 7, 8]).unwrap();
+    let mut rng = seeded(1);
+    for step in 0..20 {
+        let eps = s.sample(8, &mut rng).unwrap();
+        let l: Vec<f32> = eps
+            .iter()
+            .map(|&e| e as f32 + rng.random::<f32>())
+            .collect();
+        s.update(
+            &eps,
+            &l,
+            TrainProgress {
+                step,
+                total_steps: 100,
+            },
+        )
+        .unwrap();
+    }
+    let st = s.save_state().unwrap();
+    let mut t = AlnReweight::new(AlnReweightParams::default());
+    t.init(&[5, 6, 7, 8]).unwrap();
+    t.load_state(&st).unwrap();
+    assert_eq!(s.weights(), t.weights());
+    let (mut r1, mut r2) = (seeded(3), seeded(3));
+    assert_eq!(
+        s.sample(50, &mut r1).unwrap(),
+        t.sample(50, &mut r2).unwrap()
+    );
+    let mut other = AlnReweight::new(AlnReweightParams::default());
+    other.init(&[5, 6]).unwrap();
+    let e = other.load_state(&st).unwrap_err().to_string();
+    assert!(e.contains("2 episodes") && e.contains("Some(4)"), "{e}");
+    let e = s
+        .update(
+            &[7],
+            &[1.0],
+            TrainProgress {
+                step: 0,
+                total_steps: 1,
+            },
+        )
+        .unwrap_err();
+    assert!(e.to_string().contains("episode 7 is outside 0..4"), "{e}");
+}
+
+#[test]
+fn uniform_episodes_follow_window_counts() {
+    one_thread();
+    let mut s = UniformEpisodes::default();
+    let mut rng = seeded(0);
+    assert!(s
+        .sample(1, &mut rng)
+        .unwrap_err()
+        .to_string()
+        .contains("before init"));
+    assert!(s.init(&[0, 0]).is_err());
+    s.init(&[10, 30, 0]).unwrap();
+    let eps = s.sample(40_000, &mut rng).unwrap();
+    let f1 = eps.iter().filter(|&&e| e == 1).count() as f32 / eps.len() as f32;
+    assert!((f1 - 0.75).abs() < 0.01, "{f1}");
+    assert!(
+        eps.iter().all(|&e| e != 2),
+        "an episode without windows is never drawn"
+    );
+    assert_eq!(s.weights(), vec![0.25, 0.75, 0.0]);
+}
+
+#[test]
+fn registry_builds_every_plugin_and_rejects_bad_keys() {
+    one_thread();
+    use vadf_api::{BuildContext, PolicyDims, Registry};
+    let reg = Registry::with_builtins().unwrap();
+    let ctx = BuildContext {
+        registry: &reg,
+        policy: PolicyDims {
+            state_dim: 2,
+            action_dim: 2,
+            horizon: 16,
+            n_obs_steps: 2,
+            n_action_steps: 8,
+            image_size: None,
+            n_points: None,
+        },
+        device: tch::Device::Cpu,
+        file: "test.toml".into(),
+        key: "train.timestep_sampler".into(),
+        seed: 0,
+    };
+    for src in [
+        "kind = \"uniform\"",
+        "kind = \"importance\"\nbeta_schedule = \"linear\"",
+        "kind = \"aln\"\nreward_sign = \"low-loss\"\ndebias = true",
+    ] {
+        let t: toml::Table = src.parse().unwrap();
+        let s = reg.build_timestep_sampler(&ctx, &t).unwrap();
+        assert_eq!(s.distribution().len(), 100);
+    }
+    for src in [
+        "kind = \"uniform\"",
+        "kind = \"aln-reweight\"\nalpha_max = 0.3",
+    ] {
+        let t: toml::Table = src.parse().unwrap();
+        reg.build_episode_sampler(&ctx, &t).unwrap();
+    }
+    let t: toml::Table = "kind = \"aln\"\nreward = \"x\"".parse().unwrap();
+    let e = reg
+        .build_timestep_sampler(&ctx, &t)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("test.toml") && e.contains("reward"), "{e}");
+    let t: toml::Table = "kind = \"importance\"\nnum_train_timesteps = 3\nbetas = [0.1]"
+        .parse()
+        .unwrap();
+    let e = reg
+        .build_timestep_sampler(&ctx, &t)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("betas") && e.contains("1 values"), "{e}");
+    let t: toml::Table = "kind = \"aln-reweight\"\nalpha_min = 0.5".parse().unwrap();
+    let e = reg
+        .build_episode_sampler(&ctx, &t)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("alpha_min"), "{e}");
+}
