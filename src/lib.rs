@@ -3,8 +3,10 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod checkpoint;
 pub mod config;
 pub mod dynamic;
+pub mod ema;
 pub mod eval;
 pub mod inspect;
 mod plugins_linked;
