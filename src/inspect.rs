@@ -66,3 +66,112 @@ mod tests {
         assert_eq!(super::thousands(1000), "1,000");
     }
 }
+
+/// Runs a checkpoint's network on given inputs: the tool to verify a weight
+/// conversion against the Python original.
+///
+/// `inputs` is a safetensors file with `sample` `[B, horizon, action_dim]`,
+/// `timestep` `[B]` (int64) and either `obs` `[B, n_obs_steps, state_dim]`
+/// (already normalised, as the network sees it) or `cond` (the backbone's
+/// condition). Writes `output` (and `cond`) to `out`.
+pub fn forward(
+    checkpoint: &std::path::Path,
+    inputs: &std::path::Path,
+    out: &std::path::Path,
+    weights: crate::checkpoint::Weights,
+) -> Result<()> {
+    use tch::{Kind, Tensor};
+    use vadf_api::{ObsBatch, VadfError};
+
+    let text = crate::checkpoint::read_config(checkpoint)?;
+    let comp = Composition::from_str(&checkpoint.join(crate::checkpoint::files::CONFIG), &text)?;
+    let table = comp.require("backbone", "`vadf inspect forward`")?;
+    let ctx = comp.context("backbone")?;
+    let mut denoiser = comp.registry.build_denoiser(&ctx, table)?;
+    crate::checkpoint::load_weights(checkpoint, denoiser.var_store_mut(), weights)?;
+    let tensors = crate::checkpoint::read_tensors(inputs)?;
+    let get = |name: &str| {
+        tensors
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, t)| t.shallow_clone())
+    };
+    let names = || {
+        tensors
+            .iter()
+            .map(|(n, _)| n.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let p = &comp.config.policy;
+    let sample = get("sample").ok_or_else(|| {
+        VadfError::invalid(
+            inputs.display().to_string(),
+            format!("no tensor `sample` (has: {})", names()),
+        )
+    })?;
+    let want = [p.horizon as i64, p.action_dim as i64];
+    if sample.dim() != 3 || sample.size()[1..] != want {
+        return Err(VadfError::shape(
+            "sample",
+            format!("[B, {}, {}]", want[0], want[1]),
+            format!("{:?}", sample.size()),
+        ));
+    }
+    let b = sample.size()[0];
+    let timestep = get("timestep").ok_or_else(|| {
+        VadfError::invalid(
+            inputs.display().to_string(),
+            format!("no tensor `timestep` (has: {})", names()),
+        )
+    })?;
+    if timestep.size() != [b] {
+        return Err(VadfError::shape(
+            "timestep",
+            format!("[{b}]"),
+            format!("{:?}", timestep.size()),
+        ));
+    }
+    for (name, t) in [("sample", &sample)] {
+        if t.isnan().any().int64_value(&[]) != 0 {
+            return Err(VadfError::invalid(name, "contains NaN"));
+        }
+    }
+    let _g = tch::no_grad_guard();
+    let cond = match (get("cond"), get("obs")) {
+        (Some(c), _) => c,
+        (None, Some(obs)) => {
+            let want = [b, p.n_obs_steps as i64, p.state_dim as i64];
+            if obs.size() != want {
+                return Err(VadfError::shape(
+                    "obs",
+                    format!("{want:?}"),
+                    format!("{:?}", obs.size()),
+                ));
+            }
+            denoiser.encode(
+                &ObsBatch {
+                    state: obs.to_kind(Kind::Float),
+                    image: None,
+                    points: None,
+                },
+                false,
+            )?
+        }
+        (None, None) => {
+            return Err(VadfError::invalid(
+                inputs.display().to_string(),
+                format!("needs `obs` or `cond` (has: {})", names()),
+            ))
+        }
+    };
+    let output = denoiser.predict(
+        &sample.to_kind(Kind::Float),
+        &timestep.to_kind(Kind::Int64),
+        &cond,
+        false,
+    )?;
+    Tensor::write_safetensors(&[("output", &output), ("cond", &cond)], out)
+        .map_err(|e| VadfError::invalid(out.display().to_string(), format!("cannot write: {e}")))?;
+    Ok(())
+}

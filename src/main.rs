@@ -47,6 +47,21 @@ enum InspectCommand {
         /// The TOML config.
         config: PathBuf,
     },
+    /// Run a checkpoint's network on inputs from a safetensors file
+    /// (`sample`, `timestep`, and `obs` or `cond`); writes `output`.
+    Forward {
+        /// Checkpoint directory.
+        checkpoint: PathBuf,
+        /// safetensors file of inputs.
+        #[arg(long)]
+        inputs: PathBuf,
+        /// safetensors file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Use the raw model weights instead of the EMA weights.
+        #[arg(long)]
+        model_weights: bool,
+    },
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -75,6 +90,24 @@ fn run(cli: Cli) -> Result<()> {
                 count.backbone,
                 vadf::inspect::thousands(count.total)
             );
+            Ok(())
+        }
+        Command::Inspect {
+            what:
+                InspectCommand::Forward {
+                    checkpoint,
+                    inputs,
+                    out,
+                    model_weights,
+                },
+        } => {
+            let w = if model_weights {
+                vadf::checkpoint::Weights::Model
+            } else {
+                vadf::checkpoint::Weights::Ema
+            };
+            vadf::inspect::forward(&checkpoint, &inputs, &out, w)?;
+            println!("wrote {}", out.display());
             Ok(())
         }
         Command::Validate { config } => {
