@@ -1,0 +1,383 @@
+#!/usr/bin/env python3
+"""Regenerates the parity fixtures under tests/fixtures/parity/.
+
+  (a) noise_schedulers.safetensors: diffusers' DDPMScheduler / DDIMScheduler
+      reverse trajectories from given model outputs and noise, every
+      intermediate sample recorded, plus add_noise and the beta/alpha tables.
+  (b) unet_<case>.safetensors: a tiny ConditionalUnet1D (Diffusion Policy's
+      module, transcribed below since DP has no PyPI package) with fixed seeds:
+      weights under DP's state_dict names, inputs and expected outputs.
+
+Needs the venv's torch plus the pinned packages of scripts/requirements-tools.txt:
+    $VADF_VENV/bin/pip install -r scripts/requirements-tools.txt
+    python3 tools/make_parity_fixtures.py
+The Rust tests (plugins/noise/tests/parity.rs, backbones/nn/tests/parity.rs)
+read these files; rerun this script only when the cases change.
+"""
+import json
+import math
+import os
+from typing import Union
+
+import torch
+import torch.nn as nn
+from diffusers import DDIMScheduler, DDPMScheduler
+from safetensors.torch import save_file
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OUT = os.path.join(ROOT, "tests", "fixtures", "parity")
+SHAPE = (1, 4, 2)  # [B, horizon, action_dim]: small on purpose (fixture size)
+STEPS = [100, 50, 37, 25, 10, 1]
+
+
+# --------------------------------------------------------------------------
+# (a) noise schedulers
+# --------------------------------------------------------------------------
+def make_scheduler(kind, cfg):
+    common = dict(
+        num_train_timesteps=cfg.get("num_train_timesteps", 100),
+        beta_start=1e-4,
+        beta_end=0.02,
+        beta_schedule=cfg["beta_schedule"],
+        clip_sample=cfg.get("clip_sample", True),
+        clip_sample_range=cfg.get("clip_sample_range", 1.0),
+        prediction_type=cfg["prediction_type"],
+        steps_offset=cfg.get("steps_offset", 0),
+    )
+    if kind == "ddpm":
+        return DDPMScheduler(variance_type=cfg.get("variance_type", "fixed_small"), **common)
+    return DDIMScheduler(set_alpha_to_one=cfg.get("set_alpha_to_one", True), **common)
+
+
+def trajectory(kind, cfg, n_d, seed):
+    """Runs diffusers' reverse process from given model outputs and noise."""
+    sched = make_scheduler(kind, cfg)
+    sched.set_timesteps(n_d)
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(SHAPE, generator=g)
+    scale = 1.5 if cfg["prediction_type"] == "sample" else 1.0
+    outs, noises, samples = [], [], [x.clone()]
+    eta = cfg.get("eta", 0.0)
+    for t in sched.timesteps:
+        t = int(t)
+        mo = torch.randn(SHAPE, generator=g) * scale
+        nz = torch.randn(SHAPE, generator=g)
+        if kind == "ddpm":
+            # diffusers' DDPM draws its own noise: hand it ours through a
+            # generator-free path by replaying step() with the noise patched in.
+            x = ddpm_step_with_noise(sched, mo, t, x, nz)
+        else:
+            x = sched.step(mo, t, x, eta=eta, variance_noise=nz if eta > 0 else None).prev_sample
+        outs.append(mo)
+        noises.append(nz)
+        samples.append(x.clone())
+    return (
+        sched.timesteps.to(torch.int64).clone(),
+        torch.stack(outs),
+        torch.stack(noises),
+        torch.stack(samples),
+    )
+
+
+def ddpm_step_with_noise(sched, model_output, t, sample, noise):
+    """DDPMScheduler.step with `noise` as its variance noise.
+
+    diffusers' DDPM step has no variance_noise argument; it calls
+    diffusers.utils.torch_utils.randn_tensor. Patching that function for the
+    call keeps diffusers' own arithmetic untouched.
+    """
+    import diffusers.schedulers.scheduling_ddpm as m
+
+    orig = m.randn_tensor
+    m.randn_tensor = lambda shape, **kw: noise.clone()
+    try:
+        return sched.step(model_output, t, sample).prev_sample
+    finally:
+        m.randn_tensor = orig
+
+
+def scheduler_fixtures():
+    tensors, cases = {}, []
+    seed = 1000
+    base = [
+        (bs, pt)
+        for bs in ["linear", "squaredcos_cap_v2"]
+        for pt in ["epsilon", "sample"]
+    ]
+    for kind in ["ddpm", "ddim"]:
+        todo = [(dict(beta_schedule=bs, prediction_type=pt), STEPS) for bs, pt in base]
+        # options beyond the defaults, fewer step counts
+        todo.append((dict(beta_schedule="linear", prediction_type="epsilon", clip_sample=False), [10, 3]))
+        todo.append((dict(beta_schedule="squaredcos_cap_v2", prediction_type="epsilon", steps_offset=1), [10, 4]))
+        todo.append((dict(beta_schedule="squaredcos_cap_v2", prediction_type="sample", clip_sample_range=0.5), [10]))
+        if kind == "ddpm":
+            todo.append((dict(beta_schedule="squaredcos_cap_v2", prediction_type="epsilon", variance_type="fixed_large"), [10]))
+        else:
+            todo.append((dict(beta_schedule="squaredcos_cap_v2", prediction_type="epsilon", set_alpha_to_one=False), [10, 1]))
+            todo.append((dict(beta_schedule="linear", prediction_type="sample", eta=0.5), [10]))
+        for cfg, steps in todo:
+            for n_d in steps:
+                seed += 1
+                name = f"traj{len(cases):03d}"
+                ts, mo, nz, xs = trajectory(kind, cfg, n_d, seed)
+                tensors[f"{name}.timesteps"] = ts
+                tensors[f"{name}.model_outputs"] = mo
+                if kind == "ddpm" or cfg.get("eta", 0.0) > 0:
+                    tensors[f"{name}.noise"] = nz
+                tensors[f"{name}.samples"] = xs
+                cases.append(dict(name=name, scheduler=kind, n_denoise_steps=n_d, config=cfg))
+
+    for bs in ["linear", "squaredcos_cap_v2"]:
+        s = DDPMScheduler(num_train_timesteps=100, beta_schedule=bs)
+        tensors[f"table.{bs}.betas"] = s.betas.clone()
+        tensors[f"table.{bs}.alphas_cumprod"] = s.alphas_cumprod.clone()
+        g = torch.Generator().manual_seed(7)
+        x0 = torch.randn((5, 4, 2), generator=g)
+        noise = torch.randn((5, 4, 2), generator=g)
+        t = torch.tensor([0, 1, 50, 98, 99], dtype=torch.int64)
+        tensors[f"add_noise.{bs}.original"] = x0
+        tensors[f"add_noise.{bs}.noise"] = noise
+        tensors[f"add_noise.{bs}.timesteps"] = t
+        tensors[f"add_noise.{bs}.expected"] = s.add_noise(x0, noise, t)
+
+    tensors = {k: v.contiguous() for k, v in tensors.items()}
+    save_file(tensors, os.path.join(OUT, "noise_schedulers.safetensors"),
+              metadata={"cases": json.dumps(cases)})
+    with open(os.path.join(OUT, "noise_schedulers.json"), "w") as f:
+        json.dump(cases, f, indent=1)
+        f.write("\n")
+    print(f"noise_schedulers.safetensors: {len(cases)} trajectories")
+
+
+# --------------------------------------------------------------------------
+# (b) ConditionalUnet1D, transcribed from Diffusion Policy
+#     diffusion_policy/model/diffusion/{positional_embedding,conv1d_components,
+#     conditional_unet1d}.py (einops replaced by the equivalent reshapes)
+# --------------------------------------------------------------------------
+class SinusoidalPosEmb(nn.Module):
+    def __init__(self, dim):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, x):
+        device = x.device
+        half_dim = self.dim // 2
+        emb = math.log(10000) / (half_dim - 1)
+        emb = torch.exp(torch.arange(half_dim, device=device) * -emb)
+        emb = x[:, None] * emb[None, :]
+        emb = torch.cat((emb.sin(), emb.cos()), dim=-1)
+        return emb
+
+
+class Downsample1d(nn.Module):
+    def __init__(self, dim):
+        super().__init__()
+        self.conv = nn.Conv1d(dim, dim, 3, 2, 1)
+
+    def forward(self, x):
+        return self.conv(x)
+
+
+class Upsample1d(nn.Module):
+    def __init__(self, dim):
+        super().__init__()
+        self.conv = nn.ConvTranspose1d(dim, dim, 4, 2, 1)
+
+    def forward(self, x):
+        return self.conv(x)
+
+
+class Conv1dBlock(nn.Module):
+    def __init__(self, inp_channels, out_channels, kernel_size, n_groups=8):
+        super().__init__()
+        self.block = nn.Sequential(
+            nn.Conv1d(inp_channels, out_channels, kernel_size, padding=kernel_size // 2),
+            nn.GroupNorm(n_groups, out_channels),
+            nn.Mish(),
+        )
+
+    def forward(self, x):
+        return self.block(x)
+
+
+class Rearrange(nn.Module):
+    """einops' Rearrange('batch t -> batch t 1')."""
+
+    def forward(self, x):
+        return x.unsqueeze(-1)
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    def __init__(self, in_channels, out_channels, cond_dim, kernel_size=3, n_groups=8,
+                 cond_predict_scale=False):
+        super().__init__()
+        self.blocks = nn.ModuleList([
+            Conv1dBlock(in_channels, out_channels, kernel_size, n_groups=n_groups),
+            Conv1dBlock(out_channels, out_channels, kernel_size, n_groups=n_groups),
+        ])
+        cond_channels = out_channels
+        if cond_predict_scale:
+            cond_channels = out_channels * 2
+        self.cond_predict_scale = cond_predict_scale
+        self.out_channels = out_channels
+        self.cond_encoder = nn.Sequential(
+            nn.Mish(),
+            nn.Linear(cond_dim, cond_channels),
+            Rearrange(),
+        )
+        self.residual_conv = nn.Conv1d(in_channels, out_channels, 1) \
+            if in_channels != out_channels else nn.Identity()
+
+    def forward(self, x, cond):
+        out = self.blocks[0](x)
+        embed = self.cond_encoder(cond)
+        if self.cond_predict_scale:
+            embed = embed.reshape(embed.shape[0], 2, self.out_channels, 1)
+            scale = embed[:, 0, ...]
+            bias = embed[:, 1, ...]
+            out = scale * out + bias
+        else:
+            out = out + embed
+        out = self.blocks[1](out)
+        out = out + self.residual_conv(x)
+        return out
+
+
+class ConditionalUnet1D(nn.Module):
+    def __init__(self, input_dim, local_cond_dim=None, global_cond_dim=None,
+                 diffusion_step_embed_dim=256, down_dims=[256, 512, 1024], kernel_size=3,
+                 n_groups=8, cond_predict_scale=False):
+        super().__init__()
+        assert local_cond_dim is None, "local_cond is not used by VADF"
+        all_dims = [input_dim] + list(down_dims)
+        start_dim = down_dims[0]
+        dsed = diffusion_step_embed_dim
+        diffusion_step_encoder = nn.Sequential(
+            SinusoidalPosEmb(dsed),
+            nn.Linear(dsed, dsed * 4),
+            nn.Mish(),
+            nn.Linear(dsed * 4, dsed),
+        )
+        cond_dim = dsed
+        if global_cond_dim is not None:
+            cond_dim += global_cond_dim
+        in_out = list(zip(all_dims[:-1], all_dims[1:]))
+        mid_dim = all_dims[-1]
+        self.mid_modules = nn.ModuleList([
+            ConditionalResidualBlock1D(mid_dim, mid_dim, cond_dim=cond_dim, kernel_size=kernel_size,
+                                       n_groups=n_groups, cond_predict_scale=cond_predict_scale),
+            ConditionalResidualBlock1D(mid_dim, mid_dim, cond_dim=cond_dim, kernel_size=kernel_size,
+                                       n_groups=n_groups, cond_predict_scale=cond_predict_scale),
+        ])
+        down_modules = nn.ModuleList([])
+        for ind, (dim_in, dim_out) in enumerate(in_out):
+            is_last = ind >= (len(in_out) - 1)
+            down_modules.append(nn.ModuleList([
+                ConditionalResidualBlock1D(dim_in, dim_out, cond_dim=cond_dim, kernel_size=kernel_size,
+                                           n_groups=n_groups, cond_predict_scale=cond_predict_scale),
+                ConditionalResidualBlock1D(dim_out, dim_out, cond_dim=cond_dim, kernel_size=kernel_size,
+                                           n_groups=n_groups, cond_predict_scale=cond_predict_scale),
+                Downsample1d(dim_out) if not is_last else nn.Identity(),
+            ]))
+        up_modules = nn.ModuleList([])
+        for ind, (dim_in, dim_out) in enumerate(reversed(in_out[1:])):
+            is_last = ind >= (len(in_out) - 1)
+            up_modules.append(nn.ModuleList([
+                ConditionalResidualBlock1D(dim_out * 2, dim_in, cond_dim=cond_dim, kernel_size=kernel_size,
+                                           n_groups=n_groups, cond_predict_scale=cond_predict_scale),
+                ConditionalResidualBlock1D(dim_in, dim_in, cond_dim=cond_dim, kernel_size=kernel_size,
+                                           n_groups=n_groups, cond_predict_scale=cond_predict_scale),
+                Upsample1d(dim_in) if not is_last else nn.Identity(),
+            ]))
+        final_conv = nn.Sequential(
+            Conv1dBlock(start_dim, start_dim, kernel_size=kernel_size),
+            nn.Conv1d(start_dim, input_dim, 1),
+        )
+        self.diffusion_step_encoder = diffusion_step_encoder
+        self.local_cond_encoder = None
+        self.up_modules = up_modules
+        self.down_modules = down_modules
+        self.final_conv = final_conv
+
+    def forward(self, sample: torch.Tensor, timestep: Union[torch.Tensor, float, int],
+                local_cond=None, global_cond=None, **kwargs):
+        sample = sample.moveaxis(-1, -2)  # einops 'b h t -> b t h'
+        timesteps = timestep
+        if not torch.is_tensor(timesteps):
+            timesteps = torch.tensor([timesteps], dtype=torch.long, device=sample.device)
+        elif torch.is_tensor(timesteps) and len(timesteps.shape) == 0:
+            timesteps = timesteps[None].to(sample.device)
+        timesteps = timesteps.expand(sample.shape[0])
+        global_feature = self.diffusion_step_encoder(timesteps)
+        if global_cond is not None:
+            global_feature = torch.cat([global_feature, global_cond], axis=-1)
+        x = sample
+        h = []
+        for idx, (resnet, resnet2, downsample) in enumerate(self.down_modules):
+            x = resnet(x, global_feature)
+            x = resnet2(x, global_feature)
+            h.append(x)
+            x = downsample(x)
+        for mid_module in self.mid_modules:
+            x = mid_module(x, global_feature)
+        for idx, (resnet, resnet2, upsample) in enumerate(self.up_modules):
+            x = torch.cat((x, h.pop()), dim=1)
+            x = resnet(x, global_feature)
+            x = resnet2(x, global_feature)
+            x = upsample(x)
+        x = self.final_conv(x)
+        x = x.moveaxis(-1, -2)  # einops 'b t h -> b h t'
+        return x
+
+
+UNET_CASES = {
+    # name: (constructor kwargs, horizon, batch)
+    "unet_scale": (dict(input_dim=2, global_cond_dim=6, diffusion_step_embed_dim=8,
+                        down_dims=[8, 16], kernel_size=5, n_groups=4, cond_predict_scale=True), 16, 3),
+    "unet_bias": (dict(input_dim=3, global_cond_dim=4, diffusion_step_embed_dim=8,
+                       down_dims=[8, 16, 24], kernel_size=3, n_groups=4, cond_predict_scale=False), 8, 2),
+}
+
+
+def unet_fixtures():
+    for name, (kw, horizon, batch) in UNET_CASES.items():
+        torch.manual_seed(0)
+        net = ConditionalUnet1D(**kw)
+        with torch.no_grad():
+            # perturb every parameter (GroupNorm's ones/zeros included) so the
+            # test sees each one
+            for p in net.parameters():
+                p.add_(0.1 * torch.randn_like(p))
+        net.eval()
+        g = torch.Generator().manual_seed(1)
+        sample = torch.randn((batch, horizon, kw["input_dim"]), generator=g)
+        global_cond = torch.randn((batch, kw["global_cond_dim"]), generator=g)
+        timesteps = torch.tensor([0, 37, 99][:batch], dtype=torch.int64)
+        with torch.no_grad():
+            out = net(sample, timesteps, global_cond=global_cond)
+        tensors = {f"weights.{k}": v.contiguous() for k, v in net.state_dict().items()}
+        tensors["input.sample"] = sample
+        tensors["input.timesteps"] = timesteps
+        tensors["input.global_cond"] = global_cond
+        tensors["expected.output"] = out.contiguous()
+        meta = dict(kw)
+        meta["horizon"] = horizon
+        meta["n_parameters"] = sum(p.numel() for p in net.parameters())
+        save_file(tensors, os.path.join(OUT, f"{name}.safetensors"),
+                  metadata={"config": json.dumps(meta)})
+        with open(os.path.join(OUT, f"{name}.json"), "w") as f:
+            json.dump(meta, f, indent=1)
+            f.write("\n")
+        print(f"{name}.safetensors: {meta['n_parameters']} parameters")
+
+    # the Push-T low-dim DP-C network: only its parameter count (REFERENCE.md)
+    full = ConditionalUnet1D(input_dim=2, global_cond_dim=40, diffusion_step_embed_dim=256,
+                             down_dims=[256, 512, 1024], kernel_size=5, n_groups=8,
+                             cond_predict_scale=True)
+    print("Push-T DP-C parameters:", sum(p.numel() for p in full.parameters()))
+
+
+if __name__ == "__main__":
+    os.makedirs(OUT, exist_ok=True)
+    scheduler_fixtures()
+    unet_fixtures()
