@@ -2,3 +2,6 @@
 //! registrations are present in the `vadf` binary.
 use vadf_aln as _;
 use vadf_sim as _;
+//! Links every built-in plugin crate into the binary so their `inventory`
+//! registrations are seen by `Registry::with_builtins`.
+use vadf_noise as _;
