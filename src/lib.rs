@@ -5,3 +5,4 @@
 pub mod checkpoint;
 pub mod ema;
 mod plugins_linked;
+pub mod trainer;
