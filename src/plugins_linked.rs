@@ -1,3 +1,4 @@
-//! Links every built-in plugin crate into the binary so that their
-//! `inventory` registrations are seen by `Registry::with_builtins`.
+//! Links every built-in plugin crate into the runtime so their `inventory`
+//! registrations are present in the `vadf` binary.
 use vadf_aln as _;
+use vadf_sim as _;

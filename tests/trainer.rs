@@ -1,8 +1,8 @@
 //! The trainer end to end on a tiny MLP denoiser: learning, exact resume,
 //! refusal of another model's checkpoint, metrics, ALN wiring.
-mod common;
+mod train_support;
 
-use common::*;
+use train_support::*;
 use vadf::checkpoint::{self, Weights};
 use vadf::trainer::{train, RunSpec, TrainOptions, TrainParts, Trainer};
 use vadf_aln::{
