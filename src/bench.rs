@@ -54,12 +54,7 @@ pub fn random_inputs(comp: &Composition, batch: i64) -> (ObsBatch, Tensor) {
 }
 
 /// Forward latency of the denoiser at a batch size.
-pub fn time_forward(
-    comp: &Composition,
-    denoiser: &dyn Denoiser,
-    batch: i64,
-    iters: usize,
-) -> Result<f64> {
+pub fn time_forward(comp: &Composition, denoiser: &dyn Denoiser, batch: i64, iters: usize) -> Result<f64> {
     let _guard = tch::no_grad_guard();
     let (obs, sample) = random_inputs(comp, batch);
     let t = Tensor::full([batch], 10, (Kind::Int64, tch::Device::Cpu));
