@@ -10,6 +10,7 @@ pub mod ema;
 pub mod eval;
 pub mod inspect;
 mod plugins_linked;
+pub mod policy;
 pub mod rollout;
 pub mod trainer;
 

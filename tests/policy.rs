@@ -1,0 +1,143 @@
+//! Inference from a trained checkpoint.
+mod train_support;
+
+use train_support::*;
+use vadf::checkpoint::Weights;
+use vadf::policy::Policy;
+use vadf::rollout::ChunkPolicy;
+use vadf::trainer::{train, RunSpec, TrainOptions, TrainParts};
+use vadf_aln::{UniformEpisodes, UniformTimesteps};
+use vadf_api::{rng::seeded, Budget, Observation};
+
+const K: usize = 20;
+
+#[test]
+fn policy_from_checkpoint_predicts_the_demonstrated_motion() {
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(8, 24, &[]);
+    let parts = TrainParts {
+        denoiser: Box::new(MlpDenoiser::new(dims(), 64, 3)),
+        noise: Box::new(MiniDdpm::new(K)),
+        timestep_sampler: Box::new(UniformTimesteps::new(K)),
+        episode_sampler: Box::new(UniformEpisodes::default()),
+        data: data.clone(),
+        dims: dims(),
+        device: tch::Device::Cpu,
+    };
+    let o = TrainOptions {
+        steps: 800,
+        batch_size: 32,
+        lr: 3e-3,
+        warmup_steps: 10,
+        val_ratio: 0.0,
+        val_every: 0,
+        log_every: 100,
+        seed: 1,
+        progress: false,
+        ema: vadf::ema::EmaOptions {
+            max_value: 0.99,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let run = RunSpec {
+        run_dir: tmp.path().into(),
+        config_toml: String::new(),
+        resume: None,
+    };
+    let (s, _) = train(parts, o, run).unwrap();
+    let ck = s.last_checkpoint.unwrap();
+
+    let policy = Policy::from_checkpoint(
+        &ck,
+        Box::new(MlpDenoiser::new(dims(), 64, 99)),
+        Box::new(MiniDdpm::new(K)),
+        Weights::Ema,
+        Some(&dims()),
+        tch::Device::Cpu,
+        0,
+    )
+    .unwrap();
+    let budget = Budget {
+        n_action_steps: 4,
+        n_denoise_steps: 10,
+    };
+    // history = steps 4, 5 of episode 2; the expert's actions from step 5 on are the states 6, 7...
+    let r = data.episode_range(2);
+    let obs = |t: usize| Observation {
+        state: data.state_row(r.start + t).to_vec(),
+        ..Default::default()
+    };
+    let hist = [obs(4), obs(5)];
+    let a = policy.predict_chunk(&hist, budget, &mut seeded(5)).unwrap();
+    assert_eq!(a.actions.len(), 8);
+    assert!(a.actions.iter().all(|row| row.len() == 2));
+    let b = policy.predict_chunk(&hist, budget, &mut seeded(5)).unwrap();
+    assert_eq!(a, b, "same seed, same chunk");
+    let mut err = 0.0;
+    for i in 0..4 {
+        let want = data.action_row(r.start + 5 + i);
+        let got = &a.actions[1 + i];
+        err += ((got[0] - want[0]).abs() + (got[1] - want[1]).abs()) / 2.0;
+    }
+    err /= 4.0;
+    // actions span about ±3; an untrained model is off by ~3, this one by ~0.3
+    assert!(err < 0.8, "mean abs error of the executed actions {err}");
+
+    // ChunkPolicy, as the rollout calls it
+    let mut p = policy;
+    assert_eq!(p.n_obs_steps(), 2);
+    let c = p.predict(&hist, budget).unwrap();
+    assert_eq!(c.actions.len(), 8);
+
+    // bad input
+    let e = p.predict_chunk(
+        &hist,
+        Budget {
+            n_action_steps: 8,
+            n_denoise_steps: 10,
+        },
+        &mut seeded(0),
+    );
+    assert!(e
+        .unwrap_err()
+        .to_string()
+        .contains("1 ..= horizon - n_obs_steps + 1 = 7"));
+    let bad = [Observation {
+        state: vec![0.0; 3],
+        ..Default::default()
+    }];
+    let e = p
+        .predict_chunk(&bad, budget, &mut seeded(0))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("state") && e.contains("[2]") && e.contains("[3]"),
+        "{e}"
+    );
+    let nan = [Observation {
+        state: vec![f32::NAN, 0.0],
+        ..Default::default()
+    }];
+    assert!(p
+        .predict_chunk(&nan, budget, &mut seeded(0))
+        .unwrap_err()
+        .to_string()
+        .contains("NaN"));
+    let mut other = dims();
+    other.horizon = 16;
+    let e = Policy::from_checkpoint(
+        &ck,
+        Box::new(MlpDenoiser::new(dims(), 64, 99)),
+        Box::new(MiniDdpm::new(K)),
+        Weights::Model,
+        Some(&other),
+        tch::Device::Cpu,
+        0,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("horizon: 16") && e.contains("horizon: 8"), "{e}");
+}
