@@ -9,6 +9,7 @@ pub mod dynamic;
 pub mod ema;
 pub mod eval;
 pub mod inspect;
+pub mod plots;
 mod plugins_linked;
 pub mod policy;
 pub mod rollout;

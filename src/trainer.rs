@@ -758,7 +758,9 @@ impl Trainer {
     }
 
     /// Runs to `opts.steps`: logs, validates, checkpoints, writes
-    /// `metrics.jsonl` (appended on resume) and `summary.json`.
+    /// `metrics.jsonl` (appended on resume), `summary.json` and the plots
+    /// (`loss.svg`, `pi_heatmap.svg`, `loss_per_timestep.svg`,
+    /// `trajectory_weights.svg`, see [`crate::plots`]).
     pub fn run(&mut self) -> Result<TrainSummary> {
         let run_dir = self.run.run_dir.clone();
         fs::create_dir_all(&run_dir).map_err(|e| VadfError::io(&run_dir, e))?;
@@ -913,6 +915,10 @@ impl Trainer {
             .map_err(|e| VadfError::invalid("summary", e.to_string()))?;
         fs::write(&spath, js).map_err(|e| VadfError::io(&spath, e))?;
         let _ = lr;
+        if let Err(e) = crate::plots::write_plots(&run_dir, &summary) {
+            // a plot must never cost a finished training run
+            tracing::warn!(error = %e, "could not write the training plots");
+        }
         Ok(summary)
     }
 }

@@ -203,6 +203,24 @@ fn training_lowers_the_validation_loss_and_writes_metrics() {
     assert!((lines[0]["sampler_entropy"].as_f64().unwrap() - (K as f64).ln()).abs() < 1e-5);
     assert!(lines[1]["val_loss"].is_number() && lines[0]["val_loss"].is_null());
     assert!(tmp.path().join("summary.json").is_file());
+    if let Ok(keep) = std::env::var("VADF_KEEP_RUN") {
+        for f in std::fs::read_dir(tmp.path()).unwrap() {
+            let f = f.unwrap().path();
+            if f.is_file() {
+                std::fs::copy(&f, std::path::Path::new(&keep).join(f.file_name().unwrap()))
+                    .unwrap();
+            }
+        }
+    }
+    for f in [
+        "loss.svg",
+        "pi_heatmap.svg",
+        "loss_per_timestep.svg",
+        "trajectory_weights.svg",
+    ] {
+        let len = std::fs::metadata(tmp.path().join(f)).unwrap().len();
+        assert!(len > 1000, "{f}: {len} bytes");
+    }
     assert!(tmp.path().join("checkpoints/last/config.toml").is_file());
 }
 
