@@ -249,3 +249,47 @@ fn bad_parts_are_clear_errors() {
         .to_string();
     assert!(e.contains("learning_rate"), "{e}");
 }
+
+#[test]
+fn aln_reweight_in_training_raises_the_weights_of_noisy_demos() {
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let noisy = [1usize, 4];
+    let parts = TrainParts {
+        denoiser: Box::new(MlpDenoiser::new(dims(), 64, 3)),
+        noise: Box::new(MiniDdpm::new(K)),
+        timestep_sampler: Box::new(UniformTimesteps::new(K)),
+        episode_sampler: Box::new(AlnReweight::new(AlnReweightParams::default())),
+        data: dataset(10, 24, &noisy),
+        dims: dims(),
+        device: tch::Device::Cpu,
+    };
+    let o = TrainOptions {
+        steps: 300,
+        batch_size: 32,
+        lr: 3e-3,
+        warmup_steps: 10,
+        val_ratio: 0.0,
+        val_every: 0,
+        log_every: 50,
+        ..opts(0)
+    };
+    let (s, _) = train(parts, o, run_spec(tmp.path(), None)).unwrap();
+    let w: Vec<(usize, f32)> = s
+        .train_episodes
+        .iter()
+        .copied()
+        .zip(s.trajectory_weights.iter().copied())
+        .collect();
+    let noisy_min = w
+        .iter()
+        .filter(|(e, _)| noisy.contains(e))
+        .map(|p| p.1)
+        .fold(f32::INFINITY, f32::min);
+    let clean_max = w
+        .iter()
+        .filter(|(e, _)| !noisy.contains(e))
+        .map(|p| p.1)
+        .fold(0.0, f32::max);
+    assert!(noisy_min > clean_max, "weights {w:?}");
+}
