@@ -9,8 +9,11 @@ pub mod dynamic;
 pub mod ema;
 pub mod eval;
 pub mod inspect;
+pub mod plots;
 mod plugins_linked;
+pub mod policy;
 pub mod rollout;
+pub mod trainer;
 
 pub use config::{Composition, RunConfig};
 
