@@ -1,3 +1,4 @@
 //! Links the built-in plugin crates into the binary so their `inventory`
 //! registrations are seen by `Registry::with_builtins`.
 use vadf_dp_transformer as _;
+use vadf_torchscript as _;
