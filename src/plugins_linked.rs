@@ -1,4 +1,5 @@
-//! Links the built-in plugin crates into the binary so their `inventory`
-//! registrations are seen by `Registry::with_builtins`.
+//! Links every built-in plugin crate into the runtime so their `inventory`
+//! registrations are present in the `vadf` binary.
 use vadf_dp_transformer as _;
+use vadf_sim as _;
 use vadf_torchscript as _;
