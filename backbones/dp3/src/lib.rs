@@ -52,9 +52,95 @@ pub enum Dp3Error {
         /// Found shape.
         found: String,
     },
+    /// Imported weights do not cover the model or have other shapes.
+    #[error("cannot load DP3 weights: {}", weights_message(.missing, .mismatched))]
+    Weights {
+        /// Model variables absent from the map.
+        missing: Vec<String>,
+        /// `(name, model shape, map shape)` of variables whose shapes differ.
+        mismatched: Vec<(String, Vec<i64>, Vec<i64>)>,
+    },
     /// libtorch failed.
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
+}
+
+fn weights_message(missing: &[String], mismatched: &[(String, Vec<i64>, Vec<i64>)]) -> String {
+    let mut parts = Vec::new();
+    if !missing.is_empty() {
+        parts.push(format!(
+            "{} missing tensor(s): {} (names are DP3 policy state_dict keys: \
+             `obs_encoder.*`, `model.*`)",
+            missing.len(),
+            missing.join(", ")
+        ));
+    }
+    if !mismatched.is_empty() {
+        let m: Vec<String> = mismatched
+            .iter()
+            .map(|(n, want, got)| format!("{n}: model {want:?}, weights {got:?}"))
+            .collect();
+        parts.push(format!(
+            "{} tensor(s) with another shape: {} (check state_dim, action_dim, \
+             n_obs_steps, down_dims and encoder sizes)",
+            m.len(),
+            m.join("; ")
+        ));
+    }
+    parts.join("; ")
+}
+
+/// What [`load_named`] did.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct LoadReport {
+    /// Variables loaded (all of the store's).
+    pub loaded: usize,
+    /// Keys of the map the store does not have, sorted.
+    pub unused: Vec<String>,
+}
+
+/// Copies every variable of `vs` from `tensors` by name. Errors, before
+/// changing anything, naming each missing tensor and each shape mismatch
+/// (both shapes).
+pub fn load_named(
+    vs: &VarStore,
+    tensors: &std::collections::HashMap<String, Tensor>,
+) -> Result<LoadReport, Dp3Error> {
+    let vars = vs.variables();
+    let mut names: Vec<&String> = vars.keys().collect();
+    names.sort();
+    let (mut missing, mut mismatched) = (Vec::new(), Vec::new());
+    for n in &names {
+        match tensors.get(*n) {
+            None => missing.push((*n).clone()),
+            Some(t) if t.size() != vars[*n].size() => {
+                mismatched.push(((*n).clone(), vars[*n].size(), t.size()))
+            }
+            Some(_) => {}
+        }
+    }
+    if !missing.is_empty() || !mismatched.is_empty() {
+        return Err(Dp3Error::Weights {
+            missing,
+            mismatched,
+        });
+    }
+    tch::no_grad(|| -> Result<(), Dp3Error> {
+        for n in &names {
+            vars[*n].shallow_clone().f_copy_(&tensors[*n])?;
+        }
+        Ok(())
+    })?;
+    let mut unused: Vec<String> = tensors
+        .keys()
+        .filter(|k| !vars.contains_key(*k))
+        .cloned()
+        .collect();
+    unused.sort();
+    Ok(LoadReport {
+        loaded: names.len(),
+        unused,
+    })
 }
 
 impl From<Dp3Error> for VadfError {
