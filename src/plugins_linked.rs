@@ -5,3 +5,5 @@ use vadf_sim as _;
 //! Links every built-in plugin crate into the binary so their `inventory`
 //! registrations are seen by `Registry::with_builtins`.
 use vadf_noise as _;
+use vadf_dp_transformer as _;
+use vadf_torchscript as _;
