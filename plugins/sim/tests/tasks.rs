@@ -230,3 +230,16 @@ fn push_moves_the_puck_only_on_contact() {
         "puck did not move"
     );
 }
+
+#[test]
+fn tolerance_scale_widens_the_grasp_tolerance() {
+    let cfg = SimConfig {
+        tolerance_scale: 2.0,
+        ..SimConfig::new(TaskKind::PickPlace)
+    };
+    let mut e = SimEnv::new(cfg, 0).unwrap();
+    let s = e.state();
+    // 0.03 away: a miss at scale 1 (tolerance 0.02), a grasp at scale 2 (0.04).
+    let hit = close_at(&mut e, (s[4] + 0.03, s[5]));
+    assert_eq!(hit[3], 1.0);
+}
