@@ -1,9 +1,7 @@
 //! Links every built-in plugin crate into the runtime so their `inventory`
 //! registrations are present in the `vadf` binary.
 use vadf_aln as _;
-use vadf_sim as _;
-//! Links every built-in plugin crate into the binary so their `inventory`
-//! registrations are seen by `Registry::with_builtins`.
-use vadf_noise as _;
 use vadf_dp_transformer as _;
+use vadf_noise as _;
+use vadf_sim as _;
 use vadf_torchscript as _;
