@@ -20,6 +20,10 @@ pub struct RunConfig {
     /// Torch device: `cpu`, `cuda` or `cuda:N`.
     #[serde(default = "default_device")]
     pub device: String,
+    /// The config file a stored (checkpoint) config was composed from:
+    /// messages name it and relative paths resolve against its folder.
+    #[serde(default)]
+    pub source_file: Option<PathBuf>,
     /// Task instruction given to stage oracles.
     #[serde(default)]
     pub task: String,
@@ -130,8 +134,12 @@ impl Composition {
             };
             crate::dynamic::load_library(&path, &mut registry)?;
         }
+        let file = config
+            .source_file
+            .clone()
+            .unwrap_or_else(|| file.to_path_buf());
         let comp = Composition {
-            file: file.to_path_buf(),
+            file,
             source: source.to_string(),
             config,
             registry,
@@ -272,7 +280,7 @@ pub fn parse_device(s: &str) -> Option<tch::Device> {
 
 /// Any `n_action_steps` in a scheduler table (a number or a `[min, max]`
 /// range, at any depth) must fit the policy: at most `horizon - n_obs_steps + 1`.
-fn check_action_steps(ctx: &BuildContext, table: &toml::Table, prefix: &str) -> Result<()> {
+pub fn check_action_steps(ctx: &BuildContext, table: &toml::Table, prefix: &str) -> Result<()> {
     let max = ctx.policy.max_action_steps() as i64;
     for (k, v) in table {
         let key = if prefix.is_empty() {

@@ -12,7 +12,9 @@ pub mod inspect;
 pub mod plots;
 mod plugins_linked;
 pub mod policy;
+pub mod report;
 pub mod rollout;
+pub mod run;
 pub mod trainer;
 
 pub use config::{Composition, RunConfig};

@@ -28,6 +28,34 @@ enum Command {
         #[arg(long)]
         load: Vec<PathBuf>,
     },
+    /// Train the config's backbone on its dataset (ALN when the config says so).
+    Train {
+        /// The TOML config.
+        config: PathBuf,
+        /// Run directory (default: runs/<name>).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Continue from this checkpoint directory.
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Train once per seed (comma-separated) into <run_dir>/seed-<s>.
+        #[arg(long, value_delimiter = ',')]
+        seeds: Vec<u64>,
+    },
+    /// Evaluate checkpoints on the config's robot with every `[eval]` variant.
+    Eval {
+        /// The TOML config.
+        config: PathBuf,
+        /// Checkpoint directories (one per training seed: tables show mean ± std over them).
+        #[arg(long, required = true, num_args = 1..)]
+        checkpoint: Vec<PathBuf>,
+        /// Episodes per variant (overrides `[eval] episodes`).
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Where to write eval.json and report.md (default: runs/<name>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Look inside a configured model.
     Inspect {
         #[command(subcommand)]
@@ -66,6 +94,56 @@ enum InspectCommand {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Train {
+            config,
+            run_dir,
+            resume,
+            seeds,
+        } => {
+            let comp = Composition::load(&config)?;
+            let dir = run_dir.unwrap_or_else(|| PathBuf::from("runs").join(&comp.config.name));
+            if seeds.is_empty() {
+                let s = vadf::run::train(&comp, &dir, resume)?;
+                println!(
+                    "trained {} steps: loss {:.5}, val {:?} -> {}",
+                    s.steps,
+                    s.final_loss,
+                    s.final_val_loss,
+                    dir.display()
+                );
+            } else {
+                for seed in seeds {
+                    let mut c = Composition::load(&config)?;
+                    c.config.seed = seed;
+                    let d = dir.join(format!("seed-{seed}"));
+                    let s = vadf::run::train(&c, &d, resume.clone())?;
+                    println!(
+                        "seed {seed}: loss {:.5}, val {:?} -> {}",
+                        s.final_loss,
+                        s.final_val_loss,
+                        d.display()
+                    );
+                }
+            }
+            Ok(())
+        }
+        Command::Eval {
+            config,
+            checkpoint,
+            episodes,
+            out,
+        } => {
+            let mut comp = Composition::load(&config)?;
+            if let Some(n) = episodes {
+                let eval = comp.config.eval.get_or_insert_with(toml::Table::new);
+                eval.insert("episodes".into(), toml::Value::Integer(n as i64));
+            }
+            let dir = out.unwrap_or_else(|| PathBuf::from("runs").join(&comp.config.name));
+            let report = vadf::report::evaluate_checkpoints(&comp, &checkpoint, &dir)?;
+            print!("{}", report.table_markdown);
+            println!("report: {}", dir.join("report.md").display());
+            Ok(())
+        }
         Command::Plugins { config, load } => {
             let mut registry = match &config {
                 Some(c) => Composition::load(c)?.registry,
