@@ -1,0 +1,269 @@
+//! # vadf-dp-unet
+//!
+//! DP-C, Diffusion Policy's `ConditionalUnet1D` backbone, as a
+//! [`vadf_api::Denoiser`] registered under the name `dp-unet`. The
+//! observation condition is DP's `obs_as_global_cond`: the `n_obs_steps`
+//! state rows flattened, `[B, n_obs_steps * state_dim]`, appended to the
+//! timestep embedding and fed to every residual block by FiLM.
+//!
+//! Parameter names are DP's `state_dict` names (see `vadf-nn`), so DP
+//! weights load with [`DpUnet::load_dp_state_dict`].
+#![warn(missing_docs)]
+
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+use vadf_api::{BuildContext, Denoiser, ObsBatch, PolicyDims, Result, VadfError};
+use vadf_nn::{ConditionalUnet1D, LoadReport, UnetConfig};
+
+/// The crate's errors.
+#[derive(Debug, thiserror::Error)]
+pub enum DpUnetError {
+    /// A configuration value is unusable.
+    #[error("invalid dp-unet config `{key}`: {message}")]
+    Config {
+        /// The parameter.
+        key: &'static str,
+        /// What was wrong and what is valid.
+        message: String,
+    },
+    /// The shared layers failed.
+    #[error(transparent)]
+    Nn(#[from] vadf_nn::NnError),
+}
+
+impl From<DpUnetError> for VadfError {
+    fn from(e: DpUnetError) -> Self {
+        match e {
+            DpUnetError::Nn(n) => n.into(),
+            other => VadfError::plugin("vadf-dp-unet", other),
+        }
+    }
+}
+
+/// The `dp-unet` plugin's TOML table; defaults are DP-C's (Push-T low-dim).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DpUnetConfig {
+    /// Width of the timestep embedding.
+    pub diffusion_step_embed_dim: i64,
+    /// Channels per U-Net level.
+    pub down_dims: Vec<i64>,
+    /// Convolution kernel size.
+    pub kernel_size: i64,
+    /// GroupNorm groups.
+    pub n_groups: i64,
+    /// FiLM with scale and bias (true) or bias only.
+    pub cond_predict_scale: bool,
+    /// Observations as a global condition (DP's default). `false` (DP's
+    /// inpainting variant, observations inside the trajectory) is not supported.
+    pub obs_as_global_cond: bool,
+}
+
+impl Default for DpUnetConfig {
+    fn default() -> Self {
+        DpUnetConfig {
+            diffusion_step_embed_dim: 256,
+            down_dims: vec![256, 512, 1024],
+            kernel_size: 5,
+            n_groups: 8,
+            cond_predict_scale: true,
+            obs_as_global_cond: true,
+        }
+    }
+}
+
+impl DpUnetConfig {
+    /// The network config for `dims` (checked, including the horizon).
+    pub fn unet_config(&self, dims: &PolicyDims) -> std::result::Result<UnetConfig, DpUnetError> {
+        if !self.obs_as_global_cond {
+            return Err(DpUnetError::Config {
+                key: "obs_as_global_cond",
+                message: "only `true` is supported: observations condition the U-Net globally; \
+                          DP's inpainting variant (observations inside the trajectory) is not implemented"
+                    .into(),
+            });
+        }
+        if dims.state_dim == 0 || dims.action_dim == 0 || dims.n_obs_steps == 0 {
+            return Err(DpUnetError::Config {
+                key: "policy",
+                message: format!(
+                    "state_dim ({}), action_dim ({}) and n_obs_steps ({}) must be at least 1",
+                    dims.state_dim, dims.action_dim, dims.n_obs_steps
+                ),
+            });
+        }
+        let u = UnetConfig {
+            input_dim: dims.action_dim as i64,
+            global_cond_dim: Some((dims.n_obs_steps * dims.state_dim) as i64),
+            diffusion_step_embed_dim: self.diffusion_step_embed_dim,
+            down_dims: self.down_dims.clone(),
+            kernel_size: self.kernel_size,
+            n_groups: self.n_groups,
+            cond_predict_scale: self.cond_predict_scale,
+        };
+        u.validate()?;
+        let m = u.horizon_multiple();
+        if dims.horizon == 0 || dims.horizon as i64 % m != 0 {
+            return Err(DpUnetError::Config {
+                key: "down_dims",
+                message: format!(
+                    "{} levels need a horizon that is a multiple of {m}; the policy's horizon is {}",
+                    self.down_dims.len(),
+                    dims.horizon
+                ),
+            });
+        }
+        Ok(u)
+    }
+}
+
+/// DP-C: a [`ConditionalUnet1D`] over the action chunk, conditioned on the
+/// flattened observation window.
+pub struct DpUnet {
+    vs: VarStore,
+    net: ConditionalUnet1D,
+    dims: PolicyDims,
+}
+
+impl DpUnet {
+    /// Builds the network on `device`. Initialisation is PyTorch's default,
+    /// drawn after `tch::manual_seed(seed)` (this reseeds torch's global RNG).
+    pub fn new(
+        config: &DpUnetConfig,
+        dims: &PolicyDims,
+        device: Device,
+        seed: u64,
+    ) -> std::result::Result<Self, DpUnetError> {
+        let ucfg = config.unet_config(dims)?;
+        tch::manual_seed(seed as i64);
+        let vs = VarStore::new(device);
+        let net = ConditionalUnet1D::new(&vs.root(), &ucfg)?;
+        Ok(DpUnet {
+            vs,
+            net,
+            dims: dims.clone(),
+        })
+    }
+
+    /// The network.
+    pub fn network(&self) -> &ConditionalUnet1D {
+        &self.net
+    }
+
+    /// Loads weights named as DP's `ConditionalUnet1D.state_dict()` (strip a
+    /// policy checkpoint's `model.` prefix first with `vadf_nn::strip_prefix`).
+    pub fn load_dp_state_dict(&mut self, tensors: &[(String, Tensor)]) -> Result<LoadReport> {
+        Ok(vadf_nn::load_dp_state_dict(&self.vs, tensors)?)
+    }
+}
+
+impl Denoiser for DpUnet {
+    fn var_store(&self) -> &VarStore {
+        &self.vs
+    }
+
+    fn var_store_mut(&mut self) -> &mut VarStore {
+        &mut self.vs
+    }
+
+    fn encode(&self, obs: &ObsBatch, _train: bool) -> Result<Tensor> {
+        let s = obs.state.size();
+        let (to, ds) = (self.dims.n_obs_steps as i64, self.dims.state_dim as i64);
+        if s.len() != 3 || s[1] != to || s[2] != ds || s[0] < 1 {
+            return Err(VadfError::shape(
+                "obs.state",
+                format!("[B, {to}, {ds}] (B >= 1, n_obs_steps, state_dim)"),
+                format!("{s:?}"),
+            ));
+        }
+        if obs.state.kind() != Kind::Float {
+            return Err(VadfError::shape(
+                "obs.state",
+                "float32",
+                format!("{:?}", obs.state.kind()),
+            ));
+        }
+        // DP: global_cond = nobs[:, :To].reshape(B, -1)
+        Ok(obs
+            .state
+            .f_to_device(self.vs.device())?
+            .f_reshape([s[0], to * ds])?)
+    }
+
+    fn predict(
+        &self,
+        sample: &Tensor,
+        timesteps: &Tensor,
+        cond: &Tensor,
+        _train: bool,
+    ) -> Result<Tensor> {
+        let s = sample.size();
+        let (h, da) = (self.dims.horizon as i64, self.dims.action_dim as i64);
+        if s.len() != 3 || s[1] != h || s[2] != da || s[0] < 1 {
+            return Err(VadfError::shape(
+                "sample",
+                format!("[B, {h}, {da}] (B >= 1, horizon, action_dim)"),
+                format!("{s:?}"),
+            ));
+        }
+        if timesteps.size() != [s[0]] {
+            return Err(VadfError::shape(
+                "timesteps",
+                format!("[{}] (one per sample)", s[0]),
+                format!("{:?}", timesteps.size()),
+            ));
+        }
+        if !matches!(timesteps.kind(), Kind::Int64 | Kind::Int) {
+            return Err(VadfError::shape(
+                "timesteps",
+                "int64",
+                format!("{:?}", timesteps.kind()),
+            ));
+        }
+        let g = (self.dims.n_obs_steps * self.dims.state_dim) as i64;
+        if cond.size() != [s[0], g] {
+            return Err(VadfError::shape(
+                "cond",
+                format!("[{}, {g}] (what `encode` returns)", s[0]),
+                format!("{:?}", cond.size()),
+            ));
+        }
+        Ok(self.net.forward(sample, timesteps, Some(cond))?)
+    }
+}
+
+fn parse(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<DpUnetConfig> {
+    let c: DpUnetConfig = ctx.parse(table)?;
+    c.unet_config(&ctx.policy).map_err(|e| match e {
+        DpUnetError::Config { key, message } => ctx.config_error(key, message),
+        DpUnetError::Nn(vadf_nn::NnError::Config { key, message }) => {
+            ctx.config_error(key, message)
+        }
+        other => other.into(),
+    })?;
+    Ok(c)
+}
+
+fn validate(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<()> {
+    parse(ctx, table).map(|_| ())
+}
+
+fn build(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<Box<dyn Denoiser>> {
+    let c = parse(ctx, table)?;
+    Ok(Box::new(DpUnet::new(
+        &c,
+        &ctx.policy,
+        ctx.device,
+        ctx.seed,
+    )?))
+}
+
+vadf_api::inventory::submit! {
+    vadf_api::PluginEntry {
+        name: "dp-unet",
+        description: "DP-C: Diffusion Policy's ConditionalUnet1D, observations as FiLM global condition",
+        validate,
+        build: vadf_api::Constructor::Denoiser(build),
+    }
+}
