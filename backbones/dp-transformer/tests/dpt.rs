@@ -345,7 +345,7 @@ fn config_errors_name_the_key() {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains(&format!("policy.denoiser")) && e.contains(key) && e.contains(word),
+            e.contains("policy.denoiser") && e.contains(key) && e.contains(word),
             "{toml}: {e}"
         );
     }

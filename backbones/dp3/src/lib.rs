@@ -149,21 +149,22 @@ impl From<Dp3Error> for VadfError {
     }
 }
 
-/// PyTorch's default `nn.Linear` initialisation (`kaiming_uniform_(a=√5)`,
-/// i.e. U(±1/√fan_in) for weights and biases) for every 2-D `weight` under
-/// `prefix` and its sibling `bias`, drawn from a seeded ChaCha8 stream in
-/// name order. LayerNorms keep ones / zeros.
+/// PyTorch's default initialisation of `nn.Linear`, `nn.Conv1d` and
+/// `nn.ConvTranspose1d` (`kaiming_uniform_(a=√5)`, i.e. U(±1/√fan_in) for
+/// weights and biases, `fan_in = size(1) * kernel`) for every `weight` of two
+/// or more dimensions under `prefix` and its sibling `bias`, drawn from a
+/// seeded ChaCha8 stream in name order. Norm layers keep ones / zeros.
 pub fn init_torch_default(vs: &VarStore, prefix: &str, seed: u64) {
     let mut rng = vadf_api::rng::seeded(seed);
     let vars = vs.variables();
     let mut names: Vec<&String> = vars
         .keys()
-        .filter(|n| n.starts_with(prefix) && n.ends_with(".weight") && vars[*n].dim() == 2)
+        .filter(|n| n.starts_with(prefix) && n.ends_with(".weight") && vars[*n].dim() >= 2)
         .collect();
     names.sort();
     tch::no_grad(|| {
         for w in names {
-            let fan_in = vars[w].size()[1];
+            let fan_in: i64 = vars[w].size()[1..].iter().product();
             let bound = 1.0 / (fan_in as f32).sqrt();
             let u = Uniform::new_inclusive(-bound, bound).expect("valid bound");
             let bias = format!("{}.bias", w.trim_end_matches(".weight"));
