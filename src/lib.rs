@@ -3,12 +3,17 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod checkpoint;
 pub mod config;
 pub mod dynamic;
+pub mod ema;
 pub mod eval;
 pub mod inspect;
+pub mod plots;
 mod plugins_linked;
+pub mod policy;
 pub mod rollout;
+pub mod trainer;
 
 pub use config::{Composition, RunConfig};
 
