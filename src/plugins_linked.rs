@@ -8,3 +8,5 @@ use vadf_dp_unet as _;
 use vadf_noise as _;
 use vadf_sim as _;
 use vadf_torchscript as _;
+//! Links the built-in plugin crates into the binary so their `inventory`
+use vadf_arx5 as _;
