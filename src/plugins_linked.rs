@@ -1,12 +1,9 @@
 //! Links every built-in plugin crate into the runtime so their `inventory`
 //! registrations are present in the `vadf` binary.
 use vadf_aln as _;
+use vadf_arx5 as _;
 use vadf_dp_transformer as _;
-//! Links every built-in plugin crate into the binary so their `inventory`
-//! registrations are seen by `Registry::with_builtins`.
 use vadf_dp_unet as _;
 use vadf_noise as _;
 use vadf_sim as _;
 use vadf_torchscript as _;
-//! Links the built-in plugin crates into the binary so their `inventory`
-use vadf_arx5 as _;
