@@ -166,11 +166,24 @@ impl ImportanceSampler {
             .into());
         }
         let q = importance_distribution(betas);
+        if q.iter().any(|x| !x.is_finite()) {
+            return Err(AlnError::BadInput(
+                "importance sampler: q*(k) is not finite for these betas".into(),
+            )
+            .into());
+        }
         Ok(ImportanceSampler {
             cum: cumulative(&q),
             q,
             debias,
         })
+    }
+}
+
+impl ImportanceSampler {
+    /// From a noise scheduler's β, so the two cannot disagree.
+    pub fn from_scheduler(noise: &dyn vadf_api::NoiseScheduler, debias: bool) -> Result<Self> {
+        Self::from_betas(noise.betas(), debias)
     }
 }
 
@@ -472,17 +485,18 @@ impl TimestepSampler for AlnSampler {
             RewardSign::HighLoss => 1.0,
             RewardSign::LowLoss => -1.0,
         };
-        let r: Vec<f32> = normalised_reward(losses)
-            .into_iter()
-            .map(|x| (sign * x) as f32)
-            .collect();
-        let r = Tensor::from_slice(&r);
-        let idx = Tensor::from_slice(ts);
+        // mean_b(−r_b log π(k_b)) = −Σ_k c_k log π(k), c_k = Σ_{b: k_b = k} r_b / B:
+        // (a dense dot product; the same value as gathering log π at the drawn k)
+        let b = ts.len() as f64;
+        let mut c = vec![0f32; self.params.num_train_timesteps];
+        for (&t, r) in ts.iter().zip(normalised_reward(losses)) {
+            c[t as usize] += (sign * r / b) as f32;
+        }
+        let c = Tensor::from_slice(&c);
         self.opt.zero_grad();
         let lp = self.log_probs();
         let h = -(lp.exp() * &lp).sum(Kind::Float);
-        let sel = lp.index_select(0, &idx);
-        let loss = -(r * sel).mean(Kind::Float) - h * self.params.entropy_coef;
+        let loss = -(c * &lp).sum(Kind::Float) - h * self.params.entropy_coef;
         loss.f_backward().map_err(AlnError::from)?;
         self.opt.step();
         self.refresh();
