@@ -76,6 +76,30 @@ impl Policy {
         Ok(Policy::new(denoiser, noise, normalizers, device, seed))
     }
 
+    /// Loads a checkpoint directory on its own: rebuilds `[backbone]` and
+    /// `[noise]` from its `config.toml` (dynamic plugins it names included),
+    /// then [`Policy::from_checkpoint`].
+    pub fn load(dir: &Path, weights: Weights, seed: u64) -> Result<Self> {
+        let text = checkpoint::read_config(dir)?;
+        let comp = crate::Composition::from_str(&dir.join(checkpoint::files::CONFIG), &text)?;
+        let reg = &comp.registry;
+        let denoiser = reg.build_denoiser(
+            &comp.context("backbone")?,
+            comp.require("backbone", "a policy")?,
+        )?;
+        let noise =
+            reg.build_noise_scheduler(&comp.context("noise")?, comp.require("noise", "a policy")?)?;
+        Policy::from_checkpoint(
+            dir,
+            denoiser,
+            noise,
+            weights,
+            Some(&comp.config.policy),
+            comp.device()?,
+            seed,
+        )
+    }
+
     /// Policy shapes.
     pub fn dims(&self) -> &PolicyDims {
         &self.normalizers.dims

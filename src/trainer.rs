@@ -935,6 +935,88 @@ pub fn train(
     Ok((s, t.into_parts()))
 }
 
+/// Everything `vadf train CONFIG` does: reads `[train]` into [`TrainOptions`]
+/// (its `seed` defaults to the config's top-level `seed`), builds
+/// `[backbone]`, `[noise]`, `[train.timestep_sampler]` (default `uniform` over
+/// the scheduler's K), `[train.episode_sampler]` (default `uniform`) and
+/// `[dataset]` from the registry, loads the demonstrations and trains into
+/// `run_dir`, storing the config text in every checkpoint.
+pub fn train_from_composition(
+    comp: &crate::Composition,
+    run_dir: &Path,
+    resume: Option<PathBuf>,
+    progress: bool,
+) -> Result<TrainSummary> {
+    let mut opts = match &comp.config.train {
+        Some(t) => {
+            let o: TrainOptions = serde_path_to_error::deserialize(toml::Value::Table(t.clone()))
+                .map_err(|e| {
+                let path = e.path().to_string();
+                VadfError::Config {
+                    file: comp.file.clone(),
+                    key: if path == "." {
+                        "train".into()
+                    } else {
+                        format!("train.{path}")
+                    },
+                    message: e.into_inner().to_string(),
+                }
+            })?;
+            let mut o = o;
+            if !t.contains_key("seed") {
+                o.seed = comp.config.seed;
+            }
+            o
+        }
+        None => TrainOptions {
+            seed: comp.config.seed,
+            ..Default::default()
+        },
+    };
+    opts.progress = opts.progress && progress;
+    opts.validate().map_err(|e| VadfError::Config {
+        file: comp.file.clone(),
+        key: "train".into(),
+        message: e.to_string(),
+    })?;
+    let reg = &comp.registry;
+    let denoiser = reg.build_denoiser(
+        &comp.context("backbone")?,
+        comp.require("backbone", "training")?,
+    )?;
+    let noise =
+        reg.build_noise_scheduler(&comp.context("noise")?, comp.require("noise", "training")?)?;
+    let timestep_sampler: Box<dyn TimestepSampler> = match comp.table("train.timestep_sampler") {
+        Some(t) => reg.build_timestep_sampler(&comp.context("train.timestep_sampler")?, t)?,
+        None => Box::new(vadf_aln::UniformTimesteps::new(noise.num_train_timesteps())),
+    };
+    let episode_sampler: Box<dyn EpisodeSampler> = match comp.table("train.episode_sampler") {
+        Some(t) => reg.build_episode_sampler(&comp.context("train.episode_sampler")?, t)?,
+        None => Box::new(vadf_aln::UniformEpisodes::default()),
+    };
+    let dataset = reg.build_dataset(
+        &comp.context("dataset")?,
+        comp.require("dataset", "training")?,
+    )?;
+    let data = dataset.load()?;
+    let parts = TrainParts {
+        denoiser,
+        noise,
+        timestep_sampler,
+        episode_sampler,
+        data,
+        dims: comp.config.policy.clone(),
+        device: comp.device()?,
+    };
+    let run = RunSpec {
+        run_dir: run_dir.to_path_buf(),
+        config_toml: comp.source.clone(),
+        resume,
+    };
+    let mut t = Trainer::new(parts, opts, run)?;
+    t.run()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

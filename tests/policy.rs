@@ -141,3 +141,87 @@ fn policy_from_checkpoint_predicts_the_demonstrated_motion() {
     .to_string();
     assert!(e.contains("horizon: 16") && e.contains("horizon: 8"), "{e}");
 }
+
+#[test]
+fn train_from_a_config_and_load_the_policy_from_its_checkpoint() {
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = r#"
+name = "circles"
+seed = 3
+
+[policy]
+state_dim = 2
+action_dim = 2
+horizon = 8
+n_obs_steps = 2
+n_action_steps = 4
+
+[backbone]
+kind = "test-mlp"
+hidden = 32
+
+[noise]
+kind = "test-ddpm"
+num_train_timesteps = 20
+
+[dataset]
+kind = "test-circles"
+episodes = 6
+len = 20
+
+[train]
+steps = 30
+batch_size = 16
+lr = 1e-3
+warmup_steps = 5
+val_ratio = 0.2
+val_every = 10
+log_every = 10
+
+[train.timestep_sampler]
+kind = "aln"
+num_train_timesteps = 20
+hidden = 16
+warmup_steps = 5
+
+[train.episode_sampler]
+kind = "aln-reweight"
+"#;
+    let file = tmp.path().join("run.toml");
+    std::fs::write(&file, cfg).unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let run = tmp.path().join("run");
+    let s = vadf::trainer::train_from_composition(&comp, &run, None, false).unwrap();
+    assert_eq!(s.steps, 30);
+    assert_eq!(s.losses.len(), 30);
+    assert_eq!(s.trajectory_weights.len(), s.train_episodes.len());
+    assert_eq!(s.pi_history.last().unwrap().1.len(), 20);
+    let ck = s.last_checkpoint.unwrap();
+    assert_eq!(vadf::checkpoint::read_config(&ck).unwrap(), cfg);
+    let p = Policy::load(&ck, Weights::Ema, 0).unwrap();
+    let obs = Observation {
+        state: vec![1.0, 2.0],
+        ..Default::default()
+    };
+    let c = p
+        .predict_chunk(
+            &[obs.clone(), obs],
+            Budget {
+                n_action_steps: 4,
+                n_denoise_steps: 5,
+            },
+            &mut seeded(1),
+        )
+        .unwrap();
+    assert_eq!(c.actions.len(), 8);
+
+    // a misspelt [train] key names the file and the key
+    let bad = cfg.replace("steps = 30", "stepz = 30");
+    std::fs::write(&file, bad).unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let e = vadf::trainer::train_from_composition(&comp, &run, None, false)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("run.toml") && e.contains("stepz"), "{e}");
+}

@@ -202,3 +202,66 @@ pub fn dataset(n: usize, len: usize, noisy: &[usize]) -> EpisodeBuffer {
     }
     b
 }
+
+// ------------------------------------------------------------ test plugins
+// Registered in the test binaries only, so `train_from_composition` and
+// `Policy::load` can be exercised through the registry.
+mod plugins {
+    use super::*;
+    use serde::Deserialize;
+    use vadf_api::{BuildContext, Constructor, Dataset, PluginEntry};
+
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct MlpP {
+        hidden: i64,
+        #[serde(default)]
+        init_seed: i64,
+    }
+    fn build_mlp(ctx: &BuildContext, t: &toml::Table) -> Result<Box<dyn Denoiser>> {
+        let p: MlpP = ctx.parse(t)?;
+        Ok(Box::new(MlpDenoiser::new(
+            ctx.policy.clone(),
+            p.hidden,
+            p.init_seed,
+        )))
+    }
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct DdpmP {
+        num_train_timesteps: usize,
+    }
+    fn build_ddpm(ctx: &BuildContext, t: &toml::Table) -> Result<Box<dyn NoiseScheduler>> {
+        let p: DdpmP = ctx.parse(t)?;
+        Ok(Box::new(MiniDdpm::new(p.num_train_timesteps)))
+    }
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct CirclesP {
+        episodes: usize,
+        len: usize,
+        #[serde(default)]
+        noisy: Vec<usize>,
+    }
+    struct Circles(CirclesP);
+    impl Dataset for Circles {
+        fn describe(&self) -> String {
+            "test circles".into()
+        }
+        fn load(&self) -> Result<EpisodeBuffer> {
+            Ok(dataset(self.0.episodes, self.0.len, &self.0.noisy))
+        }
+    }
+    fn build_circles(ctx: &BuildContext, t: &toml::Table) -> Result<Box<dyn Dataset>> {
+        Ok(Box::new(Circles(ctx.parse(t)?)))
+    }
+    fn ok(_: &BuildContext, _: &toml::Table) -> Result<()> {
+        Ok(())
+    }
+    vadf_api::inventory::submit! { PluginEntry { name: "test-mlp", description: "test MLP",
+    validate: ok, build: Constructor::Denoiser(build_mlp) } }
+    vadf_api::inventory::submit! { PluginEntry { name: "test-ddpm", description: "test DDPM",
+    validate: ok, build: Constructor::NoiseScheduler(build_ddpm) } }
+    vadf_api::inventory::submit! { PluginEntry { name: "test-circles", description: "test data",
+    validate: ok, build: Constructor::Dataset(build_circles) } }
+}
