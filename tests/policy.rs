@@ -18,7 +18,7 @@ fn policy_from_checkpoint_predicts_the_demonstrated_motion() {
     let data = dataset(8, 24, &[]);
     let parts = TrainParts {
         denoiser: Box::new(MlpDenoiser::new(dims(), 64, 3)),
-        noise: Box::new(MiniDdpm::new(K)),
+        noise: Box::new(ddpm(K)),
         timestep_sampler: Box::new(UniformTimesteps::new(K)),
         episode_sampler: Box::new(UniformEpisodes::default()),
         data: data.clone(),
@@ -52,7 +52,7 @@ fn policy_from_checkpoint_predicts_the_demonstrated_motion() {
     let policy = Policy::from_checkpoint(
         &ck,
         Box::new(MlpDenoiser::new(dims(), 64, 99)),
-        Box::new(MiniDdpm::new(K)),
+        Box::new(ddpm(K)),
         Weights::Ema,
         Some(&dims()),
         tch::Device::Cpu,
@@ -130,7 +130,7 @@ fn policy_from_checkpoint_predicts_the_demonstrated_motion() {
     let e = Policy::from_checkpoint(
         &ck,
         Box::new(MlpDenoiser::new(dims(), 64, 99)),
-        Box::new(MiniDdpm::new(K)),
+        Box::new(ddpm(K)),
         Weights::Model,
         Some(&other),
         tch::Device::Cpu,
@@ -162,7 +162,7 @@ kind = "test-mlp"
 hidden = 32
 
 [noise]
-kind = "test-ddpm"
+kind = "ddpm"
 num_train_timesteps = 20
 
 [dataset]

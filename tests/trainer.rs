@@ -14,7 +14,7 @@ const K: usize = 20;
 fn aln_parts(hidden: i64, init_seed: i64) -> TrainParts {
     TrainParts {
         denoiser: Box::new(MlpDenoiser::new(dims(), hidden, init_seed)),
-        noise: Box::new(MiniDdpm::new(K)),
+        noise: Box::new(ddpm(K)),
         timestep_sampler: Box::new(
             AlnSampler::new(
                 AlnParams {
@@ -165,7 +165,7 @@ fn training_lowers_the_validation_loss_and_writes_metrics() {
     let tmp = tempfile::tempdir().unwrap();
     let parts = TrainParts {
         denoiser: Box::new(MlpDenoiser::new(dims(), 64, 3)),
-        noise: Box::new(MiniDdpm::new(K)),
+        noise: Box::new(ddpm(K)),
         timestep_sampler: Box::new(UniformTimesteps::new(K)),
         episode_sampler: Box::new(UniformEpisodes::default()),
         data: dataset(8, 24, &[]),
@@ -257,7 +257,7 @@ fn aln_reweight_in_training_raises_the_weights_of_noisy_demos() {
     let noisy = [1usize, 4];
     let parts = TrainParts {
         denoiser: Box::new(MlpDenoiser::new(dims(), 64, 3)),
-        noise: Box::new(MiniDdpm::new(K)),
+        noise: Box::new(ddpm(K)),
         timestep_sampler: Box::new(UniformTimesteps::new(K)),
         episode_sampler: Box::new(AlnReweight::new(AlnReweightParams::default())),
         data: dataset(10, 24, &noisy),

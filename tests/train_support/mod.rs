@@ -1,11 +1,8 @@
-//! Test-only components: a tiny MLP denoiser, a minimal DDPM scheduler and a
-//! synthetic dataset. (The real backbones and `vadf-noise` live in their own crates.)
+//! Test-only components: a tiny MLP denoiser and a synthetic dataset (the
+//! noise scheduler is vadf-noise's `ddpm`).
 #![allow(dead_code)]
 use tch::{nn, nn::Module, Device, Kind, Tensor};
-use vadf_api::{
-    Denoiser, EpisodeBuffer, NoiseScheduler, ObsBatch, PolicyDims, PredictionType, Result,
-    VadfError,
-};
+use vadf_api::{Denoiser, EpisodeBuffer, ObsBatch, PolicyDims, Result};
 
 pub fn dims() -> PolicyDims {
     PolicyDims {
@@ -83,91 +80,13 @@ impl Denoiser for MlpDenoiser {
     }
 }
 
-/// DDPM with linear betas, ε prediction, fixed_small variance, clip_sample.
-pub struct MiniDdpm {
-    k: usize,
-    betas: Vec<f64>,
-    acp: Vec<f64>,
-}
-
-impl MiniDdpm {
-    pub fn new(k: usize) -> Self {
-        let betas: Vec<f64> = (0..k)
-            .map(|i| 1e-4 + (0.2 - 1e-4) * i as f64 / (k - 1) as f64)
-            .collect();
-        let mut a = 1.0;
-        let acp = betas
-            .iter()
-            .map(|b| {
-                a *= 1.0 - b;
-                a
-            })
-            .collect();
-        MiniDdpm { k, betas, acp }
-    }
-}
-
-impl NoiseScheduler for MiniDdpm {
-    fn num_train_timesteps(&self) -> usize {
-        self.k
-    }
-    fn prediction_type(&self) -> PredictionType {
-        PredictionType::Epsilon
-    }
-    fn betas(&self) -> &[f64] {
-        &self.betas
-    }
-    fn alphas_cumprod(&self) -> &[f64] {
-        &self.acp
-    }
-    fn add_noise(&self, x0: &Tensor, eps: &Tensor, t: &Tensor) -> Result<Tensor> {
-        let acp = Tensor::from_slice(&self.acp)
-            .to_kind(Kind::Float)
-            .to_device(x0.device());
-        let a = acp.index_select(0, t).view([-1, 1, 1]);
-        Ok(&a.sqrt() * x0 + (a.neg() + 1.0).sqrt() * eps)
-    }
-    fn timesteps(&self, n: usize) -> Result<Vec<i64>> {
-        if n == 0 || n > self.k {
-            return Err(VadfError::invalid(
-                "n_denoise_steps",
-                format!("{n} not in 1..={}", self.k),
-            ));
-        }
-        let r = self.k / n;
-        Ok((0..n).rev().map(|i| (i * r) as i64).collect())
-    }
-    fn step(
-        &self,
-        eps: &Tensor,
-        t: i64,
-        x: &Tensor,
-        n: usize,
-        vn: Option<&Tensor>,
-    ) -> Result<Tensor> {
-        let r = (self.k / n) as i64;
-        let prev = t - r;
-        let at = self.acp[t as usize];
-        let ap = if prev >= 0 {
-            self.acp[prev as usize]
-        } else {
-            1.0
-        };
-        let beta_t = 1.0 - at / ap;
-        let x0 = ((x - eps * (1.0 - at).sqrt()) / at.sqrt()).clamp(-1.0, 1.0);
-        let c0 = ap.sqrt() * beta_t / (1.0 - at);
-        let ct = (1.0 - beta_t).sqrt() * (1.0 - ap) / (1.0 - at);
-        let mut out = x0 * c0 + x * ct;
-        if t > 0 {
-            let var = ((1.0 - ap) / (1.0 - at) * beta_t).max(1e-20);
-            let vn = vn.ok_or_else(|| VadfError::invalid("variance_noise", "required"))?;
-            out = out + vn * var.sqrt();
-        }
-        Ok(out)
-    }
-    fn needs_variance_noise(&self) -> bool {
-        true
-    }
+/// vadf-noise's DDPM with Diffusion Policy's defaults and `k` training steps.
+pub fn ddpm(k: usize) -> vadf_noise::Ddpm {
+    vadf_noise::Ddpm::new(vadf_noise::DdpmConfig {
+        num_train_timesteps: k,
+        ..Default::default()
+    })
+    .unwrap()
 }
 
 /// `n` episodes of a circular motion; actions = the next state. Episodes in
@@ -228,15 +147,6 @@ mod plugins {
     }
     #[derive(Deserialize)]
     #[serde(deny_unknown_fields)]
-    struct DdpmP {
-        num_train_timesteps: usize,
-    }
-    fn build_ddpm(ctx: &BuildContext, t: &toml::Table) -> Result<Box<dyn NoiseScheduler>> {
-        let p: DdpmP = ctx.parse(t)?;
-        Ok(Box::new(MiniDdpm::new(p.num_train_timesteps)))
-    }
-    #[derive(Deserialize)]
-    #[serde(deny_unknown_fields)]
     struct CirclesP {
         episodes: usize,
         len: usize,
@@ -260,8 +170,6 @@ mod plugins {
     }
     vadf_api::inventory::submit! { PluginEntry { name: "test-mlp", description: "test MLP",
     validate: ok, build: Constructor::Denoiser(build_mlp) } }
-    vadf_api::inventory::submit! { PluginEntry { name: "test-ddpm", description: "test DDPM",
-    validate: ok, build: Constructor::NoiseScheduler(build_ddpm) } }
     vadf_api::inventory::submit! { PluginEntry { name: "test-circles", description: "test data",
     validate: ok, build: Constructor::Dataset(build_circles) } }
 }
