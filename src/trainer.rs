@@ -46,6 +46,10 @@ pub struct TrainOptions {
     pub lr: f64,
     /// AdamW decoupled weight decay (DP-C: 1e-6).
     pub weight_decay: f64,
+    /// Which variables get weight decay: `all` (DP-C) or `matrices`
+    /// (DP-T's `get_optim_groups`: variables of rank ≥ 2 except position
+    /// embeddings, i.e. no decay on biases, norms, `pos_emb`).
+    pub weight_decay_on: DecayOn,
     /// AdamW (β₁, β₂) (DP-C: (0.95, 0.999)).
     pub betas: [f64; 2],
     /// AdamW ε.
@@ -86,6 +90,7 @@ impl Default for TrainOptions {
             batch_size: 256,
             lr: 1e-4,
             weight_decay: 1e-6,
+            weight_decay_on: DecayOn::All,
             betas: [0.95, 0.999],
             eps: 1e-8,
             warmup_steps: 500,
@@ -100,6 +105,28 @@ impl Default for TrainOptions {
             progress: true,
             timestep_sampler: None,
             episode_sampler: None,
+        }
+    }
+}
+
+/// Which variables AdamW decays.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum DecayOn {
+    /// Every trainable variable (Diffusion Policy's U-Net setting).
+    #[default]
+    All,
+    /// Variables of rank ≥ 2 whose name does not end in `pos_emb`
+    /// (Diffusion Policy's transformer setting).
+    Matrices,
+}
+
+impl DecayOn {
+    /// Whether the variable `name` gets weight decay.
+    pub fn applies(self, name: &str, t: &Tensor) -> bool {
+        match self {
+            DecayOn::All => true,
+            DecayOn::Matrices => t.dim() >= 2 && !name.ends_with("pos_emb"),
         }
     }
 }
@@ -462,7 +489,8 @@ impl Trainer {
         };
         let counts: Vec<usize> = windows_per_ep.iter().map(|w| w.len()).collect();
         parts.episode_sampler.init(&counts)?;
-        let opt = Adam::new(
+        let decay_on = opts.weight_decay_on;
+        let opt = Adam::with_decay_filter(
             parts.denoiser.var_store(),
             AdamConfig {
                 lr: opts.lr,
@@ -471,6 +499,7 @@ impl Trainer {
                 eps: opts.eps,
                 weight_decay: opts.weight_decay,
             },
+            move |n, t| decay_on.applies(n, t),
         );
         let ema = opts
             .ema
@@ -1042,6 +1071,13 @@ mod tests {
         assert_eq!(o.ema.max_value, 0.9999);
         assert_eq!(o.lr, 1e-4);
         assert_eq!(o.betas, [0.95, 0.999]);
+        assert_eq!(o.weight_decay_on, DecayOn::All);
+        let t: TrainOptions = toml::from_str("weight_decay_on = \"matrices\"").unwrap();
+        assert_eq!(t.weight_decay_on, DecayOn::Matrices);
+        let z = Tensor::zeros([3, 4], (Kind::Float, Device::Cpu));
+        assert!(DecayOn::Matrices.applies("decoder.layers.0.linear1.weight", &z));
+        assert!(!DecayOn::Matrices.applies("pos_emb", &z.unsqueeze(0)));
+        assert!(!DecayOn::Matrices.applies("ln_f.weight", &z.get(0)));
         o.validate().unwrap();
         let e = toml::from_str::<TrainOptions>("stepz = 5")
             .unwrap_err()

@@ -46,11 +46,22 @@ pub struct Adam {
     params: Vec<Tensor>,
     m: Vec<Tensor>,
     v: Vec<Tensor>,
+    decay: Vec<bool>,
 }
 
 impl Adam {
     /// An optimiser over every trainable variable of `vs`.
     pub fn new(vs: &VarStore, config: AdamConfig) -> Self {
+        Self::with_decay_filter(vs, config, |_, _| true)
+    }
+
+    /// Like [`Adam::new`], with weight decay only on the variables for which
+    /// `decay(name, tensor)` is true (the others get none).
+    pub fn with_decay_filter(
+        vs: &VarStore,
+        config: AdamConfig,
+        decay: impl Fn(&str, &Tensor) -> bool,
+    ) -> Self {
         let mut vars: Vec<(String, Tensor)> = vs
             .variables()
             .into_iter()
@@ -59,6 +70,7 @@ impl Adam {
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         let m = vars.iter().map(|(_, t)| t.zeros_like()).collect();
         let v = vars.iter().map(|(_, t)| t.zeros_like()).collect();
+        let decay = vars.iter().map(|(n, t)| decay(n, t)).collect();
         let (names, params) = vars.into_iter().unzip();
         Adam {
             config,
@@ -67,6 +79,7 @@ impl Adam {
             params,
             m,
             v,
+            decay,
         }
     }
 
@@ -129,12 +142,18 @@ impl Adam {
         let step_size = c.lr / bc1;
         let bc2_sqrt = bc2.sqrt();
         tch::no_grad(|| {
-            for ((p, m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
+            for (((p, m), v), &decay) in self
+                .params
+                .iter_mut()
+                .zip(&mut self.m)
+                .zip(&mut self.v)
+                .zip(&self.decay)
+            {
                 let g = p.grad();
                 if !g.defined() {
                     continue;
                 }
-                if c.weight_decay != 0.0 {
+                if decay && c.weight_decay != 0.0 {
                     let _ = p.f_mul_scalar_(1.0 - c.lr * c.weight_decay);
                 }
                 let _ = m.f_mul_scalar_(c.beta1);
