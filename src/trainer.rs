@@ -787,13 +787,28 @@ impl Trainer {
     }
 
     /// Runs to `opts.steps`: logs, validates, checkpoints, writes
-    /// `metrics.jsonl` (appended on resume), `summary.json` and the plots
+    /// `metrics.jsonl` (on resume, lines after the checkpoint's step are
+    /// dropped and the new ones appended), `summary.json` and the plots
     /// (`loss.svg`, `pi_heatmap.svg`, `loss_per_timestep.svg`,
     /// `trajectory_weights.svg`, see [`crate::plots`]).
     pub fn run(&mut self) -> Result<TrainSummary> {
         let run_dir = self.run.run_dir.clone();
         fs::create_dir_all(&run_dir).map_err(|e| VadfError::io(&run_dir, e))?;
         let mpath = run_dir.join("metrics.jsonl");
+        if mpath.is_file() {
+            // a resumed run replaces what the interrupted one logged after its checkpoint
+            let text = fs::read_to_string(&mpath).map_err(|e| VadfError::io(&mpath, e))?;
+            let kept: String = text
+                .lines()
+                .filter(|l| {
+                    serde_json::from_str::<MetricsLine>(l)
+                        .map(|m| m.step <= self.step)
+                        .unwrap_or(false)
+                })
+                .map(|l| format!("{l}\n"))
+                .collect();
+            fs::write(&mpath, kept).map_err(|e| VadfError::io(&mpath, e))?;
+        }
         let mut metrics = fs::OpenOptions::new()
             .create(true)
             .append(true)

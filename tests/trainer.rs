@@ -82,6 +82,24 @@ fn resume_continues_exactly_like_the_uninterrupted_run() {
     )
     .unwrap();
     assert_eq!(b.start_step, 6);
+    // resuming into the same run directory: the log holds each step once
+    let (c, _) = train(
+        aln_parts(32, 2),
+        opts(12),
+        run_spec(&a_dir, Some(ck6.clone())),
+    )
+    .unwrap();
+    assert_eq!(c.losses, a.losses[6..].to_vec());
+    let text = std::fs::read_to_string(a_dir.join("metrics.jsonl")).unwrap();
+    let steps: Vec<u64> = text
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(steps, vec![2, 4, 6, 8, 10, 12], "{text}");
     assert_eq!(
         b.losses,
         a.losses[6..].to_vec(),
