@@ -46,6 +46,10 @@ pub struct TrainOptions {
     pub lr: f64,
     /// AdamW decoupled weight decay (DP-C: 1e-6).
     pub weight_decay: f64,
+    /// Which variables get weight decay: `all` (DP-C) or `matrices`
+    /// (DP-T's `get_optim_groups`: variables of rank ≥ 2 except position
+    /// embeddings, i.e. no decay on biases, norms, `pos_emb`).
+    pub weight_decay_on: DecayOn,
     /// AdamW (β₁, β₂) (DP-C: (0.95, 0.999)).
     pub betas: [f64; 2],
     /// AdamW ε.
@@ -86,6 +90,7 @@ impl Default for TrainOptions {
             batch_size: 256,
             lr: 1e-4,
             weight_decay: 1e-6,
+            weight_decay_on: DecayOn::All,
             betas: [0.95, 0.999],
             eps: 1e-8,
             warmup_steps: 500,
@@ -100,6 +105,28 @@ impl Default for TrainOptions {
             progress: true,
             timestep_sampler: None,
             episode_sampler: None,
+        }
+    }
+}
+
+/// Which variables AdamW decays.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum DecayOn {
+    /// Every trainable variable (Diffusion Policy's U-Net setting).
+    #[default]
+    All,
+    /// Variables of rank ≥ 2 whose name does not end in `pos_emb`
+    /// (Diffusion Policy's transformer setting).
+    Matrices,
+}
+
+impl DecayOn {
+    /// Whether the variable `name` gets weight decay.
+    pub fn applies(self, name: &str, t: &Tensor) -> bool {
+        match self {
+            DecayOn::All => true,
+            DecayOn::Matrices => t.dim() >= 2 && !name.ends_with("pos_emb"),
         }
     }
 }
@@ -462,7 +489,8 @@ impl Trainer {
         };
         let counts: Vec<usize> = windows_per_ep.iter().map(|w| w.len()).collect();
         parts.episode_sampler.init(&counts)?;
-        let opt = Adam::new(
+        let decay_on = opts.weight_decay_on;
+        let opt = Adam::with_decay_filter(
             parts.denoiser.var_store(),
             AdamConfig {
                 lr: opts.lr,
@@ -471,6 +499,7 @@ impl Trainer {
                 eps: opts.eps,
                 weight_decay: opts.weight_decay,
             },
+            move |n, t| decay_on.applies(n, t),
         );
         let ema = opts
             .ema
@@ -758,13 +787,28 @@ impl Trainer {
     }
 
     /// Runs to `opts.steps`: logs, validates, checkpoints, writes
-    /// `metrics.jsonl` (appended on resume), `summary.json` and the plots
+    /// `metrics.jsonl` (on resume, lines after the checkpoint's step are
+    /// dropped and the new ones appended), `summary.json` and the plots
     /// (`loss.svg`, `pi_heatmap.svg`, `loss_per_timestep.svg`,
     /// `trajectory_weights.svg`, see [`crate::plots`]).
     pub fn run(&mut self) -> Result<TrainSummary> {
         let run_dir = self.run.run_dir.clone();
         fs::create_dir_all(&run_dir).map_err(|e| VadfError::io(&run_dir, e))?;
         let mpath = run_dir.join("metrics.jsonl");
+        if mpath.is_file() {
+            // a resumed run replaces what the interrupted one logged after its checkpoint
+            let text = fs::read_to_string(&mpath).map_err(|e| VadfError::io(&mpath, e))?;
+            let kept: String = text
+                .lines()
+                .filter(|l| {
+                    serde_json::from_str::<MetricsLine>(l)
+                        .map(|m| m.step <= self.step)
+                        .unwrap_or(false)
+                })
+                .map(|l| format!("{l}\n"))
+                .collect();
+            fs::write(&mpath, kept).map_err(|e| VadfError::io(&mpath, e))?;
+        }
         let mut metrics = fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -935,6 +979,88 @@ pub fn train(
     Ok((s, t.into_parts()))
 }
 
+/// Everything `vadf train CONFIG` does: reads `[train]` into [`TrainOptions`]
+/// (its `seed` defaults to the config's top-level `seed`), builds
+/// `[backbone]`, `[noise]`, `[train.timestep_sampler]` (default `uniform` over
+/// the scheduler's K), `[train.episode_sampler]` (default `uniform`) and
+/// `[dataset]` from the registry, loads the demonstrations and trains into
+/// `run_dir`, storing the config text in every checkpoint.
+pub fn train_from_composition(
+    comp: &crate::Composition,
+    run_dir: &Path,
+    resume: Option<PathBuf>,
+    progress: bool,
+) -> Result<TrainSummary> {
+    let mut opts = match &comp.config.train {
+        Some(t) => {
+            let o: TrainOptions = serde_path_to_error::deserialize(toml::Value::Table(t.clone()))
+                .map_err(|e| {
+                let path = e.path().to_string();
+                VadfError::Config {
+                    file: comp.file.clone(),
+                    key: if path == "." {
+                        "train".into()
+                    } else {
+                        format!("train.{path}")
+                    },
+                    message: e.into_inner().to_string(),
+                }
+            })?;
+            let mut o = o;
+            if !t.contains_key("seed") {
+                o.seed = comp.config.seed;
+            }
+            o
+        }
+        None => TrainOptions {
+            seed: comp.config.seed,
+            ..Default::default()
+        },
+    };
+    opts.progress = opts.progress && progress;
+    opts.validate().map_err(|e| VadfError::Config {
+        file: comp.file.clone(),
+        key: "train".into(),
+        message: e.to_string(),
+    })?;
+    let reg = &comp.registry;
+    let denoiser = reg.build_denoiser(
+        &comp.context("backbone")?,
+        comp.require("backbone", "training")?,
+    )?;
+    let noise =
+        reg.build_noise_scheduler(&comp.context("noise")?, comp.require("noise", "training")?)?;
+    let timestep_sampler: Box<dyn TimestepSampler> = match comp.table("train.timestep_sampler") {
+        Some(t) => reg.build_timestep_sampler(&comp.context("train.timestep_sampler")?, t)?,
+        None => Box::new(vadf_aln::UniformTimesteps::new(noise.num_train_timesteps())),
+    };
+    let episode_sampler: Box<dyn EpisodeSampler> = match comp.table("train.episode_sampler") {
+        Some(t) => reg.build_episode_sampler(&comp.context("train.episode_sampler")?, t)?,
+        None => Box::new(vadf_aln::UniformEpisodes::default()),
+    };
+    let dataset = reg.build_dataset(
+        &comp.context("dataset")?,
+        comp.require("dataset", "training")?,
+    )?;
+    let data = dataset.load()?;
+    let parts = TrainParts {
+        denoiser,
+        noise,
+        timestep_sampler,
+        episode_sampler,
+        data,
+        dims: comp.config.policy.clone(),
+        device: comp.device()?,
+    };
+    let run = RunSpec {
+        run_dir: run_dir.to_path_buf(),
+        config_toml: comp.source.clone(),
+        resume,
+    };
+    let mut t = Trainer::new(parts, opts, run)?;
+    t.run()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -960,6 +1086,13 @@ mod tests {
         assert_eq!(o.ema.max_value, 0.9999);
         assert_eq!(o.lr, 1e-4);
         assert_eq!(o.betas, [0.95, 0.999]);
+        assert_eq!(o.weight_decay_on, DecayOn::All);
+        let t: TrainOptions = toml::from_str("weight_decay_on = \"matrices\"").unwrap();
+        assert_eq!(t.weight_decay_on, DecayOn::Matrices);
+        let z = Tensor::zeros([3, 4], (Kind::Float, Device::Cpu));
+        assert!(DecayOn::Matrices.applies("decoder.layers.0.linear1.weight", &z));
+        assert!(!DecayOn::Matrices.applies("pos_emb", &z.unsqueeze(0)));
+        assert!(!DecayOn::Matrices.applies("ln_f.weight", &z.get(0)));
         o.validate().unwrap();
         let e = toml::from_str::<TrainOptions>("stepz = 5")
             .unwrap_err()

@@ -14,7 +14,7 @@ const K: usize = 20;
 fn aln_parts(hidden: i64, init_seed: i64) -> TrainParts {
     TrainParts {
         denoiser: Box::new(MlpDenoiser::new(dims(), hidden, init_seed)),
-        noise: Box::new(MiniDdpm::new(K)),
+        noise: Box::new(ddpm(K)),
         timestep_sampler: Box::new(
             AlnSampler::new(
                 AlnParams {
@@ -82,6 +82,24 @@ fn resume_continues_exactly_like_the_uninterrupted_run() {
     )
     .unwrap();
     assert_eq!(b.start_step, 6);
+    // resuming into the same run directory: the log holds each step once
+    let (c, _) = train(
+        aln_parts(32, 2),
+        opts(12),
+        run_spec(&a_dir, Some(ck6.clone())),
+    )
+    .unwrap();
+    assert_eq!(c.losses, a.losses[6..].to_vec());
+    let text = std::fs::read_to_string(a_dir.join("metrics.jsonl")).unwrap();
+    let steps: Vec<u64> = text
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(steps, vec![2, 4, 6, 8, 10, 12], "{text}");
     assert_eq!(
         b.losses,
         a.losses[6..].to_vec(),
@@ -165,7 +183,7 @@ fn training_lowers_the_validation_loss_and_writes_metrics() {
     let tmp = tempfile::tempdir().unwrap();
     let parts = TrainParts {
         denoiser: Box::new(MlpDenoiser::new(dims(), 64, 3)),
-        noise: Box::new(MiniDdpm::new(K)),
+        noise: Box::new(ddpm(K)),
         timestep_sampler: Box::new(UniformTimesteps::new(K)),
         episode_sampler: Box::new(UniformEpisodes::default()),
         data: dataset(8, 24, &[]),
@@ -257,7 +275,7 @@ fn aln_reweight_in_training_raises_the_weights_of_noisy_demos() {
     let noisy = [1usize, 4];
     let parts = TrainParts {
         denoiser: Box::new(MlpDenoiser::new(dims(), 64, 3)),
-        noise: Box::new(MiniDdpm::new(K)),
+        noise: Box::new(ddpm(K)),
         timestep_sampler: Box::new(UniformTimesteps::new(K)),
         episode_sampler: Box::new(AlnReweight::new(AlnReweightParams::default())),
         data: dataset(10, 24, &noisy),
