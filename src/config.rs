@@ -229,6 +229,14 @@ impl Composition {
                 checked.push(format!("{key}: {} `{}`", kind, ctx.kind_of(table)?));
             }
         }
+        if self.config.train.is_some() {
+            crate::run::train_options(self)?;
+            checked.push("train: options".into());
+        }
+        if self.config.eval.is_some() {
+            crate::run::eval_options(self)?;
+            checked.push("eval: options and variants".into());
+        }
         self.device()?;
         Ok(checked)
     }

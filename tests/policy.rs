@@ -192,7 +192,7 @@ kind = "aln-reweight"
     std::fs::write(&file, cfg).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
     let run = tmp.path().join("run");
-    let s = vadf::trainer::train_from_composition(&comp, &run, None, false).unwrap();
+    let s = vadf::run::train(&comp, &run, None).unwrap();
     assert_eq!(s.steps, 30);
     assert_eq!(s.losses.len(), 30);
     assert_eq!(s.trajectory_weights.len(), s.train_episodes.len());
@@ -220,8 +220,6 @@ kind = "aln-reweight"
     let bad = cfg.replace("steps = 30", "stepz = 30");
     std::fs::write(&file, bad).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
-    let e = vadf::trainer::train_from_composition(&comp, &run, None, false)
-        .unwrap_err()
-        .to_string();
+    let e = vadf::run::train(&comp, &run, None).unwrap_err().to_string();
     assert!(e.contains("run.toml") && e.contains("stepz"), "{e}");
 }

@@ -123,7 +123,7 @@ pub fn dataset(n: usize, len: usize, noisy: &[usize]) -> EpisodeBuffer {
 }
 
 // ------------------------------------------------------------ test plugins
-// Registered in the test binaries only, so `train_from_composition` and
+// Registered in the test binaries only, so `vadf::run::train` and
 // `Policy::load` can be exercised through the registry.
 mod plugins {
     use super::*;
