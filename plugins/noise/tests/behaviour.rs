@@ -13,9 +13,14 @@ fn ddim() -> Ddim {
     Ddim::new(DdimConfig::default()).unwrap()
 }
 
+/// A fixed, seed-dependent `[2, 16, 2]` tensor, computed without torch's
+/// global RNG (tests run in parallel threads).
 fn x(seed: i64) -> Tensor {
-    tch::manual_seed(seed);
-    Tensor::randn([2, 16, 2], (Kind::Float, tch::Device::Cpu))
+    (Tensor::arange(64, (Kind::Float, tch::Device::Cpu)) * (0.37 + 0.11 * seed as f64)
+        + seed as f64)
+        .sin()
+        .reshape([2, 16, 2])
+        * 1.5
 }
 
 #[test]
@@ -107,8 +112,7 @@ fn pure_in_n_d_interleaved_calls_agree() {
 fn full_reverse_process_denoises_a_known_x0() {
     // With the exact ε of a fixed x₀ (|x₀| < 1), DDIM recovers x₀ from pure noise.
     let s = ddim();
-    tch::manual_seed(3);
-    let x0 = Tensor::rand([2, 16, 2], (Kind::Float, tch::Device::Cpu)) * 1.6 - 0.8;
+    let x0 = x(3) / 1.5 * 0.8;
     let eps = x(4);
     let ac = s.alphas_cumprod()[99];
     let t_max = Tensor::from_slice(&[99i64, 99]);
