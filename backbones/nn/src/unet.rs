@@ -281,6 +281,9 @@ impl ConditionalUnet1D {
                         format!("{:?}", gc.size()),
                     );
                 }
+                if gc.kind() != Kind::Float {
+                    return shape_err("global_cond", "float32".into(), format!("{:?}", gc.kind()));
+                }
                 if gc.device() != self.device {
                     return shape_err(
                         "global_cond",

@@ -122,6 +122,12 @@ fn forward_validates_inputs() {
         "global_cond"
     );
     assert_eq!(named(net.forward(&s, &t, None)), "global_cond");
+    let g64 = g.to_kind(Kind::Double);
+    assert_eq!(named(net.forward(&s, &t, Some(&g64))), "global_cond");
+    assert_eq!(
+        named(net.forward(&s.to_kind(Kind::Double), &t, Some(&g))),
+        "sample"
+    );
 }
 
 #[test]
