@@ -4,13 +4,17 @@
   (a) noise_schedulers.safetensors: diffusers' DDPMScheduler / DDIMScheduler
       reverse trajectories from given model outputs and noise, every
       intermediate sample recorded, plus add_noise and the beta/alpha tables.
+  (a') noise_spacing.safetensors / .json: "trailing" and "linspace" timestep
+      spacing: diffusers' raw timestep lists for every N_d (K = 100) and some
+      (K = 1000), and reverse trajectories as in (a).
   (b) unet_<case>.safetensors: a tiny ConditionalUnet1D (Diffusion Policy's
       module, transcribed below since DP has no PyPI package) with fixed seeds:
       weights under DP's state_dict names, inputs and expected outputs.
 
 Needs the venv's torch plus the pinned packages of scripts/requirements-tools.txt:
     $VADF_VENV/bin/pip install -r scripts/requirements-tools.txt
-    python3 tools/make_parity_fixtures.py
+    python3 tools/make_parity_fixtures.py            # everything
+    python3 tools/make_parity_fixtures.py spacing    # only (a')
 The Rust tests (plugins/noise/tests/parity.rs, backbones/nn/tests/parity.rs)
 read these files; rerun this script only when the cases change.
 """
@@ -43,6 +47,7 @@ def make_scheduler(kind, cfg):
         clip_sample_range=cfg.get("clip_sample_range", 1.0),
         prediction_type=cfg["prediction_type"],
         steps_offset=cfg.get("steps_offset", 0),
+        timestep_spacing=cfg.get("timestep_spacing", "leading"),
     )
     if kind == "ddpm":
         return DDPMScheduler(variance_type=cfg.get("variance_type", "fixed_small"), **common)
@@ -147,6 +152,116 @@ def scheduler_fixtures():
         json.dump(cases, f, indent=1)
         f.write("\n")
     print(f"noise_schedulers.safetensors: {len(cases)} trajectories")
+
+
+# --------------------------------------------------------------------------
+# (a') trailing / linspace spacing
+# --------------------------------------------------------------------------
+class _ForcedRatio:
+    """Stands in for DDIMScheduler.num_inference_steps inside one step() call.
+
+    DDIMScheduler.step computes `prev_timestep = timestep -
+    num_train_timesteps // self.num_inference_steps` whatever the spacing, so
+    with trailing / linspace spacing it lands between the process's
+    timesteps. vadf-noise steps to the next timestep of the list instead;
+    this object makes `K // num_inference_steps` equal `t - next`, so the
+    fixture is diffusers' own step arithmetic on the intended transition.
+    """
+
+    def __init__(self, d):
+        self.d = d
+
+    def __rfloordiv__(self, other):
+        return self.d
+
+
+def intended_timesteps(sched, n_d):
+    """diffusers' list, cut to n_d values (0.42.1's trailing spacing returns
+    n_d + 1 values, the last -1, for some n_d)."""
+    sched.set_timesteps(n_d)
+    ts = [int(t) for t in sched.timesteps]
+    return ts[:n_d], len(ts) == n_d
+
+
+def spacing_trajectory(kind, cfg, n_d, seed):
+    sched = make_scheduler(kind, cfg)
+    ts, diffusers_list_ok = intended_timesteps(sched, n_d)
+    k = sched.config.num_train_timesteps
+    if kind == "ddpm":
+        # DDPM's previous_timestep follows the list; a cut list goes in as
+        # custom timesteps (same arithmetic, same previous-timestep rule)
+        source = "diffusers"
+        if not diffusers_list_ok:
+            sched.set_timesteps(timesteps=ts)
+            source = "diffusers, custom timesteps = first n_d of its list"
+    else:
+        uniform = all(a - b == k // n_d for a, b in zip(ts, ts[1:])) and ts[-1] - k // n_d < 0
+        source = "diffusers" if uniform and diffusers_list_ok else \
+            "diffusers step arithmetic, previous timestep = next of the list"
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(SHAPE, generator=g)
+    scale = 1.5 if cfg["prediction_type"] == "sample" else 1.0
+    outs, noises, samples = [], [], [x.clone()]
+    for i, t in enumerate(ts):
+        mo = torch.randn(SHAPE, generator=g) * scale
+        nz = torch.randn(SHAPE, generator=g)
+        if kind == "ddpm":
+            x = ddpm_step_with_noise(sched, mo, t, x, nz)
+        else:
+            if source != "diffusers":
+                nxt = ts[i + 1] if i + 1 < len(ts) else -1
+                sched.num_inference_steps = _ForcedRatio(t - nxt)
+            x = sched.step(mo, t, x, eta=0.0).prev_sample
+        outs.append(mo)
+        noises.append(nz)
+        samples.append(x.clone())
+    return (torch.tensor(ts, dtype=torch.int64), torch.stack(outs), torch.stack(noises),
+            torch.stack(samples), source)
+
+
+def spacing_fixtures():
+    tensors, cases = {}, []
+    seed = 5000
+    for kind in ["ddpm", "ddim"]:
+        todo = []
+        for spacing, steps in [("trailing", [50, 40, 37, 33, 29, 25, 20, 10, 7, 3, 1]),
+                               ("linspace", [50, 37, 20, 10, 2, 1])]:
+            todo.append((dict(beta_schedule="squaredcos_cap_v2", prediction_type="epsilon",
+                              timestep_spacing=spacing), steps))
+            todo.append((dict(beta_schedule="linear", prediction_type="sample",
+                              timestep_spacing=spacing), [31, 10]))
+        if kind == "ddim":
+            todo.append((dict(beta_schedule="squaredcos_cap_v2", prediction_type="epsilon",
+                              timestep_spacing="trailing", set_alpha_to_one=False), [37, 10]))
+        for cfg, steps in todo:
+            for n_d in steps:
+                seed += 1
+                name = f"spc{len(cases):03d}"
+                ts, mo, nz, xs, source = spacing_trajectory(kind, cfg, n_d, seed)
+                tensors[f"{name}.timesteps"] = ts
+                tensors[f"{name}.model_outputs"] = mo
+                if kind == "ddpm":
+                    tensors[f"{name}.noise"] = nz
+                tensors[f"{name}.samples"] = xs
+                cases.append(dict(name=name, scheduler=kind, n_denoise_steps=n_d, config=cfg,
+                                  source=source))
+    lists = []
+    for spacing in ["trailing", "linspace"]:
+        for k, ns in [(100, range(1, 101)),
+                      (1000, [1, 3, 7, 29, 37, 48, 96, 100, 333])]:
+            s = DDPMScheduler(num_train_timesteps=k, timestep_spacing=spacing)
+            for n in ns:
+                s.set_timesteps(n)
+                lists.append(dict(k=k, spacing=spacing, n=n,
+                                  diffusers=[int(t) for t in s.timesteps]))
+    tensors = {k: v.contiguous() for k, v in tensors.items()}
+    save_file(tensors, os.path.join(OUT, "noise_spacing.safetensors"))
+    with open(os.path.join(OUT, "noise_spacing.json"), "w") as f:
+        json.dump(dict(trajectories=cases, timestep_lists=lists), f, separators=(",", ":"))
+        f.write("\n")
+    cut = [(d["k"], d["n"]) for d in lists if len(d["diffusers"]) != d["n"]]
+    print(f"noise_spacing.safetensors: {len(cases)} trajectories; "
+          f"{len(lists)} timestep lists, diffusers returns n + 1 values for (K, n) = {cut}")
 
 
 # --------------------------------------------------------------------------
@@ -378,6 +493,13 @@ def unet_fixtures():
 
 
 if __name__ == "__main__":
+    import sys
+
     os.makedirs(OUT, exist_ok=True)
-    scheduler_fixtures()
-    unet_fixtures()
+    parts = sys.argv[1:] or ["schedulers", "spacing", "unet"]
+    if "schedulers" in parts:
+        scheduler_fixtures()
+    if "spacing" in parts:
+        spacing_fixtures()
+    if "unet" in parts:
+        unet_fixtures()

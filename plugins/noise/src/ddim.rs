@@ -4,8 +4,8 @@ use tch::Tensor;
 use vadf_api::{NoiseScheduler, PredictionType};
 
 use crate::ddpm::check_common;
-use crate::schedule::{check_step_count, check_step_inputs, leading_timesteps, pow_f32, pow_half};
-use crate::{BetaSchedule, NoiseError, Schedule};
+use crate::schedule::{check_step_count, check_step_inputs, next_in_list, pow_f32, pow_half};
+use crate::{BetaSchedule, NoiseError, Schedule, TimestepSpacing};
 
 /// Configuration of [`Ddim`]; also the `ddim` plugin's TOML table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -25,8 +25,10 @@ pub struct DdimConfig {
     pub clip_sample_range: f64,
     /// The final step's "previous ᾱ" is 1 (true) or ᾱ₀ (false).
     pub set_alpha_to_one: bool,
-    /// Added to every inference timestep.
+    /// Added to every inference timestep (leading spacing only).
     pub steps_offset: usize,
+    /// How the inference timesteps are spread.
+    pub timestep_spacing: TimestepSpacing,
     /// What the model predicts.
     pub prediction_type: PredictionType,
     /// η: 0 is deterministic DDIM; 1 has DDPM's variance. Above 0, `step` needs `variance_noise`.
@@ -44,6 +46,7 @@ impl Default for DdimConfig {
             clip_sample_range: 1.0,
             set_alpha_to_one: true,
             steps_offset: 0,
+            timestep_spacing: TimestepSpacing::Leading,
             prediction_type: PredictionType::Epsilon,
             eta: 0.0,
         }
@@ -57,6 +60,7 @@ impl DdimConfig {
             self.num_train_timesteps,
             self.clip_sample_range,
             self.steps_offset,
+            self.timestep_spacing,
         )?;
         if !(0.0..=1.0).contains(&self.eta) {
             return Err(NoiseError::Config {
@@ -114,6 +118,36 @@ impl Ddim {
         &self.schedule
     }
 
+    /// The `n_d` descending inference timesteps (the configured spacing).
+    pub fn timesteps(&self, n_denoise_steps: usize) -> Result<Vec<i64>, NoiseError> {
+        self.config.timestep_spacing.timesteps(
+            self.config.num_train_timesteps,
+            n_denoise_steps,
+            self.config.steps_offset,
+        )
+    }
+
+    /// The timestep a step from `t` of an `n_d`-step process lands on
+    /// (negative: past the end, where ᾱ is `final_alpha_cumprod`).
+    ///
+    /// Leading spacing: `t - K // n_d`, diffusers' formula, for any `t` in
+    /// `[0, K)`. Trailing and linspace: the next value of `timesteps(n_d)`
+    /// (`-1` after the last), and `t` must be one of them. diffusers 0.42.1
+    /// uses `t - K // n_d` for every spacing, which lands between the
+    /// process's timesteps whenever they are not `K // n_d` apart (trailing
+    /// with n_d not dividing K, linspace with 1 < n_d < K) and never reaches
+    /// ᾱ = 1 there; this crate follows the list instead (the two agree
+    /// wherever the spacing is uniform).
+    pub fn previous_timestep(&self, t: i64, n_denoise_steps: usize) -> Result<i64, NoiseError> {
+        let k = self.config.num_train_timesteps;
+        check_step_count(k, n_denoise_steps)?;
+        self.schedule.check_timestep(t)?;
+        match self.config.timestep_spacing {
+            TimestepSpacing::Leading => Ok(t - (k / n_denoise_steps) as i64),
+            spacing => next_in_list(&self.timesteps(n_denoise_steps)?, t, "DDIM", spacing),
+        }
+    }
+
     /// One reverse step; also returns the (clipped) predicted x₀.
     pub fn step_with_x0(
         &self,
@@ -123,9 +157,7 @@ impl Ddim {
         n_denoise_steps: usize,
         variance_noise: Option<&Tensor>,
     ) -> Result<(Tensor, Tensor), NoiseError> {
-        let k = self.config.num_train_timesteps;
-        check_step_count(k, n_denoise_steps)?;
-        self.schedule.check_timestep(timestep)?;
+        let prev_timestep = self.previous_timestep(timestep, n_denoise_steps)?;
         check_step_inputs(model_output, timestep, sample, variance_noise)?;
         let eta = self.config.eta as f32;
         let noise = if eta > 0.0 {
@@ -134,8 +166,7 @@ impl Ddim {
             None
         };
 
-        // 1. previous step value
-        let prev_timestep = timestep - (k / n_denoise_steps) as i64;
+        // 1. previous step value: `prev_timestep` above
         // 2. alphas, betas
         let alpha_prod_t = self.schedule.ac(timestep);
         let alpha_prod_t_prev = if prev_timestep >= 0 {
@@ -211,11 +242,7 @@ impl NoiseScheduler for Ddim {
     }
 
     fn timesteps(&self, n_denoise_steps: usize) -> vadf_api::Result<Vec<i64>> {
-        Ok(leading_timesteps(
-            self.config.num_train_timesteps,
-            n_denoise_steps,
-            self.config.steps_offset,
-        )?)
+        Ok(Ddim::timesteps(self, n_denoise_steps)?)
     }
 
     fn step(

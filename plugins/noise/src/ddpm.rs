@@ -3,8 +3,8 @@ use serde::{Deserialize, Serialize};
 use tch::Tensor;
 use vadf_api::{NoiseScheduler, PredictionType};
 
-use crate::schedule::{check_step_count, check_step_inputs, leading_timesteps, pow_half};
-use crate::{BetaSchedule, NoiseError, Schedule};
+use crate::schedule::{check_step_inputs, next_in_list, offset_needs_leading, pow_half};
+use crate::{BetaSchedule, NoiseError, Schedule, TimestepSpacing};
 
 /// The variance of the added noise.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -37,8 +37,10 @@ pub struct DdpmConfig {
     pub clip_sample_range: f64,
     /// What the model predicts.
     pub prediction_type: PredictionType,
-    /// Added to every inference timestep.
+    /// Added to every inference timestep (leading spacing only).
     pub steps_offset: usize,
+    /// How the inference timesteps are spread.
+    pub timestep_spacing: TimestepSpacing,
 }
 
 impl Default for DdpmConfig {
@@ -53,6 +55,7 @@ impl Default for DdpmConfig {
             clip_sample_range: 1.0,
             prediction_type: PredictionType::Epsilon,
             steps_offset: 0,
+            timestep_spacing: TimestepSpacing::Leading,
         }
     }
 }
@@ -62,6 +65,7 @@ pub(crate) fn check_common(
     k: usize,
     clip_sample_range: f64,
     steps_offset: usize,
+    timestep_spacing: TimestepSpacing,
 ) -> Result<(), NoiseError> {
     if !(1..=100_000).contains(&k) {
         return Err(NoiseError::Config {
@@ -81,6 +85,9 @@ pub(crate) fn check_common(
             message: format!("{steps_offset} must be below num_train_timesteps = {k}"),
         });
     }
+    if steps_offset != 0 && timestep_spacing != TimestepSpacing::Leading {
+        return Err(offset_needs_leading(timestep_spacing, steps_offset));
+    }
     Ok(())
 }
 
@@ -91,6 +98,7 @@ impl DdpmConfig {
             self.num_train_timesteps,
             self.clip_sample_range,
             self.steps_offset,
+            self.timestep_spacing,
         )?;
         Schedule::new(
             self.num_train_timesteps,
@@ -132,25 +140,22 @@ impl Ddpm {
         &self.schedule
     }
 
+    /// The `n_d` descending inference timesteps (the configured spacing).
+    pub fn timesteps(&self, n_denoise_steps: usize) -> Result<Vec<i64>, NoiseError> {
+        self.config.timestep_spacing.timesteps(
+            self.config.num_train_timesteps,
+            n_denoise_steps,
+            self.config.steps_offset,
+        )
+    }
+
     /// The timestep after `t` in an `n_d`-step process (`-1` after the last),
-    /// as diffusers' `previous_timestep`: `t` must be one of the process's timesteps.
+    /// as diffusers' `previous_timestep`: the next value of `timesteps(n_d)`;
+    /// `t` must be one of them.
     pub fn previous_timestep(&self, t: i64, n_denoise_steps: usize) -> Result<i64, NoiseError> {
-        let k = self.config.num_train_timesteps;
-        check_step_count(k, n_denoise_steps)?;
+        let ts = self.timesteps(n_denoise_steps)?;
         self.schedule.check_timestep(t)?;
-        let ratio = (k / n_denoise_steps) as i64;
-        let rel = t - self.config.steps_offset as i64;
-        if rel < 0 || rel % ratio != 0 || rel / ratio >= n_denoise_steps as i64 {
-            return Err(NoiseError::Timestep {
-                timestep: t,
-                message: format!(
-                    "not one of the {n_denoise_steps}-step DDPM timesteps (multiples of {ratio} plus \
-                     steps_offset {}); use the values `timesteps({n_denoise_steps})` returns",
-                    self.config.steps_offset
-                ),
-            });
-        }
-        Ok(if rel == 0 { -1 } else { t - ratio })
+        next_in_list(&ts, t, "DDPM", self.config.timestep_spacing)
     }
 
     /// One reverse step; also returns the (clipped) predicted x₀.
@@ -243,11 +248,7 @@ impl NoiseScheduler for Ddpm {
     }
 
     fn timesteps(&self, n_denoise_steps: usize) -> vadf_api::Result<Vec<i64>> {
-        Ok(leading_timesteps(
-            self.config.num_train_timesteps,
-            n_denoise_steps,
-            self.config.steps_offset,
-        )?)
+        Ok(Ddpm::timesteps(self, n_denoise_steps)?)
     }
 
     fn step(

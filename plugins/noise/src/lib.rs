@@ -1,8 +1,9 @@
 //! # vadf-noise
 //!
 //! DDPM and DDIM implementations of [`vadf_api::NoiseScheduler`], equivalent
-//! to diffusers' `DDPMScheduler` and `DDIMScheduler` (timestep spacing
-//! "leading") for the options Diffusion Policy and DP3 use. Unlike diffusers
+//! to diffusers' `DDPMScheduler` and `DDIMScheduler` for the options
+//! Diffusion Policy and DP3 use, with diffusers' three timestep spacings
+//! ("leading", the default, "trailing" and "linspace"; see [`TimestepSpacing`]). Unlike diffusers
 //! there is no `set_timesteps` state: `timesteps(n_d)` and `step(.., n_d, ..)`
 //! take the step count on every call, because HVTS changes it every chunk.
 //!
@@ -17,7 +18,7 @@ mod schedule;
 pub use ddim::{Ddim, DdimConfig};
 pub use ddpm::{Ddpm, DdpmConfig, VarianceType};
 pub use error::NoiseError;
-pub use schedule::{BetaSchedule, Schedule};
+pub use schedule::{BetaSchedule, Schedule, TimestepSpacing};
 
 use vadf_api::{BuildContext, NoiseScheduler, Result};
 
@@ -57,7 +58,7 @@ fn build_ddim(
 vadf_api::inventory::submit! {
     vadf_api::PluginEntry {
         name: "ddpm",
-        description: "DDPM ancestral sampling (diffusers DDPMScheduler, leading spacing); needs variance noise",
+        description: "DDPM ancestral sampling (diffusers DDPMScheduler, leading/trailing/linspace spacing); needs variance noise",
         validate: validate_ddpm,
         build: vadf_api::Constructor::NoiseScheduler(build_ddpm),
     }
@@ -66,7 +67,7 @@ vadf_api::inventory::submit! {
 vadf_api::inventory::submit! {
     vadf_api::PluginEntry {
         name: "ddim",
-        description: "DDIM sampling (diffusers DDIMScheduler, leading spacing); deterministic at eta = 0",
+        description: "DDIM sampling (diffusers DDIMScheduler, leading/trailing/linspace spacing); deterministic at eta = 0",
         validate: validate_ddim,
         build: vadf_api::Constructor::NoiseScheduler(build_ddim),
     }

@@ -219,13 +219,77 @@ pub(crate) fn pow_f32(x: f32, e: f64) -> Result<f32, NoiseError> {
         .f_double_value(&[])? as f32)
 }
 
+/// How the N_d inference timesteps are spread over `[0, K)`, as diffusers'
+/// `timestep_spacing` (Table 2 of Lin et al. 2023, "Common Diffusion Noise
+/// Schedules and Sample Steps are Flawed").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum TimestepSpacing {
+    /// `arange(0, N_d) * (K // N_d)`, reversed, `+ steps_offset`: starts at
+    /// `(N_d - 1) * (K // N_d)`, which is far below `K - 1` when N_d does not
+    /// divide K (N_d = 37, K = 100 starts at 72). Diffusion Policy's and
+    /// diffusers' default.
+    #[default]
+    Leading,
+    /// `round(arange(K, 0, -K / N_d)) - 1`: always starts at `K - 1`. Exactly
+    /// N_d values (diffusers 0.42.1 returns N_d + 1, the last one `-1`, for
+    /// some N_d through float rounding in `arange`, e.g. K = 100 and
+    /// N_d ∈ {29, 31, 58, 62, 97}; those are cut to the first N_d).
+    Trailing,
+    /// `round(linspace(0, K - 1, N_d))`, reversed: starts at `K - 1`, ends at 0.
+    Linspace,
+}
+
+impl TimestepSpacing {
+    /// The name used in configs.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TimestepSpacing::Leading => "leading",
+            TimestepSpacing::Trailing => "trailing",
+            TimestepSpacing::Linspace => "linspace",
+        }
+    }
+
+    /// The N_d descending inference timesteps of a `k`-step schedule.
+    ///
+    /// `steps_offset` shifts leading spacing only; with the other spacings
+    /// it must be 0 (diffusers silently ignores it there).
+    pub fn timesteps(
+        self,
+        k: usize,
+        n_denoise_steps: usize,
+        steps_offset: usize,
+    ) -> Result<Vec<i64>, NoiseError> {
+        check_step_count(k, n_denoise_steps)?;
+        match self {
+            TimestepSpacing::Leading => leading_timesteps(k, n_denoise_steps, steps_offset),
+            TimestepSpacing::Trailing | TimestepSpacing::Linspace if steps_offset != 0 => {
+                Err(offset_needs_leading(self, steps_offset))
+            }
+            TimestepSpacing::Trailing => Ok(trailing_timesteps(k, n_denoise_steps)),
+            TimestepSpacing::Linspace => Ok(linspace_timesteps(k, n_denoise_steps)),
+        }
+    }
+}
+
+/// The error for `steps_offset > 0` with a spacing other than leading.
+pub(crate) fn offset_needs_leading(spacing: TimestepSpacing, steps_offset: usize) -> NoiseError {
+    NoiseError::Config {
+        key: "steps_offset",
+        message: format!(
+            "steps_offset = {steps_offset} only shifts \"leading\" timestep spacing; with \"{}\" \
+             spacing (which diffusers computes without it) set steps_offset = 0",
+            spacing.as_str()
+        ),
+    }
+}
+
 /// diffusers' "leading" spacing: `arange(0, n) * (K // n)`, reversed, plus the offset.
-pub(crate) fn leading_timesteps(
+fn leading_timesteps(
     k: usize,
     n_denoise_steps: usize,
     steps_offset: usize,
 ) -> Result<Vec<i64>, NoiseError> {
-    check_step_count(k, n_denoise_steps)?;
     let ratio = (k / n_denoise_steps) as i64;
     let ts: Vec<i64> = (0..n_denoise_steps as i64)
         .rev()
@@ -242,6 +306,84 @@ pub(crate) fn leading_timesteps(
         });
     }
     Ok(ts)
+}
+
+/// diffusers' "trailing" spacing, `np.round(np.arange(K, 0, -K / n)) - 1`,
+/// cut to its first `n` values. numpy's `arange` fills element `i >= 2` as
+/// `start + i * delta` with `delta = (start + step) - start`; that is
+/// reproduced exactly, rounding half to even as `np.round` does.
+fn trailing_timesteps(k: usize, n: usize) -> Vec<i64> {
+    let start = k as f64;
+    let step = -(k as f64 / n as f64);
+    let second = start + step;
+    let delta = second - start;
+    (0..n)
+        .map(|i| {
+            let v = match i {
+                0 => start,
+                1 => second,
+                _ => start + i as f64 * delta,
+            };
+            v.round_ties_even() as i64 - 1
+        })
+        .collect()
+}
+
+/// diffusers' "linspace" spacing, `np.linspace(0, K - 1, n).round()[::-1]`:
+/// numpy computes `i * ((K - 1) / (n - 1))` and sets the last value to `K - 1`.
+fn linspace_timesteps(k: usize, n: usize) -> Vec<i64> {
+    let stop = (k - 1) as f64;
+    let mut ts: Vec<i64> = if n == 1 {
+        vec![0]
+    } else {
+        let step = stop / (n - 1) as f64;
+        (0..n)
+            .map(|i| {
+                let v = if i == n - 1 { stop } else { i as f64 * step };
+                v.round_ties_even() as i64
+            })
+            .collect()
+    };
+    ts.reverse();
+    ts
+}
+
+/// The timestep after `t` in `timesteps` (`-1` after the last), or an error
+/// when `t` is not one of them.
+pub(crate) fn next_in_list(
+    timesteps: &[i64],
+    t: i64,
+    what: &str,
+    spacing: TimestepSpacing,
+) -> Result<i64, NoiseError> {
+    match timesteps.iter().position(|&s| s == t) {
+        Some(i) => Ok(timesteps.get(i + 1).copied().unwrap_or(-1)),
+        None => Err(NoiseError::Timestep {
+            timestep: t,
+            message: format!(
+                "not one of the {}-step {what} timesteps ({} spacing: {}); use the values \
+                 `timesteps({})` returns",
+                timesteps.len(),
+                spacing.as_str(),
+                abbreviate(timesteps),
+                timesteps.len()
+            ),
+        }),
+    }
+}
+
+fn abbreviate(ts: &[i64]) -> String {
+    if ts.len() <= 6 {
+        format!("{ts:?}")
+    } else {
+        format!(
+            "[{}, {}, {}, ..., {}]",
+            ts[0],
+            ts[1],
+            ts[2],
+            ts[ts.len() - 1]
+        )
+    }
 }
 
 /// `1 <= n_d <= K`.
@@ -336,17 +478,77 @@ mod tests {
         assert_eq!(leading_timesteps(100, 1, 0).unwrap(), vec![0]);
         assert_eq!(leading_timesteps(100, 4, 1).unwrap(), vec![76, 51, 26, 1]);
         assert!(matches!(
-            leading_timesteps(100, 0, 0),
+            TimestepSpacing::Leading.timesteps(100, 0, 0),
             Err(NoiseError::StepCount { .. })
         ));
         assert!(matches!(
-            leading_timesteps(100, 101, 0),
+            TimestepSpacing::Leading.timesteps(100, 101, 0),
             Err(NoiseError::StepCount { .. })
         ));
         assert!(matches!(
             leading_timesteps(100, 100, 1),
             Err(NoiseError::Config { .. })
         ));
+    }
+
+    #[test]
+    fn trailing_spacing_starts_at_k_minus_one_with_exactly_n_distinct_steps() {
+        assert_eq!(
+            TimestepSpacing::Trailing.timesteps(100, 10, 0).unwrap(),
+            vec![99, 89, 79, 69, 59, 49, 39, 29, 19, 9]
+        );
+        assert_eq!(
+            TimestepSpacing::Trailing.timesteps(100, 1, 0).unwrap(),
+            vec![99]
+        );
+        assert_eq!(
+            TimestepSpacing::Trailing.timesteps(100, 3, 0).unwrap(),
+            vec![99, 66, 32]
+        );
+        // diffusers 0.42.1 returns n + 1 values, the last -1, for these
+        for k in [10usize, 100, 1000] {
+            for n in 1..=k {
+                let t = TimestepSpacing::Trailing.timesteps(k, n, 0).unwrap();
+                assert_eq!(t.len(), n, "K = {k}, n = {n}");
+                assert_eq!(t[0], k as i64 - 1, "K = {k}, n = {n}");
+                assert!(t.windows(2).all(|w| w[1] < w[0]), "K = {k}, n = {n}: {t:?}");
+                assert!(*t.last().unwrap() >= 0, "K = {k}, n = {n}: {t:?}");
+            }
+        }
+        assert_eq!(
+            TimestepSpacing::Trailing
+                .timesteps(100, 29, 0)
+                .unwrap()
+                .len(),
+            29
+        );
+    }
+
+    #[test]
+    fn linspace_spacing_spans_zero_to_k_minus_one() {
+        assert_eq!(
+            TimestepSpacing::Linspace.timesteps(100, 4, 0).unwrap(),
+            vec![99, 66, 33, 0]
+        );
+        assert_eq!(
+            TimestepSpacing::Linspace.timesteps(100, 1, 0).unwrap(),
+            vec![0]
+        );
+        for n in 2..=100 {
+            let t = TimestepSpacing::Linspace.timesteps(100, n, 0).unwrap();
+            assert_eq!((t.len(), t[0], t[n - 1]), (n, 99, 0), "n = {n}");
+            assert!(t.windows(2).all(|w| w[1] < w[0]), "n = {n}: {t:?}");
+        }
+    }
+
+    #[test]
+    fn steps_offset_needs_leading_spacing() {
+        for s in [TimestepSpacing::Trailing, TimestepSpacing::Linspace] {
+            let e = s.timesteps(100, 10, 1).unwrap_err().to_string();
+            assert!(e.contains("steps_offset = 1 only shifts"), "{e}");
+            assert!(s.timesteps(100, 0, 0).is_err());
+            assert!(s.timesteps(100, 101, 0).is_err());
+        }
     }
 
     #[test]
