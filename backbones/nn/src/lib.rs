@@ -23,5 +23,7 @@ pub use layers::{
     conv1d, conv_transpose1d, linear, ConditionalResidualBlock1D, Conv1dBlock, Downsample1d,
     SinusoidalPosEmb, Upsample1d,
 };
-pub use load::{count_parameters, load_dp_state_dict, strip_prefix, LoadReport};
+pub use load::{
+    count_parameters, lerobot_to_dp_name, load_dp_state_dict, strip_prefix, LoadReport,
+};
 pub use unet::{ConditionalUnet1D, UnetConfig};

@@ -89,3 +89,86 @@ pub fn strip_prefix(tensors: Vec<(String, Tensor)>, prefix: &str) -> Vec<(String
 pub fn count_parameters(vs: &VarStore) -> usize {
     vs.variables().values().map(|t| t.numel()).sum()
 }
+
+/// The DP `ConditionalUnet1D` name of a LeRobot `DiffusionConditionalUnet1d`
+/// parameter (names relative to the U-Net, e.g. without LeRobot's
+/// `diffusion.unet.` prefix), or `None` for a name that is not a U-Net
+/// parameter. LeRobot (lerobot/common/policies/diffusion/modeling_diffusion.py)
+/// computes the same function but names
+///
+/// - the residual block's two `Conv1dBlock`s `conv1` / `conv2` (DP: `blocks.0` / `blocks.1`);
+/// - the down / up sampling convs as bare `Conv1d` / `ConvTranspose1d`
+///   (`down_modules.{i}.2.weight`; DP wraps them: `down_modules.{i}.2.conv.weight`).
+///
+/// Every other name (`diffusion_step_encoder.*`, `cond_encoder.1.*`,
+/// `residual_conv.*`, `final_conv.*`) is the same in both.
+pub fn lerobot_to_dp_name(name: &str) -> Option<String> {
+    let parts: Vec<&str> = name.split('.').collect();
+    let top = *parts.first()?;
+    let known = [
+        "diffusion_step_encoder",
+        "down_modules",
+        "mid_modules",
+        "up_modules",
+        "final_conv",
+    ];
+    if !known.contains(&top) {
+        return None;
+    }
+    let mut out: Vec<String> = Vec::with_capacity(parts.len() + 1);
+    for (i, p) in parts.iter().enumerate() {
+        match *p {
+            "conv1" => out.extend(["blocks".to_string(), "0".to_string()]),
+            "conv2" => out.extend(["blocks".to_string(), "1".to_string()]),
+            _ => out.push(p.to_string()),
+        }
+        // `down_modules.{i}.2.{weight,bias}` / `up_modules.{i}.2.*`: insert `conv`
+        if (top == "down_modules" || top == "up_modules") && i == 2 && *p == "2" && parts.len() == 4
+        {
+            out.push("conv".to_string());
+        }
+    }
+    Some(out.join("."))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::lerobot_to_dp_name as m;
+
+    #[test]
+    fn lerobot_names_map_to_dp_names() {
+        assert_eq!(
+            m("down_modules.0.0.conv1.block.0.weight").unwrap(),
+            "down_modules.0.0.blocks.0.block.0.weight"
+        );
+        assert_eq!(
+            m("up_modules.1.1.conv2.block.1.bias").unwrap(),
+            "up_modules.1.1.blocks.1.block.1.bias"
+        );
+        assert_eq!(
+            m("down_modules.1.2.weight").unwrap(),
+            "down_modules.1.2.conv.weight"
+        );
+        assert_eq!(
+            m("up_modules.0.2.bias").unwrap(),
+            "up_modules.0.2.conv.bias"
+        );
+        assert_eq!(
+            m("mid_modules.0.cond_encoder.1.weight").unwrap(),
+            "mid_modules.0.cond_encoder.1.weight"
+        );
+        assert_eq!(
+            m("down_modules.0.0.residual_conv.weight").unwrap(),
+            "down_modules.0.0.residual_conv.weight"
+        );
+        assert_eq!(
+            m("final_conv.0.block.0.weight").unwrap(),
+            "final_conv.0.block.0.weight"
+        );
+        assert_eq!(
+            m("diffusion_step_encoder.3.bias").unwrap(),
+            "diffusion_step_encoder.3.bias"
+        );
+        assert_eq!(m("rgb_encoder.backbone.0.weight"), None);
+    }
+}
