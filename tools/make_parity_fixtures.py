@@ -7,6 +7,10 @@
   (a') noise_spacing.safetensors / .json: "trailing" and "linspace" timestep
       spacing: diffusers' raw timestep lists for every N_d (K = 100) and some
       (K = 1000), and reverse trajectories as in (a).
+  (c) ../import/: a tiny DP policy state_dict (`model.*`, `normalizer.*`) and
+      the same network as a LeRobot checkpoint dir (config.json +
+      model.safetensors, LeRobot's parameter names and normaliser buffers),
+      with inputs and PyTorch's outputs, for `vadf import` (tests/import.rs).
   (b) unet_<case>.safetensors: a tiny ConditionalUnet1D (Diffusion Policy's
       module, transcribed below since DP has no PyPI package) with fixed seeds:
       weights under DP's state_dict names, inputs and expected outputs.
@@ -15,6 +19,7 @@ Needs the venv's torch plus the pinned packages of scripts/requirements-tools.tx
     $VADF_VENV/bin/pip install -r scripts/requirements-tools.txt
     python3 tools/make_parity_fixtures.py            # everything
     python3 tools/make_parity_fixtures.py spacing    # only (a')
+    python3 tools/make_parity_fixtures.py import     # only (c)
 The Rust tests (plugins/noise/tests/parity.rs, backbones/nn/tests/parity.rs)
 read these files; rerun this script only when the cases change.
 """
@@ -316,12 +321,128 @@ def unet_fixtures():
     print("Push-T DP-C parameters:", sum(p.numel() for p in full.parameters()))
 
 
+# --------------------------------------------------------------------------
+# (c) import fixtures
+# --------------------------------------------------------------------------
+IMPORT_DIR = os.path.join(ROOT, "tests", "fixtures", "import")
+IMPORT_NET = dict(input_dim=2, global_cond_dim=6, diffusion_step_embed_dim=8, down_dims=[8, 16],
+                  kernel_size=5, n_groups=4, cond_predict_scale=True)
+IMPORT_DIMS = dict(state_dim=3, action_dim=2, horizon=8, n_obs_steps=2, n_action_steps=4)
+
+
+def dp_to_lerobot_name(name):
+    """Inverse of vadf_nn::lerobot_to_dp_name: DP's names as LeRobot's
+    DiffusionConditionalUnet1d spells them (conv1/conv2 for blocks.0/blocks.1,
+    bare sampling convs)."""
+    parts = name.split(".")
+    out = []
+    i = 0
+    while i < len(parts):
+        if parts[i] == "blocks" and i + 1 < len(parts) and parts[i + 1] in ("0", "1"):
+            out.append("conv1" if parts[i + 1] == "0" else "conv2")
+            i += 2
+            continue
+        if parts[0] in ("down_modules", "up_modules") and i == 3 and parts[2] == "2" and parts[3] == "conv":
+            i += 1
+            continue
+        out.append(parts[i])
+        i += 1
+    return ".".join(out)
+
+
+def dp_limits(x):
+    """DP's _fit, mode "limits", fit_offset=True, range_eps=1e-4."""
+    lo, hi = x.min(dim=0).values, x.max(dim=0).values
+    rng = hi - lo
+    ignore = rng < 1e-4
+    rng[ignore] = 2.0
+    scale = 2.0 / rng
+    offset = -1.0 - scale * lo
+    offset[ignore] = 0.0 - lo[ignore]
+    return scale, offset, lo, hi
+
+
+def import_fixtures():
+    os.makedirs(os.path.join(IMPORT_DIR, "lerobot"), exist_ok=True)
+    torch.manual_seed(3)
+    net = ConditionalUnet1D(**IMPORT_NET)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    net.eval()
+    d = IMPORT_DIMS
+    g = torch.Generator().manual_seed(4)
+    raw_obs = torch.randn((500, d["state_dim"]), generator=g) * torch.tensor([3.0, 0.5, 10.0]) + 2.0
+    raw_act = torch.rand((500, d["action_dim"]), generator=g) * 512.0
+    o_scale, o_offset, o_min, o_max = dp_limits(raw_obs)
+    a_scale, a_offset, a_min, a_max = dp_limits(raw_act)
+    b = 3
+    obs = torch.randn((b, d["n_obs_steps"], d["state_dim"]), generator=g)  # normalised
+    sample = torch.randn((b, d["horizon"], d["action_dim"]), generator=g)
+    timestep = torch.tensor([0, 42, 99], dtype=torch.int64)
+    with torch.no_grad():
+        out = net(sample, timestep, global_cond=obs.reshape(b, -1))
+    sd = net.state_dict()
+
+    # DP policy state_dict: model.*, normalizer.params_dict.{obs,action}.*
+    dp = {f"model.{k}": v for k, v in sd.items()}
+    for key, (sc, of, lo, hi, x) in dict(obs=(o_scale, o_offset, o_min, o_max, raw_obs),
+                                          action=(a_scale, a_offset, a_min, a_max, raw_act)).items():
+        base = f"normalizer.params_dict.{key}"
+        dp[f"{base}.scale"] = sc
+        dp[f"{base}.offset"] = of
+        dp[f"{base}.input_stats.min"] = lo
+        dp[f"{base}.input_stats.max"] = hi
+        dp[f"{base}.input_stats.mean"] = x.mean(dim=0)
+        dp[f"{base}.input_stats.std"] = x.std(dim=0)
+    save_file({k: v.contiguous() for k, v in dp.items()}, os.path.join(IMPORT_DIR, "dp_policy.safetensors"))
+
+    # LeRobot: diffusion.unet.* plus Normalize / Unnormalize buffers (min_max)
+    lr = {f"diffusion.unet.{dp_to_lerobot_name(k)}": v for k, v in sd.items()}
+    lr["normalize_inputs.buffer_observation_state.min"] = o_min
+    lr["normalize_inputs.buffer_observation_state.max"] = o_max
+    for m in ["normalize_targets", "unnormalize_outputs"]:
+        lr[f"{m}.buffer_action.min"] = a_min.clone()
+        lr[f"{m}.buffer_action.max"] = a_max.clone()
+    save_file({k: v.contiguous() for k, v in lr.items()},
+              os.path.join(IMPORT_DIR, "lerobot", "model.safetensors"))
+    lr_cfg = dict(type="diffusion", n_obs_steps=d["n_obs_steps"], horizon=d["horizon"],
+                  n_action_steps=d["n_action_steps"],
+                  input_features={"observation.state": dict(type="STATE", shape=[d["state_dim"]])},
+                  output_features={"action": dict(type="ACTION", shape=[d["action_dim"]])},
+                  normalization_mapping=dict(STATE="MIN_MAX", ACTION="MIN_MAX"),
+                  down_dims=IMPORT_NET["down_dims"], kernel_size=IMPORT_NET["kernel_size"],
+                  n_groups=IMPORT_NET["n_groups"],
+                  diffusion_step_embed_dim=IMPORT_NET["diffusion_step_embed_dim"],
+                  use_film_scale_modulation=IMPORT_NET["cond_predict_scale"],
+                  noise_scheduler_type="DDPM", num_train_timesteps=100, beta_schedule="squaredcos_cap_v2",
+                  beta_start=0.0001, beta_end=0.02, prediction_type="epsilon", clip_sample=True,
+                  clip_sample_range=1.0)
+    with open(os.path.join(IMPORT_DIR, "lerobot", "config.json"), "w") as f:
+        json.dump(lr_cfg, f, indent=1)
+        f.write("\n")
+
+    # inputs for `vadf inspect forward` and the expected outputs / normalisers
+    lr_scale = lambda lo, hi: 2.0 / (hi - lo + 1e-8)  # noqa: E731
+    expected = dict(sample=sample, timestep=timestep, obs=obs, output=out.contiguous(),
+                    dp_obs_scale=o_scale, dp_obs_offset=o_offset,
+                    dp_action_scale=a_scale, dp_action_offset=a_offset,
+                    lerobot_obs_scale=lr_scale(o_min, o_max),
+                    lerobot_obs_offset=-lr_scale(o_min, o_max) * o_min - 1.0,
+                    lerobot_action_scale=lr_scale(a_min, a_max),
+                    lerobot_action_offset=-lr_scale(a_min, a_max) * a_min - 1.0)
+    save_file({k: v.contiguous() for k, v in expected.items()}, os.path.join(IMPORT_DIR, "expected.safetensors"))
+    print("import fixtures:", len(sd), "U-Net tensors,", sum(v.numel() for v in sd.values()), "parameters")
+
+
 if __name__ == "__main__":
     os.makedirs(OUT, exist_ok=True)
-    parts = sys.argv[1:] or ["schedulers", "spacing", "unet"]
+    parts = sys.argv[1:] or ["schedulers", "spacing", "unet", "import"]
     if "schedulers" in parts:
         scheduler_fixtures()
     if "spacing" in parts:
         spacing_fixtures()
     if "unet" in parts:
         unet_fixtures()
+    if "import" in parts:
+        import_fixtures()
