@@ -4,25 +4,35 @@
   (a) noise_schedulers.safetensors: diffusers' DDPMScheduler / DDIMScheduler
       reverse trajectories from given model outputs and noise, every
       intermediate sample recorded, plus add_noise and the beta/alpha tables.
+  (a') noise_spacing.safetensors / .json: "trailing" and "linspace" timestep
+      spacing: diffusers' raw timestep lists for every N_d (K = 100) and some
+      (K = 1000), and reverse trajectories as in (a).
+  (c) ../import/: a tiny DP policy state_dict (`model.*`, `normalizer.*`) and
+      the same network as a LeRobot checkpoint dir (config.json +
+      model.safetensors, LeRobot's parameter names and normaliser buffers),
+      with inputs and PyTorch's outputs, for `vadf import` (tests/import.rs).
   (b) unet_<case>.safetensors: a tiny ConditionalUnet1D (Diffusion Policy's
       module, transcribed below since DP has no PyPI package) with fixed seeds:
       weights under DP's state_dict names, inputs and expected outputs.
 
 Needs the venv's torch plus the pinned packages of scripts/requirements-tools.txt:
     $VADF_VENV/bin/pip install -r scripts/requirements-tools.txt
-    python3 tools/make_parity_fixtures.py
+    python3 tools/make_parity_fixtures.py            # everything
+    python3 tools/make_parity_fixtures.py spacing    # only (a')
+    python3 tools/make_parity_fixtures.py import     # only (c)
 The Rust tests (plugins/noise/tests/parity.rs, backbones/nn/tests/parity.rs)
 read these files; rerun this script only when the cases change.
 """
 import json
-import math
 import os
-from typing import Union
+import sys
 
 import torch
-import torch.nn as nn
 from diffusers import DDIMScheduler, DDPMScheduler
 from safetensors.torch import save_file
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from dp_reference import ConditionalUnet1D  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(ROOT, "tests", "fixtures", "parity")
@@ -43,6 +53,7 @@ def make_scheduler(kind, cfg):
         clip_sample_range=cfg.get("clip_sample_range", 1.0),
         prediction_type=cfg["prediction_type"],
         steps_offset=cfg.get("steps_offset", 0),
+        timestep_spacing=cfg.get("timestep_spacing", "leading"),
     )
     if kind == "ddpm":
         return DDPMScheduler(variance_type=cfg.get("variance_type", "fixed_small"), **common)
@@ -150,186 +161,119 @@ def scheduler_fixtures():
 
 
 # --------------------------------------------------------------------------
-# (b) ConditionalUnet1D, transcribed from Diffusion Policy
-#     diffusion_policy/model/diffusion/{positional_embedding,conv1d_components,
-#     conditional_unet1d}.py (einops replaced by the equivalent reshapes)
+# (a') trailing / linspace spacing
 # --------------------------------------------------------------------------
-class SinusoidalPosEmb(nn.Module):
-    def __init__(self, dim):
-        super().__init__()
-        self.dim = dim
+class _ForcedRatio:
+    """Stands in for DDIMScheduler.num_inference_steps inside one step() call.
 
-    def forward(self, x):
-        device = x.device
-        half_dim = self.dim // 2
-        emb = math.log(10000) / (half_dim - 1)
-        emb = torch.exp(torch.arange(half_dim, device=device) * -emb)
-        emb = x[:, None] * emb[None, :]
-        emb = torch.cat((emb.sin(), emb.cos()), dim=-1)
-        return emb
+    DDIMScheduler.step computes `prev_timestep = timestep -
+    num_train_timesteps // self.num_inference_steps` whatever the spacing, so
+    with trailing / linspace spacing it lands between the process's
+    timesteps. vadf-noise steps to the next timestep of the list instead;
+    this object makes `K // num_inference_steps` equal `t - next`, so the
+    fixture is diffusers' own step arithmetic on the intended transition.
+    """
 
+    def __init__(self, d):
+        self.d = d
 
-class Downsample1d(nn.Module):
-    def __init__(self, dim):
-        super().__init__()
-        self.conv = nn.Conv1d(dim, dim, 3, 2, 1)
-
-    def forward(self, x):
-        return self.conv(x)
+    def __rfloordiv__(self, other):
+        return self.d
 
 
-class Upsample1d(nn.Module):
-    def __init__(self, dim):
-        super().__init__()
-        self.conv = nn.ConvTranspose1d(dim, dim, 4, 2, 1)
-
-    def forward(self, x):
-        return self.conv(x)
-
-
-class Conv1dBlock(nn.Module):
-    def __init__(self, inp_channels, out_channels, kernel_size, n_groups=8):
-        super().__init__()
-        self.block = nn.Sequential(
-            nn.Conv1d(inp_channels, out_channels, kernel_size, padding=kernel_size // 2),
-            nn.GroupNorm(n_groups, out_channels),
-            nn.Mish(),
-        )
-
-    def forward(self, x):
-        return self.block(x)
+def intended_timesteps(sched, n_d):
+    """diffusers' list, cut to n_d values (0.42.1's trailing spacing returns
+    n_d + 1 values, the last -1, for some n_d)."""
+    sched.set_timesteps(n_d)
+    ts = [int(t) for t in sched.timesteps]
+    return ts[:n_d], len(ts) == n_d
 
 
-class Rearrange(nn.Module):
-    """einops' Rearrange('batch t -> batch t 1')."""
-
-    def forward(self, x):
-        return x.unsqueeze(-1)
-
-
-class ConditionalResidualBlock1D(nn.Module):
-    def __init__(self, in_channels, out_channels, cond_dim, kernel_size=3, n_groups=8,
-                 cond_predict_scale=False):
-        super().__init__()
-        self.blocks = nn.ModuleList([
-            Conv1dBlock(in_channels, out_channels, kernel_size, n_groups=n_groups),
-            Conv1dBlock(out_channels, out_channels, kernel_size, n_groups=n_groups),
-        ])
-        cond_channels = out_channels
-        if cond_predict_scale:
-            cond_channels = out_channels * 2
-        self.cond_predict_scale = cond_predict_scale
-        self.out_channels = out_channels
-        self.cond_encoder = nn.Sequential(
-            nn.Mish(),
-            nn.Linear(cond_dim, cond_channels),
-            Rearrange(),
-        )
-        self.residual_conv = nn.Conv1d(in_channels, out_channels, 1) \
-            if in_channels != out_channels else nn.Identity()
-
-    def forward(self, x, cond):
-        out = self.blocks[0](x)
-        embed = self.cond_encoder(cond)
-        if self.cond_predict_scale:
-            embed = embed.reshape(embed.shape[0], 2, self.out_channels, 1)
-            scale = embed[:, 0, ...]
-            bias = embed[:, 1, ...]
-            out = scale * out + bias
+def spacing_trajectory(kind, cfg, n_d, seed):
+    sched = make_scheduler(kind, cfg)
+    ts, diffusers_list_ok = intended_timesteps(sched, n_d)
+    k = sched.config.num_train_timesteps
+    if kind == "ddpm":
+        # DDPM's previous_timestep follows the list; a cut list goes in as
+        # custom timesteps (same arithmetic, same previous-timestep rule)
+        source = "diffusers"
+        if not diffusers_list_ok:
+            sched.set_timesteps(timesteps=ts)
+            source = "diffusers, custom timesteps = first n_d of its list"
+    else:
+        uniform = all(a - b == k // n_d for a, b in zip(ts, ts[1:])) and ts[-1] - k // n_d < 0
+        source = "diffusers" if uniform and diffusers_list_ok else \
+            "diffusers step arithmetic, previous timestep = next of the list"
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(SHAPE, generator=g)
+    scale = 1.5 if cfg["prediction_type"] == "sample" else 1.0
+    outs, noises, samples = [], [], [x.clone()]
+    for i, t in enumerate(ts):
+        mo = torch.randn(SHAPE, generator=g) * scale
+        nz = torch.randn(SHAPE, generator=g)
+        if kind == "ddpm":
+            x = ddpm_step_with_noise(sched, mo, t, x, nz)
         else:
-            out = out + embed
-        out = self.blocks[1](out)
-        out = out + self.residual_conv(x)
-        return out
+            if source != "diffusers":
+                nxt = ts[i + 1] if i + 1 < len(ts) else -1
+                sched.num_inference_steps = _ForcedRatio(t - nxt)
+            x = sched.step(mo, t, x, eta=0.0).prev_sample
+        outs.append(mo)
+        noises.append(nz)
+        samples.append(x.clone())
+    return (torch.tensor(ts, dtype=torch.int64), torch.stack(outs), torch.stack(noises),
+            torch.stack(samples), source)
 
 
-class ConditionalUnet1D(nn.Module):
-    def __init__(self, input_dim, local_cond_dim=None, global_cond_dim=None,
-                 diffusion_step_embed_dim=256, down_dims=[256, 512, 1024], kernel_size=3,
-                 n_groups=8, cond_predict_scale=False):
-        super().__init__()
-        assert local_cond_dim is None, "local_cond is not used by VADF"
-        all_dims = [input_dim] + list(down_dims)
-        start_dim = down_dims[0]
-        dsed = diffusion_step_embed_dim
-        diffusion_step_encoder = nn.Sequential(
-            SinusoidalPosEmb(dsed),
-            nn.Linear(dsed, dsed * 4),
-            nn.Mish(),
-            nn.Linear(dsed * 4, dsed),
-        )
-        cond_dim = dsed
-        if global_cond_dim is not None:
-            cond_dim += global_cond_dim
-        in_out = list(zip(all_dims[:-1], all_dims[1:]))
-        mid_dim = all_dims[-1]
-        self.mid_modules = nn.ModuleList([
-            ConditionalResidualBlock1D(mid_dim, mid_dim, cond_dim=cond_dim, kernel_size=kernel_size,
-                                       n_groups=n_groups, cond_predict_scale=cond_predict_scale),
-            ConditionalResidualBlock1D(mid_dim, mid_dim, cond_dim=cond_dim, kernel_size=kernel_size,
-                                       n_groups=n_groups, cond_predict_scale=cond_predict_scale),
-        ])
-        down_modules = nn.ModuleList([])
-        for ind, (dim_in, dim_out) in enumerate(in_out):
-            is_last = ind >= (len(in_out) - 1)
-            down_modules.append(nn.ModuleList([
-                ConditionalResidualBlock1D(dim_in, dim_out, cond_dim=cond_dim, kernel_size=kernel_size,
-                                           n_groups=n_groups, cond_predict_scale=cond_predict_scale),
-                ConditionalResidualBlock1D(dim_out, dim_out, cond_dim=cond_dim, kernel_size=kernel_size,
-                                           n_groups=n_groups, cond_predict_scale=cond_predict_scale),
-                Downsample1d(dim_out) if not is_last else nn.Identity(),
-            ]))
-        up_modules = nn.ModuleList([])
-        for ind, (dim_in, dim_out) in enumerate(reversed(in_out[1:])):
-            is_last = ind >= (len(in_out) - 1)
-            up_modules.append(nn.ModuleList([
-                ConditionalResidualBlock1D(dim_out * 2, dim_in, cond_dim=cond_dim, kernel_size=kernel_size,
-                                           n_groups=n_groups, cond_predict_scale=cond_predict_scale),
-                ConditionalResidualBlock1D(dim_in, dim_in, cond_dim=cond_dim, kernel_size=kernel_size,
-                                           n_groups=n_groups, cond_predict_scale=cond_predict_scale),
-                Upsample1d(dim_in) if not is_last else nn.Identity(),
-            ]))
-        final_conv = nn.Sequential(
-            Conv1dBlock(start_dim, start_dim, kernel_size=kernel_size),
-            nn.Conv1d(start_dim, input_dim, 1),
-        )
-        self.diffusion_step_encoder = diffusion_step_encoder
-        self.local_cond_encoder = None
-        self.up_modules = up_modules
-        self.down_modules = down_modules
-        self.final_conv = final_conv
-
-    def forward(self, sample: torch.Tensor, timestep: Union[torch.Tensor, float, int],
-                local_cond=None, global_cond=None, **kwargs):
-        sample = sample.moveaxis(-1, -2)  # einops 'b h t -> b t h'
-        timesteps = timestep
-        if not torch.is_tensor(timesteps):
-            timesteps = torch.tensor([timesteps], dtype=torch.long, device=sample.device)
-        elif torch.is_tensor(timesteps) and len(timesteps.shape) == 0:
-            timesteps = timesteps[None].to(sample.device)
-        timesteps = timesteps.expand(sample.shape[0])
-        global_feature = self.diffusion_step_encoder(timesteps)
-        if global_cond is not None:
-            global_feature = torch.cat([global_feature, global_cond], axis=-1)
-        x = sample
-        h = []
-        for idx, (resnet, resnet2, downsample) in enumerate(self.down_modules):
-            x = resnet(x, global_feature)
-            x = resnet2(x, global_feature)
-            h.append(x)
-            x = downsample(x)
-        for mid_module in self.mid_modules:
-            x = mid_module(x, global_feature)
-        for idx, (resnet, resnet2, upsample) in enumerate(self.up_modules):
-            x = torch.cat((x, h.pop()), dim=1)
-            x = resnet(x, global_feature)
-            x = resnet2(x, global_feature)
-            x = upsample(x)
-        x = self.final_conv(x)
-        x = x.moveaxis(-1, -2)  # einops 'b t h -> b h t'
-        return x
+def spacing_fixtures():
+    tensors, cases = {}, []
+    seed = 5000
+    for kind in ["ddpm", "ddim"]:
+        todo = []
+        for spacing, steps in [("trailing", [50, 40, 37, 33, 29, 25, 20, 10, 7, 3, 1]),
+                               ("linspace", [50, 37, 20, 10, 2, 1])]:
+            todo.append((dict(beta_schedule="squaredcos_cap_v2", prediction_type="epsilon",
+                              timestep_spacing=spacing), steps))
+            todo.append((dict(beta_schedule="linear", prediction_type="sample",
+                              timestep_spacing=spacing), [31, 10]))
+        if kind == "ddim":
+            todo.append((dict(beta_schedule="squaredcos_cap_v2", prediction_type="epsilon",
+                              timestep_spacing="trailing", set_alpha_to_one=False), [37, 10]))
+        for cfg, steps in todo:
+            for n_d in steps:
+                seed += 1
+                name = f"spc{len(cases):03d}"
+                ts, mo, nz, xs, source = spacing_trajectory(kind, cfg, n_d, seed)
+                tensors[f"{name}.timesteps"] = ts
+                tensors[f"{name}.model_outputs"] = mo
+                if kind == "ddpm":
+                    tensors[f"{name}.noise"] = nz
+                tensors[f"{name}.samples"] = xs
+                cases.append(dict(name=name, scheduler=kind, n_denoise_steps=n_d, config=cfg,
+                                  source=source))
+    lists = []
+    for spacing in ["trailing", "linspace"]:
+        for k, ns in [(100, range(1, 101)),
+                      (1000, [1, 3, 7, 29, 37, 48, 96, 100, 333])]:
+            s = DDPMScheduler(num_train_timesteps=k, timestep_spacing=spacing)
+            for n in ns:
+                s.set_timesteps(n)
+                lists.append(dict(k=k, spacing=spacing, n=n,
+                                  diffusers=[int(t) for t in s.timesteps]))
+    tensors = {k: v.contiguous() for k, v in tensors.items()}
+    save_file(tensors, os.path.join(OUT, "noise_spacing.safetensors"))
+    with open(os.path.join(OUT, "noise_spacing.json"), "w") as f:
+        json.dump(dict(trajectories=cases, timestep_lists=lists), f, separators=(",", ":"))
+        f.write("\n")
+    cut = [(d["k"], d["n"]) for d in lists if len(d["diffusers"]) != d["n"]]
+    print(f"noise_spacing.safetensors: {len(cases)} trajectories; "
+          f"{len(lists)} timestep lists, diffusers returns n + 1 values for (K, n) = {cut}")
 
 
+# --------------------------------------------------------------------------
+# (b) ConditionalUnet1D: Diffusion Policy's module, transcribed in
+#     tools/dp_reference.py
+# --------------------------------------------------------------------------
 UNET_CASES = {
     # name: (constructor kwargs, horizon, batch)
     "unet_scale": (dict(input_dim=2, global_cond_dim=6, diffusion_step_embed_dim=8,
@@ -377,7 +321,128 @@ def unet_fixtures():
     print("Push-T DP-C parameters:", sum(p.numel() for p in full.parameters()))
 
 
+# --------------------------------------------------------------------------
+# (c) import fixtures
+# --------------------------------------------------------------------------
+IMPORT_DIR = os.path.join(ROOT, "tests", "fixtures", "import")
+IMPORT_NET = dict(input_dim=2, global_cond_dim=6, diffusion_step_embed_dim=8, down_dims=[8, 16],
+                  kernel_size=5, n_groups=4, cond_predict_scale=True)
+IMPORT_DIMS = dict(state_dim=3, action_dim=2, horizon=8, n_obs_steps=2, n_action_steps=4)
+
+
+def dp_to_lerobot_name(name):
+    """Inverse of vadf_nn::lerobot_to_dp_name: DP's names as LeRobot's
+    DiffusionConditionalUnet1d spells them (conv1/conv2 for blocks.0/blocks.1,
+    bare sampling convs)."""
+    parts = name.split(".")
+    out = []
+    i = 0
+    while i < len(parts):
+        if parts[i] == "blocks" and i + 1 < len(parts) and parts[i + 1] in ("0", "1"):
+            out.append("conv1" if parts[i + 1] == "0" else "conv2")
+            i += 2
+            continue
+        if parts[0] in ("down_modules", "up_modules") and i == 3 and parts[2] == "2" and parts[3] == "conv":
+            i += 1
+            continue
+        out.append(parts[i])
+        i += 1
+    return ".".join(out)
+
+
+def dp_limits(x):
+    """DP's _fit, mode "limits", fit_offset=True, range_eps=1e-4."""
+    lo, hi = x.min(dim=0).values, x.max(dim=0).values
+    rng = hi - lo
+    ignore = rng < 1e-4
+    rng[ignore] = 2.0
+    scale = 2.0 / rng
+    offset = -1.0 - scale * lo
+    offset[ignore] = 0.0 - lo[ignore]
+    return scale, offset, lo, hi
+
+
+def import_fixtures():
+    os.makedirs(os.path.join(IMPORT_DIR, "lerobot"), exist_ok=True)
+    torch.manual_seed(3)
+    net = ConditionalUnet1D(**IMPORT_NET)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    net.eval()
+    d = IMPORT_DIMS
+    g = torch.Generator().manual_seed(4)
+    raw_obs = torch.randn((500, d["state_dim"]), generator=g) * torch.tensor([3.0, 0.5, 10.0]) + 2.0
+    raw_act = torch.rand((500, d["action_dim"]), generator=g) * 512.0
+    o_scale, o_offset, o_min, o_max = dp_limits(raw_obs)
+    a_scale, a_offset, a_min, a_max = dp_limits(raw_act)
+    b = 3
+    obs = torch.randn((b, d["n_obs_steps"], d["state_dim"]), generator=g)  # normalised
+    sample = torch.randn((b, d["horizon"], d["action_dim"]), generator=g)
+    timestep = torch.tensor([0, 42, 99], dtype=torch.int64)
+    with torch.no_grad():
+        out = net(sample, timestep, global_cond=obs.reshape(b, -1))
+    sd = net.state_dict()
+
+    # DP policy state_dict: model.*, normalizer.params_dict.{obs,action}.*
+    dp = {f"model.{k}": v for k, v in sd.items()}
+    for key, (sc, of, lo, hi, x) in dict(obs=(o_scale, o_offset, o_min, o_max, raw_obs),
+                                          action=(a_scale, a_offset, a_min, a_max, raw_act)).items():
+        base = f"normalizer.params_dict.{key}"
+        dp[f"{base}.scale"] = sc
+        dp[f"{base}.offset"] = of
+        dp[f"{base}.input_stats.min"] = lo
+        dp[f"{base}.input_stats.max"] = hi
+        dp[f"{base}.input_stats.mean"] = x.mean(dim=0)
+        dp[f"{base}.input_stats.std"] = x.std(dim=0)
+    save_file({k: v.contiguous() for k, v in dp.items()}, os.path.join(IMPORT_DIR, "dp_policy.safetensors"))
+
+    # LeRobot: diffusion.unet.* plus Normalize / Unnormalize buffers (min_max)
+    lr = {f"diffusion.unet.{dp_to_lerobot_name(k)}": v for k, v in sd.items()}
+    lr["normalize_inputs.buffer_observation_state.min"] = o_min
+    lr["normalize_inputs.buffer_observation_state.max"] = o_max
+    for m in ["normalize_targets", "unnormalize_outputs"]:
+        lr[f"{m}.buffer_action.min"] = a_min.clone()
+        lr[f"{m}.buffer_action.max"] = a_max.clone()
+    save_file({k: v.contiguous() for k, v in lr.items()},
+              os.path.join(IMPORT_DIR, "lerobot", "model.safetensors"))
+    lr_cfg = dict(type="diffusion", n_obs_steps=d["n_obs_steps"], horizon=d["horizon"],
+                  n_action_steps=d["n_action_steps"],
+                  input_features={"observation.state": dict(type="STATE", shape=[d["state_dim"]])},
+                  output_features={"action": dict(type="ACTION", shape=[d["action_dim"]])},
+                  normalization_mapping=dict(STATE="MIN_MAX", ACTION="MIN_MAX"),
+                  down_dims=IMPORT_NET["down_dims"], kernel_size=IMPORT_NET["kernel_size"],
+                  n_groups=IMPORT_NET["n_groups"],
+                  diffusion_step_embed_dim=IMPORT_NET["diffusion_step_embed_dim"],
+                  use_film_scale_modulation=IMPORT_NET["cond_predict_scale"],
+                  noise_scheduler_type="DDPM", num_train_timesteps=100, beta_schedule="squaredcos_cap_v2",
+                  beta_start=0.0001, beta_end=0.02, prediction_type="epsilon", clip_sample=True,
+                  clip_sample_range=1.0)
+    with open(os.path.join(IMPORT_DIR, "lerobot", "config.json"), "w") as f:
+        json.dump(lr_cfg, f, indent=1)
+        f.write("\n")
+
+    # inputs for `vadf inspect forward` and the expected outputs / normalisers
+    lr_scale = lambda lo, hi: 2.0 / (hi - lo + 1e-8)  # noqa: E731
+    expected = dict(sample=sample, timestep=timestep, obs=obs, output=out.contiguous(),
+                    dp_obs_scale=o_scale, dp_obs_offset=o_offset,
+                    dp_action_scale=a_scale, dp_action_offset=a_offset,
+                    lerobot_obs_scale=lr_scale(o_min, o_max),
+                    lerobot_obs_offset=-lr_scale(o_min, o_max) * o_min - 1.0,
+                    lerobot_action_scale=lr_scale(a_min, a_max),
+                    lerobot_action_offset=-lr_scale(a_min, a_max) * a_min - 1.0)
+    save_file({k: v.contiguous() for k, v in expected.items()}, os.path.join(IMPORT_DIR, "expected.safetensors"))
+    print("import fixtures:", len(sd), "U-Net tensors,", sum(v.numel() for v in sd.values()), "parameters")
+
+
 if __name__ == "__main__":
     os.makedirs(OUT, exist_ok=True)
-    scheduler_fixtures()
-    unet_fixtures()
+    parts = sys.argv[1:] or ["schedulers", "spacing", "unet", "import"]
+    if "schedulers" in parts:
+        scheduler_fixtures()
+    if "spacing" in parts:
+        spacing_fixtures()
+    if "unet" in parts:
+        unet_fixtures()
+    if "import" in parts:
+        import_fixtures()
