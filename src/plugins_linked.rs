@@ -1,6 +1,7 @@
 //! Links every built-in plugin crate into the runtime so their `inventory`
 //! registrations are present in the `vadf` binary.
 use vadf_aln as _;
+use vadf_dp3 as _;
 use vadf_dp_transformer as _;
 use vadf_noise as _;
 use vadf_sim as _;

@@ -6,6 +6,12 @@ use tch::{Device, Kind, Tensor};
 use vadf_api::{BuildContext, Denoiser, ObsBatch, PolicyDims, Registry};
 use vadf_dp_transformer::{DpTransformer, DpTransformerError, TransformerConfig};
 
+/// One intra-op thread: on a small shared machine OpenMP's spin-waiting
+/// otherwise dominates these tiny networks (15x slower measured on 2 busy cores).
+fn one_thread() {
+    tch::set_num_threads(1);
+}
+
 /// DP's Push-T low-dim policy dims (`train_diffusion_transformer_lowdim_pusht_workspace.yaml`
 /// with `task: pusht_lowdim`): obs 20, action 2, horizon 16, n_obs_steps 2.
 fn pusht_dims() -> PolicyDims {
@@ -51,12 +57,14 @@ fn ctx<'a>(registry: &'a Registry, policy: PolicyDims) -> BuildContext<'a> {
 
 #[test]
 fn pusht_lowdim_parameter_count_matches_dp() {
+    one_thread();
     let d = DpTransformer::new(TransformerConfig::pusht_lowdim(), Device::Cpu, 0).unwrap();
     assert_eq!(d.num_parameters(), 8_965_122);
 }
 
 #[test]
 fn plugin_defaults_are_dp_pusht_and_count_matches() {
+    one_thread();
     let reg = Registry::with_builtins().unwrap();
     let table: vadf_api::toml::Table = "kind = \"dp-transformer\"".parse().unwrap();
     let c = ctx(&reg, pusht_dims());
@@ -74,6 +82,7 @@ fn plugin_defaults_are_dp_pusht_and_count_matches() {
 
 #[test]
 fn names_mirror_dp_state_dict() {
+    one_thread();
     let d = DpTransformer::new(TransformerConfig::pusht_lowdim(), Device::Cpu, 0).unwrap();
     let vars = d.var_store().variables();
     for (name, shape) in [
@@ -104,6 +113,7 @@ fn names_mirror_dp_state_dict() {
 
 #[test]
 fn init_follows_dp_init_weights_and_is_seeded() {
+    one_thread();
     let a = DpTransformer::new(tiny(), Device::Cpu, 5).unwrap();
     let b = DpTransformer::new(tiny(), Device::Cpu, 5).unwrap();
     let c = DpTransformer::new(tiny(), Device::Cpu, 6).unwrap();
@@ -137,6 +147,7 @@ fn init_follows_dp_init_weights_and_is_seeded() {
 
 #[test]
 fn masks_are_dp_masks() {
+    one_thread();
     let d = DpTransformer::new(tiny(), Device::Cpu, 0).unwrap();
     let m = d.model().mask().unwrap();
     assert_eq!(m.size(), vec![6, 6]);
@@ -161,6 +172,7 @@ fn obs(b: i64, to: i64, d: i64) -> ObsBatch {
 
 #[test]
 fn causal_output_ignores_later_tokens_and_later_obs() {
+    one_thread();
     tch::manual_seed(0);
     let d = DpTransformer::new(tiny(), Device::Cpu, 1).unwrap();
     let cond = d.encode(&obs(2, 2, 3), false).unwrap();
@@ -198,6 +210,7 @@ fn causal_output_ignores_later_tokens_and_later_obs() {
 
 #[test]
 fn variants_build_and_run() {
+    one_thread();
     for (n_cond_layers, causal) in [(2, true), (0, false), (1, false)] {
         let cfg = TransformerConfig {
             n_cond_layers,
@@ -233,6 +246,7 @@ fn variants_build_and_run() {
 
 #[test]
 fn bad_inputs_are_named_errors() {
+    one_thread();
     let d = DpTransformer::new(tiny(), Device::Cpu, 0).unwrap();
     let cond = d.encode(&obs(2, 2, 3), false).unwrap();
     let t = Tensor::from_slice(&[1i64, 2]);
@@ -264,6 +278,7 @@ fn bad_inputs_are_named_errors() {
 
 #[test]
 fn load_state_dict_names_missing_and_misshaped() {
+    one_thread();
     let src = DpTransformer::new(tiny(), Device::Cpu, 9).unwrap();
     let mut dst = DpTransformer::new(tiny(), Device::Cpu, 1).unwrap();
     let mut map: HashMap<String, Tensor> = src.var_store().variables();
@@ -314,6 +329,7 @@ fn load_state_dict_names_missing_and_misshaped() {
 
 #[test]
 fn config_errors_name_the_key() {
+    one_thread();
     let reg = Registry::with_builtins().unwrap();
     let c = ctx(&reg, pusht_dims());
     for (toml, key, word) in [
@@ -353,6 +369,7 @@ fn config_errors_name_the_key() {
 
 #[test]
 fn weight_decay_group_is_dp_split() {
+    one_thread();
     let d = DpTransformer::new(tiny(), Device::Cpu, 0).unwrap();
     let names = d.weight_decay_names();
     assert!(names.contains(&"model.decoder.layers.0.self_attn.in_proj_weight".to_string()));

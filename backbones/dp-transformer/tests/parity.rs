@@ -7,6 +7,12 @@ use tch::{Device, Tensor};
 use vadf_api::Denoiser;
 use vadf_dp_transformer::{DpTransformer, TransformerConfig};
 
+/// One intra-op thread: on a small shared machine OpenMP's spin-waiting
+/// otherwise dominates these tiny networks (15x slower measured on 2 busy cores).
+fn one_thread() {
+    tch::set_num_threads(1);
+}
+
 fn fixture(name: &str) -> (TransformerConfig, HashMap<String, Tensor>) {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/parity");
     let cfg: TransformerConfig = serde_json::from_str(
@@ -59,10 +65,12 @@ fn check(name: &str) {
 
 #[test]
 fn matches_pytorch_mlp_cond_encoder() {
+    one_thread();
     check("tiny");
 }
 
 #[test]
 fn matches_pytorch_transformer_cond_encoder() {
+    one_thread();
     check("tiny_enc");
 }

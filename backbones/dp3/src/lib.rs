@@ -8,9 +8,12 @@
 //! * [`prepare_cloud`] crops a raw cloud to the workspace box and FPS-samples it
 //!   to the configured count; the runtime applies it to `RobotIo` observations.
 //! * [`Dp3Encoder`] is DP3's `DP3Encoder` (`PointNetEncoderXYZ` with LayerNorms).
+//! * [`Dp3`] is the `dp3` denoiser plugin: encoder features of each obs step,
+//!   flattened, as the global condition of vadf-nn's [`ConditionalUnet1D`].
 #![warn(missing_docs)]
 
 pub mod cloud;
+mod denoiser;
 pub mod encoder;
 
 use rand_distr::{Distribution, Uniform};
@@ -18,7 +21,9 @@ use tch::{nn::VarStore, Device, Kind, Tensor};
 use vadf_api::VadfError;
 
 pub use cloud::{crop_cloud, farthest_point_sample, prepare_cloud, Crop};
+pub use denoiser::{Dp3, Dp3Config, Dp3Params, PLUGIN_NAME};
 pub use encoder::{Dp3Encoder, EncoderConfig, PointNetEncoderXyz};
+pub use vadf_nn::{ConditionalUnet1D, UnetConfig};
 
 /// Errors of this crate.
 #[derive(Debug, thiserror::Error)]

@@ -5,8 +5,15 @@ use vadf_dp3::{
     EncoderConfig,
 };
 
+/// One intra-op thread: on a small shared machine OpenMP's spin-waiting
+/// otherwise dominates these tiny networks (15x slower measured on 2 busy cores).
+fn one_thread() {
+    tch::set_num_threads(1);
+}
+
 #[test]
 fn fps_picks_the_extremes_first() {
+    one_thread();
     // points on a line: 0 is the start, the far end is picked next, then the middle
     let line: Vec<[f32; 3]> = (0..11).map(|i| [i as f32, 0.0, 0.0]).collect();
     assert_eq!(farthest_point_sample(&line, 3), vec![0, 10, 5]);
@@ -38,6 +45,7 @@ fn fps_picks_the_extremes_first() {
 
 #[test]
 fn crop_drops_outside_and_non_finite_points() {
+    one_thread();
     let crop = Crop {
         min: [-1.0, -1.0, 0.0],
         max: [1.0, 1.0, 2.0],
@@ -65,6 +73,7 @@ fn crop_drops_outside_and_non_finite_points() {
 
 #[test]
 fn prepare_cloud_crops_samples_and_pads() {
+    one_thread();
     let crop = Crop {
         min: [0.0; 3],
         max: [10.0; 3],
@@ -92,6 +101,7 @@ fn prepare_cloud_crops_samples_and_pads() {
 
 #[test]
 fn prepare_batch_applies_fps_when_counts_differ() {
+    one_thread();
     let raw = Tensor::rand([2, 2, 40, 3], (Kind::Float, Device::Cpu));
     let out = prepare_batch(&raw, None, 16).unwrap();
     assert_eq!(out.size(), vec![2, 2, 16, 3]);
@@ -109,6 +119,7 @@ fn prepare_batch_applies_fps_when_counts_differ() {
 
 #[test]
 fn encoder_shapes_and_dp3_names() {
+    one_thread();
     let vs = tch::nn::VarStore::new(Device::Cpu);
     let cfg = EncoderConfig::dp3(9);
     let enc = Dp3Encoder::new(vs.root() / "obs_encoder", &cfg);
@@ -159,6 +170,7 @@ fn encoder_shapes_and_dp3_names() {
 
 #[test]
 fn encoder_is_permutation_invariant_over_points() {
+    one_thread();
     let vs = tch::nn::VarStore::new(Device::Cpu);
     let enc = Dp3Encoder::new(vs.root() / "obs_encoder", &EncoderConfig::dp3(4));
     vadf_dp3::init_torch_default(&vs, "obs_encoder", 1);

@@ -5,8 +5,15 @@ use std::path::PathBuf;
 use tch::{Device, Tensor};
 use vadf_dp3::{load_named, Dp3Encoder, EncoderConfig};
 
+/// One intra-op thread: on a small shared machine OpenMP's spin-waiting
+/// otherwise dominates these tiny networks (15x slower measured on 2 busy cores).
+fn one_thread() {
+    tch::set_num_threads(1);
+}
+
 #[test]
 fn encoder_matches_pytorch() {
+    one_thread();
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../../tests/fixtures/parity/dp3_encoder.safetensors");
     let map: HashMap<String, Tensor> = Tensor::read_safetensors(path)

@@ -6,6 +6,12 @@ use tch::{nn::OptimizerConfig, Device, Kind, Tensor};
 use vadf_api::{BuildContext, Denoiser, ObsBatch, PluginKind, PolicyDims, Registry};
 use vadf_torchscript::TorchScriptDenoiser;
 
+/// One intra-op thread: on a small shared machine OpenMP's spin-waiting
+/// otherwise dominates these tiny networks (15x slower measured on 2 busy cores).
+fn one_thread() {
+    tch::set_num_threads(1);
+}
+
 fn dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/torchscript")
 }
@@ -55,6 +61,7 @@ fn max_err(a: &Tensor, b: &Tensor) -> f64 {
 
 #[test]
 fn plugin_matches_pytorch_outputs() {
+    one_thread();
     let reg = Registry::with_builtins().unwrap();
     // `path` is relative to the config file's folder.
     let c = ctx(&reg, dir().join("config.toml"));
@@ -79,6 +86,7 @@ fn plugin_matches_pytorch_outputs() {
 
 #[test]
 fn obs_encoder_path_matches_pytorch() {
+    one_thread();
     let d = TorchScriptDenoiser::load(
         dir().join("eps_mlp_enc.pt"),
         Some(&dir().join("obs_encoder.pt")),
@@ -104,6 +112,7 @@ fn obs_encoder_path_matches_pytorch() {
 
 #[test]
 fn fine_tuning_through_the_var_store_reduces_the_loss() {
+    one_thread();
     tch::manual_seed(0);
     let d = TorchScriptDenoiser::load(
         dir().join("eps_mlp_enc.pt"),
@@ -133,6 +142,7 @@ fn fine_tuning_through_the_var_store_reduces_the_loss() {
 
 #[test]
 fn var_store_shares_storage_with_the_module() {
+    one_thread();
     let d =
         TorchScriptDenoiser::load(dir().join("eps_mlp.pt"), None, &dims(), Device::Cpu).unwrap();
     let io = io();
@@ -151,6 +161,7 @@ fn var_store_shares_storage_with_the_module() {
 
 #[test]
 fn errors_are_clear() {
+    one_thread();
     let tmp = tempfile::tempdir().unwrap();
     let e = TorchScriptDenoiser::load(tmp.path().join("missing.pt"), None, &dims(), Device::Cpu)
         .unwrap_err()
