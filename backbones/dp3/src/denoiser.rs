@@ -40,8 +40,9 @@ pub struct Dp3Params {
     pub kernel_size: i64,
     /// GroupNorm groups (8).
     pub n_groups: i64,
-    /// FiLM with scale and bias (DP3 `condition_type: film`: true).
-    pub cond_predict_scale: bool,
+    /// DP3's `condition_type`: `"film"` (scale and bias, DP3's default) or
+    /// `"add"` (bias only).
+    pub condition_type: String,
     /// Optional safetensors with DP3 policy state_dict names (`obs_encoder.*`,
     /// `model.*`), relative to the config file.
     pub weights: Option<String>,
@@ -60,7 +61,7 @@ impl Default for Dp3Params {
             down_dims: vec![512, 1024, 2048],
             kernel_size: 5,
             n_groups: 8,
-            cond_predict_scale: true,
+            condition_type: "film".into(),
             weights: None,
         }
     }
@@ -87,6 +88,19 @@ impl Dp3Params {
         let bad = |key: &str, message: String| Dp3Error::Config {
             key: key.into(),
             message,
+        };
+        let cond_predict_scale = match self.condition_type.as_str() {
+            "film" => true,
+            "add" => false,
+            other => {
+                return Err(bad(
+                    "condition_type",
+                    format!(
+                        "`{other}`; valid: \"film\", \"add\" (DP3's cross-attention \
+                         variants are not implemented)"
+                    ),
+                ))
+            }
         };
         let final_layernorm = match self.final_norm.as_str() {
             "layernorm" => true,
@@ -131,7 +145,7 @@ impl Dp3Params {
             down_dims: self.down_dims.clone(),
             kernel_size: self.kernel_size,
             n_groups: self.n_groups,
-            cond_predict_scale: self.cond_predict_scale,
+            cond_predict_scale,
         };
         unet.validate().map_err(|e| match e {
             vadf_nn::NnError::Config { key, message } => bad(key, message),

@@ -166,6 +166,11 @@ fn plugin_builds_and_errors_are_named() {
     for (extra, key, word) in [
         ("final_norm = \"batchnorm\"", "final_norm", "layernorm"),
         (
+            "condition_type = \"cross_attention_add\"",
+            "condition_type",
+            "film",
+        ),
+        (
             "down_dims = [16, 32, 64, 128]",
             "down_dims",
             "multiple of 8",
