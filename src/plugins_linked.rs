@@ -2,6 +2,7 @@
 //! registrations are present in the `vadf` binary.
 use vadf_aln as _;
 use vadf_arx5 as _;
+use vadf_dp3 as _;
 use vadf_dp_transformer as _;
 use vadf_dp_unet as _;
 use vadf_noise as _;
