@@ -291,3 +291,60 @@ gym.register("SlowEnv-v0", entry_point=Slow)
         "timed-out worker was killed"
     );
 }
+
+#[test]
+fn builds_from_toml_through_the_registry() {
+    let reg = vadf_api::Registry::with_builtins().unwrap();
+    let ctx = vadf_api::BuildContext {
+        registry: &reg,
+        policy: vadf_api::PolicyDims {
+            state_dim: 18,
+            action_dim: 2,
+            horizon: 16,
+            n_obs_steps: 2,
+            n_action_steps: 8,
+            image_size: None,
+            n_points: None,
+        },
+        device: vadf_api::tch::Device::Cpu,
+        file: "<inline>".into(),
+        key: "robot".into(),
+        seed: 0,
+    };
+    let table: toml::Table = toml::from_str(&format!(
+        r#"kind = "gym"
+python = {:?}
+env_id = "gym_pusht/PushT-v0"
+kwargs = {{ obs_type = "environment_state_agent_pos", damping = 0.5 }}
+obs_keys = ["environment_state", "agent_pos"]
+max_steps = 50
+control_hz = 10.0
+name = "pusht"
+timeout_s = 20.0
+"#,
+        python()
+    ))
+    .unwrap();
+    reg.validate(&ctx, vadf_api::PluginKind::RobotIo, &table)
+        .unwrap();
+    let mut robot = reg.build_robot(&ctx, &table).unwrap();
+    assert_eq!(robot.spec().name, "pusht");
+    assert_eq!((robot.spec().state_dim, robot.spec().max_steps), (18, 50));
+    assert_eq!(robot.reset(0).unwrap().state.len(), 18);
+    robot.safe_stop().unwrap();
+
+    for (key, value, needle) in [
+        ("obs_key", toml::Value::from("x"), "obs_key"),
+        ("timeout_s", toml::Value::from(0.0), "timeout_s"),
+        ("max_steps", toml::Value::from(0), "max_steps"),
+        ("env_id", toml::Value::from(" "), "env_id"),
+    ] {
+        let mut bad = table.clone();
+        bad.insert(key.into(), value);
+        let msg = reg
+            .validate(&ctx, vadf_api::PluginKind::RobotIo, &bad)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains(needle), "{key}: {msg}");
+    }
+}
