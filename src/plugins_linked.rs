@@ -8,3 +8,7 @@ use vadf_dp_unet as _;
 use vadf_noise as _;
 use vadf_sim as _;
 use vadf_torchscript as _;
+//! Built-in plugin crates linked into the `vadf` binary so that their
+//! `inventory` registrations are present at run time.
+use vadf_data as _;
+use vadf_gym as _;
