@@ -2,13 +2,11 @@
 //! registrations are present in the `vadf` binary.
 use vadf_aln as _;
 use vadf_arx5 as _;
-use vadf_dp3 as _;
+use vadf_data as _;
 use vadf_dp_transformer as _;
 use vadf_dp_unet as _;
+use vadf_dp3 as _;
+use vadf_gym as _;
 use vadf_noise as _;
 use vadf_sim as _;
 use vadf_torchscript as _;
-//! Built-in plugin crates linked into the `vadf` binary so that their
-//! `inventory` registrations are present at run time.
-use vadf_data as _;
-use vadf_gym as _;
