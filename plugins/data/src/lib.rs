@@ -19,6 +19,9 @@
 //! (the trainer's); this crate only loads episodes.
 #![warn(missing_docs)]
 
+// Only for its `deflate` feature: zarrs_zip then reads deflated zips too.
+use rc_zip as _;
+
 use std::path::PathBuf;
 
 mod keys;

@@ -344,6 +344,13 @@ fn dtype_name(a: &Array<Store>) -> String {
     }
 }
 
+/// The subset of steps `rows` with every other axis (of sizes `rest`) whole.
+fn subset(rows: std::ops::Range<u64>, rest: &[u64]) -> Vec<std::ops::Range<u64>> {
+    std::iter::once(rows)
+        .chain(rest.iter().map(|&d| 0..d))
+        .collect()
+}
+
 /// Reads rows `rows` of `a` (all other axes whole) as f32.
 fn read_block(
     src: &Source,
@@ -352,8 +359,7 @@ fn read_block(
     num: Num,
     rows: std::ops::Range<u64>,
 ) -> Result<Vec<f32>, DataError> {
-    let mut sub: Vec<std::ops::Range<u64>> = vec![rows];
-    sub.extend(a.shape()[1..].iter().map(|&d| 0..d));
+    let sub = subset(rows, &a.shape()[1..]);
     macro_rules! get {
         ($t:ty) => {
             a.retrieve_array_subset::<Vec<$t>>(&sub)
@@ -455,8 +461,7 @@ fn read_frames(src: &Source, name: &str, n_steps: usize) -> Result<Vec<RgbFrame>
     let mut r = 0u64;
     while r < n_steps as u64 {
         let e = (r + step).min(n_steps as u64);
-        let mut sub: Vec<std::ops::Range<u64>> = vec![r..e];
-        sub.extend(shape[1..].iter().map(|&d| 0..d));
+        let sub = subset(r..e, &shape[1..]);
         let bytes: Vec<u8> = if num == Num::U8 {
             a.retrieve_array_subset::<Vec<u8>>(&sub)
                 .map_err(|er| src.zerr(&key, er))?
@@ -493,7 +498,7 @@ fn read_episode_ends(src: &Source) -> Result<Vec<usize>, DataError> {
             message: format!("shape {:?}: expected one axis [n_episodes]", a.shape()),
         });
     }
-    let sub = vec![0..a.shape()[0]];
+    let sub = subset(0..a.shape()[0], &[]);
     let ends: Vec<i64> = match Num::of(&a) {
         Some(Num::I64) => a.retrieve_array_subset::<Vec<i64>>(&sub),
         Some(Num::I32) => a
@@ -646,8 +651,7 @@ fn write_array<T: zarrs::array::Element>(
     let mut r = 0u64;
     while r < n {
         let e = (r + rows).min(n);
-        let mut sub: Vec<std::ops::Range<u64>> = vec![r..e];
-        sub.extend(shape[1..].iter().map(|&d| 0..d));
+        let sub = subset(r..e, &shape[1..]);
         a.store_array_subset(&sub, &data[r as usize * row..e as usize * row])
             .map_err(|er| zerr(&er))?;
         r = e;

@@ -391,3 +391,30 @@ print(json.dumps({"ends": ends.tolist(), "state": data["state"][:].tolist(),
         assert_eq!(got, f.data, "frame {t}");
     }
 }
+
+/// A `.zip` made with deflate (`zip -r` / `zipfile.ZIP_DEFLATED`), not zarr's stored ZipStore.
+#[test]
+fn reads_deflated_zip() {
+    let tmp = tempfile::tempdir().unwrap();
+    let z = tmp.path().join("replay.zarr.zip");
+    let script = r#"
+import os, sys, zipfile
+src, dst = sys.argv[1], sys.argv[2]
+with zipfile.ZipFile(dst, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+    for d, _, files in os.walk(src):
+        for f in files:
+            p = os.path.join(d, f)
+            zf.write(p, os.path.relpath(p, src))
+"#;
+    let python = std::env::var("VADF_PYTHON").unwrap_or_else(|_| "python3".into());
+    let st = Command::new(python)
+        .arg("-c")
+        .arg(script)
+        .arg(fixtures().join("replay.zarr"))
+        .arg(&z)
+        .status()
+        .expect("python3 on PATH");
+    assert!(st.success());
+    let b = read_replay_zarr(&z, &pusht_keys()).unwrap();
+    check_against_expected(&b);
+}
