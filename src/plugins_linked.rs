@@ -1,4 +1,12 @@
-//! Built-in plugin crates linked into the `vadf` binary so that their
-//! `inventory` registrations are present at run time.
+//! Links every built-in plugin crate into the runtime so their `inventory`
+//! registrations are present in the `vadf` binary.
+use vadf_aln as _;
+use vadf_arx5 as _;
 use vadf_data as _;
+use vadf_dp3 as _;
+use vadf_dp_transformer as _;
+use vadf_dp_unet as _;
 use vadf_gym as _;
+use vadf_noise as _;
+use vadf_sim as _;
+use vadf_torchscript as _;
