@@ -384,6 +384,7 @@ class Arm:
             "max_gripper_step": self.args.max_gripper_step,
             "max_eef_step_m": self.args.max_eef_step_m,
             "max_eef_step_rad": self.args.max_eef_step_rad,
+            "max_tracking_error": self.args.max_tracking_error,
             "gain_scale": self.args.gain_scale,
             "home_joint_pos": self.kin.home_joint_pos.tolist(),
             "home_pose": self.kin.home_pose.tolist(),
@@ -439,6 +440,12 @@ class Arm:
         capped, jumped = cap_step(lim, self.target, self.args.max_joint_step)
         if jumped:
             flags.append("joint_step")
+        # A blocked or lagging arm must not wind its target up.
+        measured = self.backend.joint_state()[0]
+        near, far = cap_step(capped, measured, self.args.max_tracking_error)
+        if far:
+            flags.append("tracking_error")
+            capped = np.clip(near, k.pos_min, k.pos_max)
         g = min(max(gripper, 0.0), k.gripper_width)
         if g != gripper:
             flags.append("gripper_limit")
@@ -522,10 +529,10 @@ class Arm:
                 self._damp("reset failed")
             raise ProtocolError("backend", f"reset_to_home failed: {e}")
         with self.lock:
-            pos, _, _, g, _ = self.backend.joint_state()
-            self.target = pos
-            self.gripper_target = g
-            self.backend.set_target(pos, g)
+            # The SDK's reset ends commanding home (gripper closed); keep that
+            # target rather than the measured pose of the last few mm of travel.
+            self.target = self.kin.home_joint_pos.copy()
+            self.gripper_target = 0.0
             self.mode = "position"
             self.reason = "reset_to_home"
             self.last_cmd = time.monotonic()
@@ -717,6 +724,7 @@ def parse_args(argv):
     p.add_argument("--max-gripper-step", type=float, default=0.02, help="m per command")
     p.add_argument("--max-eef-step-m", type=float, default=0.03)
     p.add_argument("--max-eef-step-rad", type=float, default=0.15)
+    p.add_argument("--max-tracking-error", type=float, default=0.5, help="rad between target and measured position")
     p.add_argument("--gain-scale", type=float, default=1.0, help="kp = default kp × this (hardware)")
     p.add_argument("--reset-timeout-s", type=float, default=15.0)
     p.add_argument("--sim-initial-joint-pos", type=float, nargs="+", default=None)
@@ -725,7 +733,7 @@ def parse_args(argv):
     a = p.parse_args(argv)
     if not (0 < a.watchdog_ms <= MAX_WATCHDOG_MS):
         p.error(f"--watchdog-ms must be in (0, {MAX_WATCHDOG_MS:.0f}], found {a.watchdog_ms}")
-    for name in ("max_joint_step", "max_gripper_step", "max_eef_step_m", "max_eef_step_rad"):
+    for name in ("max_joint_step", "max_gripper_step", "max_eef_step_m", "max_eef_step_rad", "max_tracking_error"):
         v = getattr(a, name)
         if not (math.isfinite(v) and v > 0):
             p.error(f"--{name.replace('_', '-')} must be positive, found {v}")

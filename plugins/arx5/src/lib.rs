@@ -212,6 +212,10 @@ pub struct Arx5Params {
     /// Largest end-effector rotation per action, rad (Cartesian mode).
     #[serde(default = "default_eef_rad")]
     pub max_eef_step_rad: f64,
+    /// Largest distance of a joint target from the measured position, rad:
+    /// a blocked arm does not wind its target up (sidecar-side check).
+    #[serde(default = "default_tracking")]
+    pub max_tracking_error: f64,
     /// kp = SDK default kp × this (hardware; start low on a new set-up).
     #[serde(default = "default_gain")]
     pub gain_scale: f64,
@@ -278,6 +282,9 @@ fn default_eef_m() -> f64 {
 fn default_eef_rad() -> f64 {
     0.15
 }
+fn default_tracking() -> f64 {
+    0.5
+}
 fn default_gain() -> f64 {
     1.0
 }
@@ -327,6 +334,7 @@ impl Arx5Params {
         range("max_eef_step_m", self.max_eef_step_m, 1e-4, 0.2)?;
         range("max_eef_step_rad", self.max_eef_step_rad, 1e-4, 1.0)?;
         range("gain_scale", self.gain_scale, 0.01, 1.0)?;
+        range("max_tracking_error", self.max_tracking_error, 0.01, 3.0)?;
         range("io_timeout_s", self.io_timeout_s, 0.05, 60.0)?;
         range("reset_timeout_s", self.reset_timeout_s, 0.5, 120.0)?;
         range("startup_timeout_s", self.startup_timeout_s, 0.5, 300.0)?;
@@ -334,7 +342,7 @@ impl Arx5Params {
             return bad("max_steps", "must be at least 1".into());
         }
         for i in 0..6 {
-            if !(self.workspace_low[i] < self.workspace_high[i]) {
+            if self.workspace_low[i] >= self.workspace_high[i] || self.workspace_low[i].is_nan() {
                 return bad(
                     "workspace_low",
                     format!(
@@ -431,6 +439,8 @@ impl Arx5Params {
             self.max_eef_step_m.to_string(),
             "--max-eef-step-rad".into(),
             self.max_eef_step_rad.to_string(),
+            "--max-tracking-error".into(),
+            self.max_tracking_error.to_string(),
             "--gain-scale".into(),
             self.gain_scale.to_string(),
             "--reset-timeout-s".into(),

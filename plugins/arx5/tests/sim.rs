@@ -328,7 +328,7 @@ fn the_watchdog_damps_a_client_that_stops_sending() {
     // Never early; late only by the watchdog's 5 ms polling plus scheduling
     // on a loaded machine (a loose bound, measured by the sidecar itself).
     assert!(
-        silence >= 100.0 && silence < 400.0,
+        (100.0..400.0).contains(&silence),
         "fired after {silence} ms"
     );
     // The arm no longer follows targets.
@@ -344,16 +344,16 @@ fn the_watchdog_damps_a_client_that_stops_sending() {
 
 #[test]
 fn the_heartbeat_holds_through_short_pauses_and_not_beyond() {
-    let mut r = start("control_hz = 50.0\nwatchdog_ms = 100\nhold_timeout_s = 0.8");
+    let mut r = start("control_hz = 50.0\nwatchdog_ms = 200\nhold_timeout_s = 1.0");
     r.reset(0).unwrap();
     r.act(&[0.1, 0.1, 0.1, 0.0, 0.0, 0.0, 0.0]).unwrap();
     // An inference pause of 2.5 watchdog periods: held by the heartbeat.
-    std::thread::sleep(Duration::from_millis(250));
+    std::thread::sleep(Duration::from_millis(500));
     r.act(&[0.15, 0.1, 0.1, 0.0, 0.0, 0.0, 0.0]).unwrap();
     assert_eq!(r.arm_state().unwrap().watchdog_fired, 0);
     // A client stalled longer than hold_timeout_s: the watchdog damps the arm
     // and the next action is an error, not a silent re-enable.
-    std::thread::sleep(Duration::from_millis(1500));
+    std::thread::sleep(Duration::from_millis(2000));
     let e = r
         .act(&[0.2, 0.1, 0.1, 0.0, 0.0, 0.0, 0.0])
         .unwrap_err()
@@ -487,4 +487,17 @@ fn act_before_reset_is_refused() {
     let mut r = start("");
     let e = r.act(&[0.0; 7]).unwrap_err().to_string();
     assert!(e.contains("call reset first"), "{e}");
+}
+
+#[test]
+fn targets_stay_near_the_measured_position() {
+    let sc = sidecar(&["--max-joint-step", "0.3", "--max-tracking-error", "0.1"]);
+    let mut c = Raw::new(sc.addr(), "control");
+    assert_eq!(c.send(r#"{"op":"reset_to_home"}"#)["mode"], "position");
+    // At home and at rest: a 0.3 rad step is cut to 0.1 rad from the measured pose.
+    let v = c.send(r#"{"op":"joint_cmd","pos":[1,0,0,0,0,0]}"#);
+    let applied: Vec<f64> = serde_json::from_value(v["applied"].clone()).unwrap();
+    assert!((applied[0] - 0.1).abs() < 1e-9, "{v}");
+    let flags: Vec<String> = serde_json::from_value(v["clipped"].clone()).unwrap();
+    assert!(flags.contains(&"tracking_error".to_string()), "{flags:?}");
 }
