@@ -1009,7 +1009,12 @@ impl Drop for Arx5Robot {
     fn drop(&mut self) {
         // Stop heartbeats first so the sidecar sees no more liveness.
         self.heartbeat = None;
-        let r = self.lock().request("damping", Value::Null);
+        let r = {
+            let mut c = self.lock();
+            let r = c.request("damping", Value::Null);
+            c.close();
+            r
+        };
         if let Err(e) = r {
             tracing::warn!("arx5: damping on drop failed: {e}");
         }

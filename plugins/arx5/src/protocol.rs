@@ -264,6 +264,24 @@ impl Conn {
         check_hello(&self.addr, v)
     }
 
+    /// Ends the connection and waits (up to the reply timeout) until the
+    /// sidecar has closed its side, so the control role is released when
+    /// this returns.
+    pub fn close(&mut self) {
+        self.broken = Some("connection closed by this client".into());
+        if self.writer.shutdown(std::net::Shutdown::Write).is_err() {
+            return;
+        }
+        let mut sink = String::new();
+        loop {
+            sink.clear();
+            match self.reader.read_line(&mut sink) {
+                Ok(0) | Err(_) => return,
+                Ok(_) => {}
+            }
+        }
+    }
+
     /// `get_state`.
     pub fn state(&mut self) -> Result<ArmState, Arx5Error> {
         let v = self.request("get_state", Value::Null)?;
