@@ -189,49 +189,55 @@ class SimBackend:
         self.gripper_target = self.gripper
         self.kp_on = False
         self.emergency = False
+        # Homing runs outside the Arm lock; every state change goes through this one.
+        self._lock = threading.RLock()
 
     def _now_tick(self):
         return int((time.monotonic() - self.t0) / self.kin.dt)
 
     def _advance(self):
-        now = self._now_tick()
-        n = now - self.tick
-        if n <= 0:
-            return
-        self.tick = now
-        if not self.kp_on:
-            self.vel[:] = 0.0
-            self.gripper_vel = 0.0
-            return
-        dt = self.kin.dt
-        target = np.clip(self.target, self.kin.pos_min, self.kin.pos_max)
-        step = self.kin.vel_max * dt
-        before = self.pos + np.clip(target - self.pos, -step * (n - 1), step * (n - 1))
-        after = self.pos + np.clip(target - self.pos, -step * n, step * n)
-        self.vel = (after - before) / dt
-        self.pos = after
-        g_target = min(max(self.gripper_target, 0.0), self.kin.gripper_width)
-        g_step = self.kin.gripper_vel_max * dt
-        g_before = self.gripper + float(np.clip(g_target - self.gripper, -g_step * (n - 1), g_step * (n - 1)))
-        g_after = self.gripper + float(np.clip(g_target - self.gripper, -g_step * n, g_step * n))
-        self.gripper_vel = (g_after - g_before) / dt
-        self.gripper = g_after
+        with self._lock:
+            now = self._now_tick()
+            n = now - self.tick
+            if n <= 0:
+                return
+            self.tick = now
+            if not self.kp_on:
+                self.vel[:] = 0.0
+                self.gripper_vel = 0.0
+                return
+            dt = self.kin.dt
+            target = np.clip(self.target, self.kin.pos_min, self.kin.pos_max)
+            step = self.kin.vel_max * dt
+            before = self.pos + np.clip(target - self.pos, -step * (n - 1), step * (n - 1))
+            after = self.pos + np.clip(target - self.pos, -step * n, step * n)
+            self.vel = (after - before) / dt
+            self.pos = after
+            g_target = min(max(self.gripper_target, 0.0), self.kin.gripper_width)
+            g_step = self.kin.gripper_vel_max * dt
+            g_before = self.gripper + float(np.clip(g_target - self.gripper, -g_step * (n - 1), g_step * (n - 1)))
+            g_after = self.gripper + float(np.clip(g_target - self.gripper, -g_step * n, g_step * n))
+            self.gripper_vel = (g_after - g_before) / dt
+            self.gripper = g_after
 
     def joint_state(self):
-        self._advance()
-        torque = self.kin.gravity_torque(self.pos) if self.kp_on else np.zeros(self.kin.dof)
-        return self.pos.copy(), self.vel.copy(), torque, self.gripper, self.gripper_vel
+        with self._lock:
+            self._advance()
+            torque = self.kin.gravity_torque(self.pos) if self.kp_on else np.zeros(self.kin.dof)
+            return self.pos.copy(), self.vel.copy(), torque, self.gripper, self.gripper_vel
 
     def set_target(self, pos, gripper):
-        self._advance()
-        self.target = np.array(pos, dtype=np.float64)
-        self.gripper_target = float(gripper)
+        with self._lock:
+            self._advance()
+            self.target = np.array(pos, dtype=np.float64)
+            self.gripper_target = float(gripper)
 
     def enable(self, gain_scale):
-        self._advance()
-        self.target = self.pos.copy()
-        self.gripper_target = self.gripper
-        self.kp_on = True
+        with self._lock:
+            self._advance()
+            self.target = self.pos.copy()
+            self.gripper_target = self.gripper
+            self.kp_on = True
 
     def reset_to_home(self, gain_scale, timeout_s):
         """Drives to the home pose at the velocity limits and waits until there."""
@@ -242,23 +248,27 @@ class SimBackend:
             pos, _, _, g, _ = self.joint_state()
             if np.max(np.abs(pos - self.kin.home_joint_pos)) < 1e-9 and abs(g) < 1e-9:
                 return
+            if not self.kp_on:
+                raise ProtocolError("damping", "damping requested during reset_to_home")
             if time.monotonic() > deadline:
                 raise ProtocolError("backend", f"reset_to_home did not reach home within {timeout_s} s")
             time.sleep(0.005)
 
     def set_damping(self):
-        self._advance()
-        self.kp_on = False
-        self.vel[:] = 0.0
-        self.target = self.pos.copy()
+        with self._lock:
+            self._advance()
+            self.kp_on = False
+            self.vel[:] = 0.0
+            self.target = self.pos.copy()
 
     def in_emergency(self):
         return self.emergency
 
     def fault(self):
         """Simulates the SDK's emergency state: damping, forever."""
-        self.set_damping()
-        self.emergency = True
+        with self._lock:
+            self.set_damping()
+            self.emergency = True
 
     def close(self):
         self.set_damping()
@@ -359,6 +369,7 @@ class Arm:
         self.mode = "damping"
         self.reason = "startup"
         self.busy = False
+        self.damp_pending = None
         self.target = None
         self.gripper_target = 0.0
         self.last_cmd = time.monotonic()
@@ -516,12 +527,14 @@ class Arm:
             if self.mode == "emergency":
                 raise ProtocolError("emergency", f"cannot reset: {self.reason}")
             self.busy = True
+            self.damp_pending = None
         try:
             self.backend.reset_to_home(self.args.gain_scale, self.args.reset_timeout_s)
-        except ProtocolError:
+        except ProtocolError as e:
             with self.lock:
+                reason = self.damp_pending or f"reset failed: {e.message}"
                 self.busy = False
-                self._damp("reset failed")
+                self._damp(reason)
             raise
         except Exception as e:
             with self.lock:
@@ -529,6 +542,13 @@ class Arm:
                 self._damp("reset failed")
             raise ProtocolError("backend", f"reset_to_home failed: {e}")
         with self.lock:
+            if self.damp_pending is not None:
+                # Damping was asked for (signal, watchdog client, observer)
+                # while the SDK was homing: honour it now.
+                reason, self.damp_pending = self.damp_pending, None
+                self.busy = False
+                self._damp(reason)
+                raise ProtocolError("damping", f"damping requested during reset_to_home ({reason})")
             # The SDK's reset ends commanding home (gripper closed); keep that
             # target rather than the measured pose of the last few mm of travel.
             self.target = self.kin.home_joint_pos.copy()
@@ -542,6 +562,8 @@ class Arm:
     def _damp(self, reason):
         if self.mode == "emergency":
             return
+        if self.busy:
+            self.damp_pending = reason
         try:
             self.backend.set_damping()
         except Exception as e:  # the SDK refused: still report damping wanted

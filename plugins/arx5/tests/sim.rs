@@ -501,3 +501,18 @@ fn targets_stay_near_the_measured_position() {
     let flags: Vec<String> = serde_json::from_value(v["clipped"].clone()).unwrap();
     assert!(flags.contains(&"tracking_error".to_string()), "{flags:?}");
 }
+
+#[test]
+fn damping_during_homing_wins() {
+    // 2.5 rad from home at 5 rad/s: homing takes about 0.5 s.
+    let sc = sidecar(&["--sim-initial-joint-pos", "2.5", "0", "0", "0", "0", "0"]);
+    let mut c = Raw::new(sc.addr(), "control");
+    let mut o = Raw::new(sc.addr(), "observer");
+    let homing = std::thread::spawn(move || c.send(r#"{"op":"reset_to_home"}"#));
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(o.send(r#"{"op":"damping"}"#)["ok"], true);
+    let v = homing.join().unwrap();
+    assert_eq!(v["error"]["code"], "damping", "{v}");
+    let s = o.send(r#"{"op":"get_state"}"#);
+    assert_eq!(s["mode"], "damping", "{s}");
+}
