@@ -1,0 +1,342 @@
+//! The schedulers: `fixed` (vanilla DP) and `hvts` (stage table + tracker).
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use serde::Deserialize;
+use vadf_api::{
+    Budget, BudgetRanges, BuildContext, ChunkPlan, Observation, Result, ScheduleTable, Scheduler,
+    StageOracle,
+};
+
+use crate::tracker::{StageTracker, TrackerConfig, TrackerStats};
+use crate::{budgets, table, HvtsError};
+
+fn default_denoise() -> usize {
+    100
+}
+
+/// Config of the `fixed` scheduler.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FixedParams {
+    /// Executed actions per chunk (default: the policy's `n_action_steps`).
+    #[serde(default)]
+    pub n_action_steps: Option<usize>,
+    /// Denoising steps per chunk (default 100, Diffusion Policy's DDPM setting).
+    #[serde(default = "default_denoise")]
+    pub n_denoise_steps: usize,
+}
+
+fn fixed_budget(ctx: &BuildContext, table: &toml::Table) -> Result<Budget> {
+    let p: FixedParams = ctx.parse(table)?;
+    let max_a = ctx.policy.max_action_steps();
+    let a = p.n_action_steps.unwrap_or(ctx.policy.n_action_steps);
+    if a == 0 || a > max_a {
+        return Err(ctx.config_error(
+            "n_action_steps",
+            format!(
+                "{a} is out of range; valid: 1 ..= {max_a} (horizon {} - n_obs_steps {} + 1)",
+                ctx.policy.horizon, ctx.policy.n_obs_steps
+            ),
+        ));
+    }
+    ctx.check_range("n_denoise_steps", p.n_denoise_steps, 1, 10_000)?;
+    Ok(Budget {
+        n_action_steps: a,
+        n_denoise_steps: p.n_denoise_steps,
+    })
+}
+
+pub(crate) fn validate_fixed(ctx: &BuildContext, table: &toml::Table) -> Result<()> {
+    fixed_budget(ctx, table).map(|_| ())
+}
+
+pub(crate) fn build_fixed(ctx: &BuildContext, table: &toml::Table) -> Result<Box<dyn Scheduler>> {
+    Ok(Box::new(FixedScheduler::new(fixed_budget(ctx, table)?)))
+}
+
+/// Vanilla Diffusion Policy: the same budget for every chunk.
+pub struct FixedScheduler {
+    budget: Budget,
+}
+
+impl FixedScheduler {
+    /// A scheduler that always answers `budget`.
+    pub fn new(budget: Budget) -> Self {
+        FixedScheduler { budget }
+    }
+}
+
+impl Scheduler for FixedScheduler {
+    fn reset(&mut self, _seed: u64) -> Result<()> {
+        Ok(())
+    }
+    fn observe(&mut self, _step: usize, _obs: &Observation) -> Result<()> {
+        Ok(())
+    }
+    fn plan(&mut self, _step: usize) -> Result<ChunkPlan> {
+        Ok(ChunkPlan {
+            budget: self.budget,
+            stage: None,
+            note: None,
+        })
+    }
+}
+
+fn default_stages() -> usize {
+    5
+}
+fn default_oracle() -> toml::Table {
+    let mut t = toml::Table::new();
+    t.insert("kind".into(), toml::Value::String("trajectory".into()));
+    t
+}
+
+/// Config of the `hvts` scheduler.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HvtsParams {
+    /// The schedule table file (relative to the config file), made by `vadf hvts plan`.
+    pub table: PathBuf,
+    /// Task instruction the table is planned for.
+    #[serde(default)]
+    pub task: String,
+    /// Number of stages K (paper: 5).
+    #[serde(default = "default_stages")]
+    pub n_stages: usize,
+    /// The stage oracle table (`[scheduler.oracle]`, default `kind = "trajectory"`).
+    #[serde(default = "default_oracle")]
+    pub oracle: toml::Table,
+    /// Budget ranges (default: the paper's N_a [8, 16], N_d [20, 40], with
+    /// N_a capped at the policy's horizon - n_obs_steps + 1).
+    #[serde(default)]
+    pub ranges: Option<BudgetRanges>,
+    /// Classify every M control steps (default 4).
+    #[serde(default = "d_every_m")]
+    pub every_m: usize,
+    /// Frames/states given to a classification (default 8).
+    #[serde(default = "d_buffer_len")]
+    pub buffer_len: usize,
+    /// Stages asked for per classification (default 3).
+    #[serde(default = "d_top_k")]
+    pub top_k: usize,
+    /// Confidence gap of top-1 over top-2 to take it outright (default 0.2).
+    #[serde(default = "d_gap")]
+    pub gap: f32,
+    /// Milliseconds a classification may take (default 2000).
+    #[serde(default = "d_deadline")]
+    pub deadline_ms: u64,
+    /// Failures in a row that switch to the safe budget (default 3).
+    #[serde(default = "d_failures")]
+    pub max_failures: usize,
+    /// Wait for each classification (deterministic; for fast local oracles).
+    #[serde(default)]
+    pub blocking: bool,
+}
+
+fn d_every_m() -> usize {
+    TrackerConfig::default().every_m
+}
+fn d_buffer_len() -> usize {
+    TrackerConfig::default().buffer_len
+}
+fn d_top_k() -> usize {
+    TrackerConfig::default().top_k
+}
+fn d_gap() -> f32 {
+    TrackerConfig::default().gap
+}
+fn d_deadline() -> u64 {
+    TrackerConfig::default().deadline_ms
+}
+fn d_failures() -> usize {
+    TrackerConfig::default().max_failures
+}
+
+impl HvtsParams {
+    /// The tracker settings of this config.
+    pub fn tracker(&self) -> TrackerConfig {
+        TrackerConfig {
+            every_m: self.every_m,
+            buffer_len: self.buffer_len,
+            top_k: self.top_k,
+            gap: self.gap,
+            deadline_ms: self.deadline_ms,
+            max_failures: self.max_failures,
+            blocking: self.blocking,
+        }
+    }
+}
+
+/// Parses and range-checks an `hvts` scheduler table.
+pub fn parse_hvts(ctx: &BuildContext, table: &toml::Table) -> Result<HvtsParams> {
+    let p: HvtsParams = ctx.parse(table)?;
+    ctx.check_range("n_stages", p.n_stages, 1, 64)?;
+    let t = p.tracker();
+    ctx.check_range("every_m", t.every_m, 1, 100_000)?;
+    ctx.check_range("buffer_len", t.buffer_len, 1, 1024)?;
+    ctx.check_range("top_k", t.top_k, 1, 64)?;
+    ctx.check_range("gap", t.gap, 0.0, 1.0)?;
+    ctx.check_range("deadline_ms", t.deadline_ms, 1, 3_600_000)?;
+    ctx.check_range("max_failures", t.max_failures, 1, 1_000_000)?;
+    Ok(p)
+}
+
+/// The ranges of an `hvts` config: given, or the paper's capped to the policy.
+pub fn resolve_ranges(ctx: &BuildContext, p: &HvtsParams) -> Result<BudgetRanges> {
+    let max_a = ctx.policy.max_action_steps();
+    let r = match p.ranges {
+        Some(r) => r,
+        None => {
+            let mut r = BudgetRanges::default();
+            if r.n_action_steps[1] > max_a {
+                tracing::info!(target: "vadf::hvts", "default N_a range [8, 16] capped at {max_a} (horizon {} - n_obs_steps {} + 1)", ctx.policy.horizon, ctx.policy.n_obs_steps);
+                r.n_action_steps[1] = max_a;
+                r.n_action_steps[0] = r.n_action_steps[0].min(max_a);
+            }
+            r
+        }
+    };
+    table::check_ranges(&r).map_err(|m| ctx.config_error("ranges", m))?;
+    if r.n_action_steps[1] > max_a {
+        return Err(ctx.config_error(
+            "ranges.n_action_steps",
+            format!(
+                "max {} exceeds what a chunk can execute: horizon {} - n_obs_steps {} + 1 = {max_a}",
+                r.n_action_steps[1], ctx.policy.horizon, ctx.policy.n_obs_steps
+            ),
+        ));
+    }
+    Ok(r)
+}
+
+pub(crate) fn validate_hvts(ctx: &BuildContext, table: &toml::Table) -> Result<()> {
+    let p = parse_hvts(ctx, table)?;
+    resolve_ranges(ctx, &p)?;
+    ctx.registry.validate(
+        &ctx.nested("oracle"),
+        vadf_api::PluginKind::StageOracle,
+        &p.oracle,
+    )
+}
+
+pub(crate) fn build_hvts(ctx: &BuildContext, table: &toml::Table) -> Result<Box<dyn Scheduler>> {
+    let p = parse_hvts(ctx, table)?;
+    let ranges = resolve_ranges(ctx, &p)?;
+    let path = ctx.resolve_path(&p.table);
+    if !path.exists() {
+        return Err(ctx.config_error(
+            "table",
+            format!(
+                "{} does not exist; build it with `vadf hvts plan CONFIG`",
+                path.display()
+            ),
+        ));
+    }
+    let t = table::load(&path)?;
+    if p.ranges.is_some() && t.ranges != ranges {
+        return Err(ctx.config_error(
+            "ranges",
+            format!(
+                "{:?} differ from the table's {:?} ({}); re-plan with `vadf hvts plan CONFIG --force`",
+                ranges,
+                t.ranges,
+                path.display()
+            ),
+        ));
+    }
+    let max_a = ctx.policy.max_action_steps();
+    if let Some(b) = t.budgets.iter().find(|b| b.n_action_steps > max_a) {
+        return Err(ctx.config_error(
+            "table",
+            format!(
+                "{}: stage `{}` has n_action_steps = {} > {max_a} (horizon - n_obs_steps + 1)",
+                path.display(),
+                b.name,
+                b.n_action_steps
+            ),
+        ));
+    }
+    let oracle = ctx
+        .registry
+        .build_stage_oracle(&ctx.nested("oracle"), &p.oracle)?;
+    Ok(Box::new(HvtsScheduler::new(
+        t,
+        Arc::from(oracle),
+        p.tracker(),
+        ctx.seed,
+    )?))
+}
+
+/// HVTS: the budget of the stage the tracker believes current.
+pub struct HvtsScheduler {
+    table: ScheduleTable,
+    tracker: StageTracker,
+}
+
+impl HvtsScheduler {
+    /// A scheduler from a ready table and oracle (for the rollout and tests).
+    pub fn new(
+        table: ScheduleTable,
+        oracle: Arc<dyn StageOracle>,
+        cfg: TrackerConfig,
+        seed: u64,
+    ) -> Result<Self> {
+        budgets::check(&table.stages, &table.budgets, &table.ranges)
+            .map_err(|m| HvtsError::Input(format!("schedule table: {m}")))?;
+        let tracker = StageTracker::new(oracle, table.stages.clone(), cfg, seed)?;
+        Ok(HvtsScheduler { table, tracker })
+    }
+
+    /// The table in use.
+    pub fn table(&self) -> &ScheduleTable {
+        &self.table
+    }
+
+    /// The tracker (current stage, failures, counters).
+    pub fn tracker(&self) -> &StageTracker {
+        &self.tracker
+    }
+
+    /// This episode's tracker counters.
+    pub fn stats(&self) -> TrackerStats {
+        self.tracker.stats()
+    }
+}
+
+impl Scheduler for HvtsScheduler {
+    fn reset(&mut self, seed: u64) -> Result<()> {
+        self.tracker.reset(seed);
+        Ok(())
+    }
+
+    fn observe(&mut self, step: usize, obs: &Observation) -> Result<()> {
+        self.tracker.observe(step, obs);
+        Ok(())
+    }
+
+    fn plan(&mut self, _step: usize) -> Result<ChunkPlan> {
+        let d = self.tracker.decide();
+        let name = self.table.stages[d.stage].name.clone();
+        if d.safe {
+            let b = self.table.ranges.safe();
+            let note = format!(
+                "safe budget N_a = {}, N_d = {} (stage oracle failing)",
+                b.n_action_steps, b.n_denoise_steps
+            );
+            return Ok(ChunkPlan {
+                budget: b,
+                stage: Some(name),
+                note: Some(match d.note {
+                    Some(n) => format!("{note}; {n}"),
+                    None => note,
+                }),
+            });
+        }
+        Ok(ChunkPlan {
+            budget: self.table.budgets[d.stage].budget(),
+            stage: Some(name),
+            note: d.note,
+        })
+    }
+}

@@ -1,0 +1,175 @@
+//! The `trajectory` oracle recovers known stages of held-out synthetic
+//! pick-place demos (≥ 80% frame accuracy), offline and online.
+mod common;
+
+use vadf_api::{BudgetRanges, StageOracle, StageQuery, TaskContext};
+use vadf_hvts::trajectory::{TrajectoryOracle, TrajectoryParams};
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+fn oracle() -> TrajectoryOracle {
+    TrajectoryOracle::new(TrajectoryParams {
+        stage_names: Some(common::STAGES.iter().map(|s| s.to_string()).collect()),
+        ..TrajectoryParams::default()
+    })
+}
+
+fn task(seeds: std::ops::Range<u64>) -> TaskContext {
+    TaskContext {
+        task: "pick up the cube and place it in the target zone".into(),
+        n_stages: 5,
+        demos: seeds.map(|s| common::demo(s).0).collect(),
+    }
+}
+
+#[test]
+fn offline_segmentation_matches_ground_truth() {
+    let o = oracle();
+    let t = task(0..6);
+    let (labels, _) = o.segment(&t.demos, 5).unwrap();
+    for (i, l) in labels.iter().enumerate() {
+        let truth = common::demo(i as u64).1;
+        let acc = common::accuracy(l, &truth);
+        assert!(acc >= 0.8, "demo {i}: frame accuracy {acc:.3}");
+    }
+    // Held-out demos segmented on their own.
+    for s in 100..106 {
+        let (d, truth) = common::demo(s);
+        let (l, _) = o.segment(&[d], 5).unwrap();
+        let acc = common::accuracy(&l[0], &truth);
+        assert!(acc >= 0.8, "held-out demo {s}: frame accuracy {acc:.3}");
+    }
+}
+
+#[test]
+fn online_classification_on_held_out_demos() {
+    let o = oracle();
+    let rt = rt();
+    let t = task(0..6);
+    let stages = rt.block_on(o.decompose(&t)).unwrap();
+    assert_eq!(stages.len(), 5);
+    assert_eq!(stages[1].name, "grasp");
+    let buffer = 8;
+    let mut total = 0.0;
+    for s in 200..206u64 {
+        let (d, truth) = common::demo(s);
+        let mut current = 0usize;
+        let mut pred = Vec::new();
+        for step in 0..d.states.len() {
+            let lo = (step + 1).saturating_sub(buffer);
+            let q = StageQuery {
+                frames: vec![],
+                states: d.states[lo..=step].to_vec(),
+                step,
+                current_stage: Some(current),
+            };
+            let b = rt.block_on(o.classify(&stages, &q, 3)).unwrap();
+            assert!(b.ranked.len() <= 3);
+            let sum: f32 = b.ranked.iter().map(|r| r.1).sum();
+            assert!(sum <= 1.0 + 1e-4);
+            current = stages.iter().position(|x| x.name == b.ranked[0].0).unwrap();
+            pred.push(current);
+        }
+        let acc = common::accuracy(&pred, &truth);
+        assert!(
+            acc >= 0.8,
+            "held-out demo {s}: online frame accuracy {acc:.3}"
+        );
+        total += acc;
+    }
+    eprintln!("mean online frame accuracy: {:.3}", total / 6.0);
+}
+
+#[test]
+fn budgets_follow_measured_difficulty() {
+    let o = oracle();
+    let rt = rt();
+    let t = task(0..6);
+    let stages = rt.block_on(o.decompose(&t)).unwrap();
+    let r = BudgetRanges {
+        n_action_steps: [8, 15],
+        n_denoise_steps: [20, 40],
+    };
+    let b = rt.block_on(o.assign(&t, &stages, &r)).unwrap();
+    vadf_hvts::budgets::check(&stages, &b, &r).unwrap();
+    let hardest = b
+        .iter()
+        .position(|x| vadf_hvts::budgets::is_hardest(x, &r))
+        .unwrap();
+    assert!(
+        hardest == 1 || hardest == 3,
+        "hardest = {}",
+        stages[hardest].name
+    );
+    // Precise stages (grasp, place) get more denoising and shorter execution than free motion.
+    for precise in [1, 3] {
+        for free in [0, 2, 4] {
+            assert!(
+                b[precise].n_denoise_steps > b[free].n_denoise_steps,
+                "{b:?}"
+            );
+            assert!(b[precise].n_action_steps <= b[free].n_action_steps, "{b:?}");
+        }
+    }
+}
+
+#[test]
+fn bad_inputs_are_clear_errors() {
+    let o = oracle();
+    let rt = rt();
+    let e = rt
+        .block_on(o.decompose(&TaskContext {
+            task: "t".into(),
+            n_stages: 5,
+            demos: vec![],
+        }))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("at least one demo"), "{e}");
+    let short = vadf_api::DemoTrace {
+        frames: vec![],
+        states: vec![vec![0.0; 4]; 3],
+        actions: vec![vec![0.0; 4]; 3],
+    };
+    let e = rt
+        .block_on(o.decompose(&TaskContext {
+            task: "t".into(),
+            n_stages: 5,
+            demos: vec![short],
+        }))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("too few for 5 stages"), "{e}");
+    let no_sig = vec![vadf_api::StageTemplate {
+        name: "a".into(),
+        description: "x".into(),
+        signature: vec![],
+    }];
+    let q = StageQuery {
+        states: vec![vec![0.0; 4]],
+        ..StageQuery::default()
+    };
+    let e = rt
+        .block_on(o.classify(&no_sig, &q, 2))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("trajectory signature"), "{e}");
+}
+
+#[test]
+fn signature_round_trip_and_gripper_detection() {
+    let o = oracle();
+    let t = task(0..3);
+    let (_, protos) = o.segment(&t.demos, 5).unwrap();
+    assert_eq!(protos[0].layout.gripper_dim, Some(3));
+    for p in &protos {
+        let back = vadf_hvts::trajectory::Prototype::from_signature(&p.to_signature()).unwrap();
+        assert_eq!(&back, p);
+    }
+    assert!(vadf_hvts::trajectory::Prototype::from_signature(&[2.0]).is_err());
+}
