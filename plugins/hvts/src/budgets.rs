@@ -54,9 +54,8 @@ fn argmax(v: &[f64]) -> usize {
     best
 }
 
-const PRECISE: [&str; 26] = [
+const PRECISE: [&str; 25] = [
     "grasp",
-    "grip",
     "pick",
     "insert",
     "align",

@@ -25,7 +25,7 @@ use crate::{budgets, HvtsError};
 pub enum Feature {
     /// The gripper state value (one column).
     Gripper,
-    /// Speed of the position dims (one column).
+    /// Log speed of the position dims (one column; see [`SPEED_FLOOR`]).
     Speed,
     /// Signed velocity of each position dim (one column per dim).
     Velocity,
@@ -334,7 +334,7 @@ impl Layout {
                                 row.push(states[i].get(g).copied().unwrap_or(0.0));
                             }
                         }
-                        Feature::Speed => row.push(speed[i]),
+                        Feature::Speed => row.push((speed[i] + SPEED_FLOOR).ln()),
                         Feature::Velocity => row.extend_from_slice(&vel[i]),
                         Feature::Curvature => row.push(curv[i]),
                     }
@@ -840,11 +840,18 @@ fn gripper_mid(demos: &[DemoTrace], g: usize) -> f32 {
 
 fn speeds_of(layout: &Layout, states: &[Vec<f32>]) -> Vec<f32> {
     let l = Layout {
-        features: vec![Feature::Speed],
+        features: vec![Feature::Velocity],
         ..layout.clone()
     };
-    l.features_of(states).into_iter().map(|r| r[0]).collect()
+    l.features_of(states)
+        .into_iter()
+        .map(|r| r.iter().map(|x| x * x).sum::<f32>().sqrt())
+        .collect()
 }
+
+/// Speeds enter the features as `ln(speed + SPEED_FLOOR)`: slow, precise
+/// motion is told apart from rest as well as fast motion from slow.
+pub const SPEED_FLOOR: f32 = 1e-3;
 
 fn prototypes_of(stages: &[StageTemplate]) -> std::result::Result<Vec<Prototype>, HvtsError> {
     stages

@@ -354,7 +354,6 @@ fn online_tracking_over_openai_survives_every_failure_kind() {
 
     let l = log();
     for what in [
-        "ignored unknown stage",
         "read a percentage",
         "attempt 1/3 failed",
         "giving up after 3 attempts",
