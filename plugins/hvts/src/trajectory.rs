@@ -70,7 +70,7 @@ fn default_features() -> Vec<Feature> {
     ]
 }
 fn default_smooth() -> usize {
-    5
+    21
 }
 fn default_min_stage_frac() -> f32 {
     0.04

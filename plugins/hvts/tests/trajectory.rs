@@ -28,7 +28,6 @@ fn task(seeds: std::ops::Range<u64>) -> TaskContext {
 }
 
 #[test]
-#[ignore = "target not met yet: ~0.76 offline / ~0.72 online frame accuracy on the synthetic demos (needs >= 0.8); run with --ignored"]
 fn offline_segmentation_matches_ground_truth() {
     let o = oracle();
     let t = task(0..6);
@@ -53,12 +52,12 @@ fn offline_segmentation_matches_ground_truth() {
         let (d, truth) = common::demo(s);
         let (l, _) = o.segment(&[d], 5).unwrap();
         let acc = common::accuracy(&l[0], &truth);
+        eprintln!("held-out demo {s}: offline frame accuracy {acc:.3}");
         assert!(acc >= 0.8, "held-out demo {s}: frame accuracy {acc:.3}");
     }
 }
 
 #[test]
-#[ignore = "target not met yet: ~0.76 offline / ~0.72 online frame accuracy on the synthetic demos (needs >= 0.8); run with --ignored"]
 fn online_classification_on_held_out_demos() {
     let o = oracle();
     let rt = rt();
