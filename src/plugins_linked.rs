@@ -10,3 +10,8 @@ use vadf_gym as _;
 use vadf_noise as _;
 use vadf_sim as _;
 use vadf_torchscript as _;
+//! Links the built-in plugin crates into the binary so their `inventory`
+//! registrations are seen by `Registry::with_builtins`.
+use vadf_hvts as _;
+use vadf_ollama as _;
+use vadf_openai as _;
