@@ -5,6 +5,7 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod demo;
 pub mod dynamic;
 pub mod ema;
 pub mod eval;

@@ -28,6 +28,27 @@ enum Command {
         #[arg(long)]
         load: Vec<PathBuf>,
     },
+    /// The main job: expert demos, ALN training, HVTS planning, fixed vs HVTS
+    /// evaluation with DDPM and DDIM, and a report, on the embedded simulator.
+    Demo {
+        /// Output folder.
+        #[arg(long, default_value = "runs/demo")]
+        out: PathBuf,
+        /// Evaluation episodes per variant (default: the demo config's 20).
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Training steps (default: the demo config's).
+        #[arg(long)]
+        train_steps: Option<usize>,
+        /// Also train with uniform samplers for the learning-curve comparison.
+        #[arg(long)]
+        compare_uniform: bool,
+    },
+    /// HVTS schedule tables.
+    Hvts {
+        #[command(subcommand)]
+        what: HvtsCommand,
+    },
     /// Train the config's backbone on its dataset (ALN when the config says so).
     Train {
         /// The TOML config.
@@ -55,6 +76,11 @@ enum Command {
         /// Where to write eval.json and report.md (default: runs/<name>).
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+    /// The embedded simulator.
+    Sim {
+        #[command(subcommand)]
+        what: SimCommand,
     },
     /// Look inside a configured model.
     Inspect {
@@ -90,6 +116,84 @@ enum InspectCommand {
         #[arg(long)]
         model_weights: bool,
     },
+}
+
+#[derive(Subcommand)]
+enum HvtsCommand {
+    /// Plan every HVTS schedule table the config names (its oracle, its demos).
+    Plan {
+        /// The TOML config.
+        config: PathBuf,
+        /// Re-plan even when the table file exists.
+        #[arg(long)]
+        force: bool,
+        /// Demonstrations given to the oracle.
+        #[arg(long, default_value_t = 10)]
+        demos: usize,
+    },
+    /// Print a schedule table file.
+    Show {
+        /// The table file (TOML).
+        table: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum SimCommand {
+    /// Write scripted-expert demonstrations as a Diffusion Policy replay buffer (zarr v2).
+    Demos {
+        /// Task: pick-place or push.
+        #[arg(long, default_value = "pick-place")]
+        task: String,
+        /// Successful episodes to write.
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Seed of the first episode (then +1 each).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Also render one RGB frame per step (data/img).
+        #[arg(long)]
+        frames: bool,
+        /// Frame size in pixels (square).
+        #[arg(long, default_value_t = 96)]
+        image_size: u32,
+        /// Output zarr directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn sim_demos(
+    task: &str,
+    episodes: usize,
+    seed: u64,
+    frames: bool,
+    image_size: u32,
+    out: &std::path::Path,
+) -> Result<()> {
+    let task: vadf_sim::TaskKind = task.parse()?;
+    let mut opts = vadf_sim::DemoOptions::new(task, episodes, seed);
+    opts.with_frames = frames;
+    opts.sim.image_size = vadf_sim::ImageSize {
+        height: image_size,
+        width: image_size,
+    };
+    let demos = vadf_sim::generate_demos(&opts)?;
+    vadf_data::write_replay_zarr(&demos.buffer, out, &vadf_data::ReplayKeys::default())?;
+    println!(
+        "wrote {} episodes ({} steps, state {} / action {}{}) to {}",
+        demos.buffer.n_episodes(),
+        demos.buffer.len(),
+        demos.buffer.state_dim,
+        demos.buffer.action_dim,
+        if frames {
+            format!(", frames {image_size}x{image_size}")
+        } else {
+            String::new()
+        },
+        out.display()
+    );
+    Ok(())
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -188,6 +292,56 @@ fn run(cli: Cli) -> Result<()> {
             println!("wrote {}", out.display());
             Ok(())
         }
+        Command::Demo {
+            out,
+            episodes,
+            train_steps,
+            compare_uniform,
+        } => {
+            let dir = vadf::demo::run(&vadf::demo::DemoOptions {
+                out,
+                episodes,
+                train_steps,
+                compare_uniform,
+                plan_demos: 10,
+            })?;
+            println!("report: {}", dir.join("report.md").display());
+            Ok(())
+        }
+        Command::Hvts {
+            what:
+                HvtsCommand::Plan {
+                    config,
+                    force,
+                    demos,
+                },
+        } => {
+            let comp = Composition::load(&config)?;
+            for (file, shown) in vadf::demo::plan_all(&comp, demos, force)? {
+                println!("{}\n{shown}", file.display());
+            }
+            Ok(())
+        }
+        Command::Hvts {
+            what: HvtsCommand::Show { table },
+        } => {
+            print!(
+                "{}",
+                vadf_hvts::table::show(&vadf_hvts::table::load(&table)?)
+            );
+            Ok(())
+        }
+        Command::Sim {
+            what:
+                SimCommand::Demos {
+                    task,
+                    episodes,
+                    seed,
+                    frames,
+                    image_size,
+                    out,
+                },
+        } => sim_demos(&task, episodes, seed, frames, image_size, &out),
         Command::Validate { config } => {
             let comp = Composition::load(&config)?;
             for line in comp.validate()? {

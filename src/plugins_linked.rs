@@ -3,15 +3,13 @@
 use vadf_aln as _;
 use vadf_arx5 as _;
 use vadf_data as _;
+use vadf_dp3 as _;
 use vadf_dp_transformer as _;
 use vadf_dp_unet as _;
-use vadf_dp3 as _;
 use vadf_gym as _;
-use vadf_noise as _;
-use vadf_sim as _;
-use vadf_torchscript as _;
-//! Links the built-in plugin crates into the binary so their `inventory`
-//! registrations are seen by `Registry::with_builtins`.
 use vadf_hvts as _;
+use vadf_noise as _;
 use vadf_ollama as _;
 use vadf_openai as _;
+use vadf_sim as _;
+use vadf_torchscript as _;
