@@ -1,0 +1,177 @@
+//! `vadf inspect`: look inside a configured model.
+use std::collections::BTreeMap;
+
+use vadf_api::Result;
+
+use crate::Composition;
+
+/// Parameter count of the configured backbone: total and per top-level module.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamCount {
+    /// Backbone plugin name.
+    pub backbone: String,
+    /// Total trainable parameters.
+    pub total: i64,
+    /// Parameters per top-level module name.
+    pub by_module: BTreeMap<String, i64>,
+}
+
+/// Builds the backbone of a config and counts its parameters.
+pub fn param_count(comp: &Composition) -> Result<ParamCount> {
+    let table = comp.require("backbone", "`vadf inspect params`")?;
+    let ctx = comp.context("backbone")?;
+    let denoiser = comp.registry.build_denoiser(&ctx, table)?;
+    let mut by_module = BTreeMap::new();
+    let mut total = 0;
+    for (name, t) in denoiser.var_store().variables() {
+        let n: i64 = t.size().iter().product();
+        total += n;
+        let top = name
+            .split(['.', '|', '/'])
+            .next()
+            .unwrap_or(&name)
+            .to_string();
+        *by_module.entry(top).or_insert(0) += n;
+    }
+    Ok(ParamCount {
+        backbone: ctx.kind_of(table)?,
+        total,
+        by_module,
+    })
+}
+
+/// Formats a count with thousands separators (65,783,298).
+pub fn thousands(n: i64) -> String {
+    let s = n.abs().to_string();
+    let mut out = String::new();
+    for (i, c) in s.chars().enumerate() {
+        if i > 0 && (s.len() - i) % 3 == 0 {
+            out.push(',');
+        }
+        out.push(c);
+    }
+    if n < 0 {
+        format!("-{out}")
+    } else {
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn thousands_groups_digits() {
+        assert_eq!(super::thousands(65783298), "65,783,298");
+        assert_eq!(super::thousands(999), "999");
+        assert_eq!(super::thousands(1000), "1,000");
+    }
+}
+
+/// Runs a checkpoint's network on given inputs: the tool to verify a weight
+/// conversion against the Python original.
+///
+/// `inputs` is a safetensors file with `sample` `[B, horizon, action_dim]`,
+/// `timestep` `[B]` (int64) and either `obs` `[B, n_obs_steps, state_dim]`
+/// (already normalised, as the network sees it) or `cond` (the backbone's
+/// condition). Writes `output` (and `cond`) to `out`.
+pub fn forward(
+    checkpoint: &std::path::Path,
+    inputs: &std::path::Path,
+    out: &std::path::Path,
+    weights: crate::checkpoint::Weights,
+) -> Result<()> {
+    use tch::{Kind, Tensor};
+    use vadf_api::{ObsBatch, VadfError};
+
+    let text = crate::checkpoint::read_config(checkpoint)?;
+    let comp = Composition::from_str(&checkpoint.join(crate::checkpoint::files::CONFIG), &text)?;
+    let table = comp.require("backbone", "`vadf inspect forward`")?;
+    let ctx = comp.context("backbone")?;
+    let mut denoiser = comp.registry.build_denoiser(&ctx, table)?;
+    crate::checkpoint::load_weights(checkpoint, denoiser.var_store_mut(), weights)?;
+    let tensors = crate::checkpoint::read_tensors(inputs)?;
+    let get = |name: &str| {
+        tensors
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, t)| t.shallow_clone())
+    };
+    let names = || {
+        tensors
+            .iter()
+            .map(|(n, _)| n.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let p = &comp.config.policy;
+    let sample = get("sample").ok_or_else(|| {
+        VadfError::invalid(
+            inputs.display().to_string(),
+            format!("no tensor `sample` (has: {})", names()),
+        )
+    })?;
+    let want = [p.horizon as i64, p.action_dim as i64];
+    if sample.dim() != 3 || sample.size()[1..] != want {
+        return Err(VadfError::shape(
+            "sample",
+            format!("[B, {}, {}]", want[0], want[1]),
+            format!("{:?}", sample.size()),
+        ));
+    }
+    let b = sample.size()[0];
+    let timestep = get("timestep").ok_or_else(|| {
+        VadfError::invalid(
+            inputs.display().to_string(),
+            format!("no tensor `timestep` (has: {})", names()),
+        )
+    })?;
+    if timestep.size() != [b] {
+        return Err(VadfError::shape(
+            "timestep",
+            format!("[{b}]"),
+            format!("{:?}", timestep.size()),
+        ));
+    }
+    for (name, t) in [("sample", &sample)] {
+        if t.isnan().any().int64_value(&[]) != 0 {
+            return Err(VadfError::invalid(name, "contains NaN"));
+        }
+    }
+    let _g = tch::no_grad_guard();
+    let cond = match (get("cond"), get("obs")) {
+        (Some(c), _) => c,
+        (None, Some(obs)) => {
+            let want = [b, p.n_obs_steps as i64, p.state_dim as i64];
+            if obs.size() != want {
+                return Err(VadfError::shape(
+                    "obs",
+                    format!("{want:?}"),
+                    format!("{:?}", obs.size()),
+                ));
+            }
+            denoiser.encode(
+                &ObsBatch {
+                    state: obs.to_kind(Kind::Float),
+                    image: None,
+                    points: None,
+                },
+                false,
+            )?
+        }
+        (None, None) => {
+            return Err(VadfError::invalid(
+                inputs.display().to_string(),
+                format!("needs `obs` or `cond` (has: {})", names()),
+            ))
+        }
+    };
+    let output = denoiser.predict(
+        &sample.to_kind(Kind::Float),
+        &timestep.to_kind(Kind::Int64),
+        &cond,
+        false,
+    )?;
+    Tensor::write_safetensors(&[("output", &output), ("cond", &cond)], out)
+        .map_err(|e| VadfError::invalid(out.display().to_string(), format!("cannot write: {e}")))?;
+    Ok(())
+}
