@@ -92,3 +92,242 @@ pub fn time_chunk(
         Ok(())
     })
 }
+
+/// Iteration counts of `vadf bench denoiser`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BenchIters {
+    /// Timed forward passes per batch size (after 3 warm-up passes).
+    pub forward: usize,
+    /// Timed chunks per scheduler (after 1 warm-up chunk).
+    pub chunk: usize,
+}
+
+impl Default for BenchIters {
+    /// About a minute in all (both sides) for Push-T DP-C on a loaded 2-core machine.
+    fn default() -> Self {
+        BenchIters {
+            forward: 10,
+            chunk: 3,
+        }
+    }
+}
+
+/// The result of `vadf bench denoiser`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DenoiserBench {
+    /// Backbone plugin.
+    pub backbone: String,
+    /// Intra-op threads of both sides (tch's count, given to torch).
+    pub threads: i32,
+    /// The timed cases.
+    pub timings: Vec<Timing>,
+    /// The PyTorch side: its version and schedulers, or why it was skipped.
+    pub torch: std::result::Result<String, String>,
+}
+
+impl DenoiserBench {
+    /// The table: case, rust ms, torch ms, ratio.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "{:<18} {:>10} {:>10} {:>8}\n",
+            "case", "rust ms", "torch ms", "ratio"
+        );
+        for t in &self.timings {
+            let (tm, r) = match (t.torch_ms, t.ratio()) {
+                (Some(tm), Some(r)) => (format!("{tm:.2}"), format!("{r:.2}x")),
+                _ => ("-".into(), "-".into()),
+            };
+            s.push_str(&format!(
+                "{:<18} {:>10.2} {:>10} {:>8}\n",
+                t.case, t.rust_ms, tm, r
+            ));
+        }
+        s
+    }
+}
+
+/// The `[noise]` table with its kind set to `kind` and the other kind's keys removed.
+fn noise_table_as(comp: &Composition, kind: &str) -> toml::Table {
+    let mut t = comp.config.noise.clone().unwrap_or_default();
+    t.insert("kind".into(), toml::Value::String(kind.into()));
+    let drop: &[&str] = if kind == "ddpm" {
+        &["set_alpha_to_one", "eta"]
+    } else {
+        &["variance_type"]
+    };
+    for k in drop {
+        t.remove(*k);
+    }
+    t
+}
+
+/// The chunk cases: (name, scheduler kind, n_d).
+pub const CHUNK_CASES: [(&str, &str, usize); 2] = [
+    ("chunk ddpm-100", "ddpm", 100),
+    ("chunk ddim-10", "ddim", 10),
+];
+
+/// Forward batch sizes.
+pub const FORWARD_BATCHES: [i64; 2] = [1, 56];
+
+/// Times the config's backbone (forward at batch 1 and 56, a DDPM-100 and a
+/// DDIM-10 chunk at batch 1) and, for `dp-unet`, PyTorch eager on the same
+/// weights through `python3 script` (see `tools/bench_torch_denoiser.py`).
+/// A missing python, torch or script only skips the comparison (the reason
+/// is in [`DenoiserBench::torch`]).
+pub fn bench_denoiser(
+    comp: &Composition,
+    iters: BenchIters,
+    python: &std::path::Path,
+    script: &std::path::Path,
+) -> Result<DenoiserBench> {
+    let table = comp.require("backbone", "`vadf bench denoiser`")?;
+    let ctx = comp.context("backbone")?;
+    let backbone = ctx.kind_of(table)?;
+    let denoiser = comp.registry.build_denoiser(&ctx, table)?;
+    let threads = tch::get_num_threads();
+    let mut timings = Vec::new();
+    for b in FORWARD_BATCHES {
+        timings.push(Timing {
+            case: format!("forward b={b}"),
+            rust_ms: time_forward(comp, denoiser.as_ref(), b, iters.forward)?,
+            torch_ms: None,
+        });
+    }
+    let mut noise_tables = Vec::new();
+    for (case, kind, n_d) in CHUNK_CASES {
+        let t = noise_table_as(comp, kind);
+        let noise = comp
+            .registry
+            .build_noise_scheduler(&comp.context("noise")?, &t)?;
+        timings.push(Timing {
+            case: case.into(),
+            rust_ms: time_chunk(comp, denoiser.as_ref(), noise.as_ref(), n_d, iters.chunk)?,
+            torch_ms: None,
+        });
+        noise_tables.push(t);
+    }
+    let torch = if backbone != "dp-unet" {
+        Err(format!(
+            "the PyTorch reference transcribes DP's ConditionalUnet1D only; backbone `{backbone}` has none"
+        ))
+    } else {
+        torch_side_times(
+            comp,
+            denoiser.as_ref(),
+            &noise_tables,
+            iters,
+            threads,
+            python,
+            script,
+        )
+        .map(|(about, ms)| {
+            for t in timings.iter_mut() {
+                t.torch_ms = ms.get(&t.case).copied();
+            }
+            about
+        })
+    };
+    Ok(DenoiserBench {
+        backbone,
+        threads,
+        timings,
+        torch,
+    })
+}
+
+type TorchTimes = (String, std::collections::HashMap<String, f64>);
+
+#[allow(clippy::too_many_arguments)]
+fn torch_side_times(
+    comp: &Composition,
+    denoiser: &dyn Denoiser,
+    noise_tables: &[toml::Table],
+    iters: BenchIters,
+    threads: i32,
+    python: &std::path::Path,
+    script: &std::path::Path,
+) -> std::result::Result<TorchTimes, String> {
+    if !script.is_file() {
+        return Err(format!("{} not found", script.display()));
+    }
+    let p = &comp.config.policy;
+    let bb = comp.config.backbone.clone().unwrap_or_default();
+    let mut bbj = serde_json::to_value(&bb).map_err(|e| e.to_string())?;
+    if let Some(o) = bbj.as_object_mut() {
+        o.remove("kind");
+    }
+    let bbc: vadf_dp_unet::DpUnetConfig =
+        serde_json::from_value(bbj).map_err(|e| format!("[backbone]: {e}"))?;
+    let dir = tempfile_dir().map_err(|e| format!("temp dir: {e}"))?;
+    let weights = dir.join("weights.safetensors");
+    let mut vars: Vec<(String, Tensor)> = denoiser.var_store().variables().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    Tensor::write_safetensors(&vars, &weights).map_err(|e| format!("writing weights: {e}"))?;
+    let forward: Vec<serde_json::Value> = FORWARD_BATCHES
+        .iter()
+        .map(|b| serde_json::json!({"case": format!("forward b={b}"), "batch": b, "iters": iters.forward, "warmup": 3}))
+        .collect();
+    let chunks: Vec<serde_json::Value> = CHUNK_CASES
+        .iter()
+        .zip(noise_tables)
+        .map(|((case, kind, n_d), t)| {
+            serde_json::json!({"case": case, "scheduler": kind, "n_d": n_d, "iters": iters.chunk, "warmup": 1, "noise": t})
+        })
+        .collect();
+    let spec = serde_json::json!({
+        "weights": weights,
+        "unet": {
+            "input_dim": p.action_dim,
+            "global_cond_dim": p.n_obs_steps * p.state_dim,
+            "diffusion_step_embed_dim": bbc.diffusion_step_embed_dim,
+            "down_dims": bbc.down_dims,
+            "kernel_size": bbc.kernel_size,
+            "n_groups": bbc.n_groups,
+            "cond_predict_scale": bbc.cond_predict_scale,
+        },
+        "horizon": p.horizon, "action_dim": p.action_dim, "state_dim": p.state_dim,
+        "n_obs_steps": p.n_obs_steps, "threads": threads,
+        "forward": forward, "chunks": chunks,
+    });
+    let spec_path = dir.join("spec.json");
+    std::fs::write(&spec_path, spec.to_string()).map_err(|e| format!("writing spec: {e}"))?;
+    let out = std::process::Command::new(python)
+        .arg(script)
+        .arg(&spec_path)
+        .output()
+        .map_err(|e| format!("cannot run {}: {e}", python.display()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = out?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        let last = err.lines().last().unwrap_or("").to_string();
+        return Err(format!(
+            "{} {} failed ({}): {last}",
+            python.display(),
+            script.display(),
+            out.status
+        ));
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .map_err(|e| format!("unreadable output of {}: {e}", script.display()))?;
+    let mut ms = std::collections::HashMap::new();
+    for c in v["cases"].as_array().into_iter().flatten() {
+        if let (Some(case), Some(t)) = (c["case"].as_str(), c["ms"].as_f64()) {
+            ms.insert(case.to_string(), t);
+        }
+    }
+    let about = format!(
+        "PyTorch {} eager, {} threads, schedulers: {}",
+        v["torch"].as_str().unwrap_or("?"),
+        v["threads"],
+        v["schedulers"].as_str().unwrap_or("?")
+    );
+    Ok((about, ms))
+}
+
+fn tempfile_dir() -> std::io::Result<std::path::PathBuf> {
+    let d = std::env::temp_dir().join(format!("vadf-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&d)?;
+    Ok(d)
+}

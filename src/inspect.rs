@@ -171,6 +171,8 @@ pub fn forward(
         &cond,
         false,
     )?;
+    // predict's output may be a strided view (the U-Net's final transpose)
+    let (output, cond) = (output.contiguous(), cond.contiguous());
     Tensor::write_safetensors(&[("output", &output), ("cond", &cond)], out)
         .map_err(|e| VadfError::invalid(out.display().to_string(), format!("cannot write: {e}")))?;
     Ok(())

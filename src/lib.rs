@@ -8,6 +8,7 @@ pub mod config;
 pub mod dynamic;
 pub mod ema;
 pub mod eval;
+pub mod import;
 pub mod inspect;
 pub mod plots;
 mod plugins_linked;

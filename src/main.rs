@@ -61,6 +61,16 @@ enum Command {
         #[command(subcommand)]
         what: InspectCommand,
     },
+    /// Timings against PyTorch eager, measured side by side in one run.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+    /// Convert a Diffusion Policy or LeRobot checkpoint into a vadf checkpoint directory.
+    Import {
+        #[command(subcommand)]
+        from: ImportCommand,
+    },
     /// Check a run config without running anything.
     Validate {
         /// The TOML config.
@@ -89,6 +99,65 @@ enum InspectCommand {
         /// Use the raw model weights instead of the EMA weights.
         #[arg(long)]
         model_weights: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Forward latency (batch 1, 56) and chunk latency (DDPM-100, DDIM-10) of
+    /// the config's backbone, each as a ratio to PyTorch eager on the same weights.
+    Denoiser {
+        /// The TOML config (default: examples/configs/bench-dpc-pusht.toml, Push-T DP-C).
+        config: Option<PathBuf>,
+        /// Timed forward passes per batch size.
+        #[arg(long, default_value_t = vadf::bench::BenchIters::default().forward)]
+        iters: usize,
+        /// Timed chunks per scheduler.
+        #[arg(long, default_value_t = vadf::bench::BenchIters::default().chunk)]
+        chunk_iters: usize,
+        /// Python with torch (default: $VADF_VENV/bin/python3, else python3).
+        #[arg(long)]
+        python: Option<PathBuf>,
+        /// The PyTorch side (default: tools/bench_torch_denoiser.py).
+        #[arg(long)]
+        torch_script: Option<PathBuf>,
+        /// Also write the results as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum ImportCommand {
+    /// A Diffusion Policy policy state_dict in safetensors (tools/export_dp_ckpt.py writes one).
+    Dp {
+        /// safetensors with `model.*` and `normalizer.params_dict.*`.
+        #[arg(long)]
+        state_dict: PathBuf,
+        /// The vadf config the policy matches ([policy], [backbone] dp-unet, [noise]).
+        #[arg(long)]
+        config: PathBuf,
+        /// Checkpoint directory to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Normaliser key of the low-dim observation.
+        #[arg(long, default_value = "obs")]
+        obs_key: String,
+    },
+    /// A LeRobot diffusion checkpoint directory (config.json + model.safetensors).
+    Lerobot {
+        /// The LeRobot checkpoint directory.
+        #[arg(long)]
+        dir: PathBuf,
+        /// The vadf config the policy matches.
+        #[arg(long)]
+        config: PathBuf,
+        /// Checkpoint directory to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Write identity normalisers when the checkpoint has no normaliser buffers.
+        #[arg(long)]
+        identity_normalizer: bool,
     },
 }
 
@@ -186,6 +255,82 @@ fn run(cli: Cli) -> Result<()> {
             };
             vadf::inspect::forward(&checkpoint, &inputs, &out, w)?;
             println!("wrote {}", out.display());
+            Ok(())
+        }
+        Command::Bench {
+            what:
+                BenchCommand::Denoiser {
+                    config,
+                    iters,
+                    chunk_iters,
+                    python,
+                    torch_script,
+                    json,
+                },
+        } => {
+            let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+            let config =
+                config.unwrap_or_else(|| root.join("examples/configs/bench-dpc-pusht.toml"));
+            let comp = Composition::load(&config)?;
+            let python = python.unwrap_or_else(|| match std::env::var_os("VADF_VENV") {
+                Some(v) => PathBuf::from(v).join("bin/python3"),
+                None => PathBuf::from("python3"),
+            });
+            let script = torch_script.unwrap_or_else(|| root.join("tools/bench_torch_denoiser.py"));
+            let iters = vadf::bench::BenchIters {
+                forward: iters,
+                chunk: chunk_iters,
+            };
+            let b = vadf::bench::bench_denoiser(&comp, iters, &python, &script)?;
+            println!(
+                "{} ({}), {} threads, iters {} forward / {} chunk",
+                config.display(),
+                b.backbone,
+                b.threads,
+                iters.forward,
+                iters.chunk
+            );
+            print!("{}", b.table());
+            match &b.torch {
+                Ok(about) => println!("ratio = rust / torch; {about}"),
+                Err(why) => println!("PyTorch comparison skipped: {why}"),
+            }
+            if let Some(p) = json {
+                let s = serde_json::to_string_pretty(&b)
+                    .map_err(|e| vadf_api::VadfError::invalid("bench json", e.to_string()))?;
+                std::fs::write(&p, s).map_err(|e| vadf_api::VadfError::io(&p, e))?;
+            }
+            Ok(())
+        }
+        Command::Import { from } => {
+            let (r, out) = match from {
+                ImportCommand::Dp {
+                    state_dict,
+                    config,
+                    out,
+                    obs_key,
+                } => (
+                    vadf::import::import_dp(&state_dict, &config, &out, &obs_key)?,
+                    out,
+                ),
+                ImportCommand::Lerobot {
+                    dir,
+                    config,
+                    out,
+                    identity_normalizer,
+                } => (
+                    vadf::import::import_lerobot(&dir, &config, &out, identity_normalizer)?,
+                    out,
+                ),
+            };
+            println!(
+                "{}: {} tensors, {} parameters; normalisers from {}; {} source tensors unused",
+                out.display(),
+                r.tensors,
+                vadf::inspect::thousands(r.parameters),
+                r.normalizer_source,
+                r.unused.len()
+            );
             Ok(())
         }
         Command::Validate { config } => {

@@ -1,0 +1,237 @@
+//! `vadf import`: a DP policy state_dict and a LeRobot checkpoint written by
+//! PyTorch (tools/make_parity_fixtures.py import) become vadf checkpoints
+//! whose network reproduces PyTorch's output (through `vadf inspect forward`)
+//! and whose normalisers are DP's / LeRobot's; broken inputs are named errors.
+use std::path::{Path, PathBuf};
+
+use tch::Tensor;
+use vadf::checkpoint::{read_normalizers, Weights};
+
+fn fixtures() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/import")
+}
+
+fn expected() -> Vec<(String, Tensor)> {
+    Tensor::read_safetensors(fixtures().join("expected.safetensors")).unwrap()
+}
+
+fn get(t: &[(String, Tensor)], name: &str) -> Tensor {
+    t.iter().find(|(n, _)| n == name).unwrap().1.shallow_clone()
+}
+
+/// Runs `vadf inspect forward` on the fixture inputs; max |ours - PyTorch|.
+fn forward_error(ckpt: &Path, tmp: &Path) -> f64 {
+    let e = expected();
+    let inputs = tmp.join("inputs.safetensors");
+    Tensor::write_safetensors(
+        &[
+            ("sample", get(&e, "sample")),
+            ("timestep", get(&e, "timestep")),
+            ("obs", get(&e, "obs")),
+        ],
+        &inputs,
+    )
+    .unwrap();
+    let out = tmp.join("out.safetensors");
+    vadf::inspect::forward(ckpt, &inputs, &out, Weights::Ema).unwrap();
+    let got = get(&Tensor::read_safetensors(&out).unwrap(), "output");
+    (got - get(&e, "output")).abs().max().double_value(&[])
+}
+
+fn close(a: &[f32], b: &Tensor, what: &str) {
+    let b = Vec::<f32>::try_from(b).unwrap();
+    assert_eq!(a.len(), b.len(), "{what}");
+    for (x, y) in a.iter().zip(&b) {
+        assert!(
+            (x - y).abs() <= 1e-6 * y.abs().max(1.0),
+            "{what}: {a:?} vs {b:?}"
+        );
+    }
+}
+
+#[test]
+fn dp_state_dict_imports_and_matches_pytorch() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = tmp.path().join("ck");
+    let r = vadf::import::import_dp(
+        &fixtures().join("dp_policy.safetensors"),
+        &fixtures().join("tiny.toml"),
+        &ckpt,
+        "obs",
+    )
+    .unwrap();
+    assert_eq!((r.tensors, r.parameters), (100, 18146));
+    // input_stats are DP's, not needed
+    assert_eq!(r.unused.len(), 8, "{:?}", r.unused);
+    let err = forward_error(&ckpt, tmp.path());
+    assert!(err <= 1e-5, "max |vadf - PyTorch| = {err}");
+    let n = read_normalizers(&ckpt).unwrap();
+    let e = expected();
+    close(&n.obs.scale, &get(&e, "dp_obs_scale"), "obs scale");
+    close(&n.obs.offset, &get(&e, "dp_obs_offset"), "obs offset");
+    close(&n.action.scale, &get(&e, "dp_action_scale"), "action scale");
+    close(
+        &n.action.offset,
+        &get(&e, "dp_action_offset"),
+        "action offset",
+    );
+    assert_eq!(n.dims.state_dim, 3);
+}
+
+#[test]
+fn lerobot_checkpoint_imports_and_matches_pytorch() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = tmp.path().join("ck");
+    let r = vadf::import::import_lerobot(
+        &fixtures().join("lerobot"),
+        &fixtures().join("tiny.toml"),
+        &ckpt,
+        false,
+    )
+    .unwrap();
+    assert_eq!(r.tensors, 100);
+    assert_eq!(r.normalizer_source, "LeRobot Normalize buffers");
+    let err = forward_error(&ckpt, tmp.path());
+    assert!(err <= 1e-5, "max |vadf - PyTorch| = {err}");
+    let n = read_normalizers(&ckpt).unwrap();
+    let e = expected();
+    close(&n.obs.scale, &get(&e, "lerobot_obs_scale"), "obs scale");
+    close(&n.obs.offset, &get(&e, "lerobot_obs_offset"), "obs offset");
+    close(
+        &n.action.scale,
+        &get(&e, "lerobot_action_scale"),
+        "action scale",
+    );
+    close(
+        &n.action.offset,
+        &get(&e, "lerobot_action_offset"),
+        "action offset",
+    );
+}
+
+fn dp_tensors() -> Vec<(String, Tensor)> {
+    Tensor::read_safetensors(fixtures().join("dp_policy.safetensors")).unwrap()
+}
+
+#[test]
+fn missing_tensor_is_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t: Vec<(String, Tensor)> = dp_tensors()
+        .into_iter()
+        .filter(|(n, _)| n != "model.mid_modules.0.cond_encoder.1.weight")
+        .collect();
+    let f = tmp.path().join("sd.safetensors");
+    Tensor::write_safetensors(&t, &f).unwrap();
+    let e = vadf::import::import_dp(
+        &f,
+        &fixtures().join("tiny.toml"),
+        &tmp.path().join("ck"),
+        "obs",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("`model.mid_modules.0.cond_encoder.1.weight`") && e.contains("is missing"),
+        "{e}"
+    );
+    assert!(!tmp.path().join("ck").exists());
+    // a missing normaliser
+    let t: Vec<(String, Tensor)> = dp_tensors()
+        .into_iter()
+        .filter(|(n, _)| n != "normalizer.params_dict.action.offset")
+        .collect();
+    Tensor::write_safetensors(&t, &f).unwrap();
+    let e = vadf::import::import_dp(
+        &f,
+        &fixtures().join("tiny.toml"),
+        &tmp.path().join("ck"),
+        "obs",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("normalizer.params_dict.action.offset"), "{e}");
+}
+
+#[test]
+fn shape_mismatch_names_the_tensor_and_both_shapes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = std::fs::read_to_string(fixtures().join("tiny.toml"))
+        .unwrap()
+        .replace("kernel_size = 5", "kernel_size = 3");
+    let c = tmp.path().join("k3.toml");
+    std::fs::write(&c, cfg).unwrap();
+    let e = vadf::import::import_dp(
+        &fixtures().join("dp_policy.safetensors"),
+        &c,
+        &tmp.path().join("ck"),
+        "obs",
+    )
+    .unwrap_err()
+    .to_string();
+    // the first conv of the first block: [8, 2, 3] configured, [8, 2, 5] stored
+    assert!(
+        e.contains("model.down_modules.0.0.blocks.0.block.0.weight"),
+        "{e}"
+    );
+    assert!(e.contains("[8, 2, 3]") && e.contains("[8, 2, 5]"), "{e}");
+    // LeRobot names in LeRobot's own spelling
+    let e = vadf::import::import_lerobot(
+        &fixtures().join("lerobot"),
+        &c,
+        &tmp.path().join("ck"),
+        false,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("kernel_size: config 3, config.json 5"), "{e}");
+}
+
+#[test]
+fn lerobot_settings_and_normalisers_are_checked() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = std::fs::read_to_string(fixtures().join("tiny.toml"))
+        .unwrap()
+        .replace("n_groups = 4", "n_groups = 8");
+    let c = tmp.path().join("g8.toml");
+    std::fs::write(&c, cfg).unwrap();
+    let e = vadf::import::import_lerobot(
+        &fixtures().join("lerobot"),
+        &c,
+        &tmp.path().join("ck"),
+        false,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("n_groups: config 8, config.json 4"), "{e}");
+    // without normaliser buffers: an error, or identity on request
+    let dir = tmp.path().join("lr");
+    std::fs::create_dir(&dir).unwrap();
+    std::fs::copy(
+        fixtures().join("lerobot/config.json"),
+        dir.join("config.json"),
+    )
+    .unwrap();
+    let t: Vec<(String, Tensor)> =
+        Tensor::read_safetensors(fixtures().join("lerobot/model.safetensors"))
+            .unwrap()
+            .into_iter()
+            .filter(|(n, _)| n.starts_with("diffusion."))
+            .collect();
+    Tensor::write_safetensors(&t, dir.join("model.safetensors")).unwrap();
+    let tiny = fixtures().join("tiny.toml");
+    let e = vadf::import::import_lerobot(&dir, &tiny, &tmp.path().join("ck"), false)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("normalize_inputs.buffer_observation_state"),
+        "{e}"
+    );
+    let r = vadf::import::import_lerobot(&dir, &tiny, &tmp.path().join("ck"), true).unwrap();
+    assert!(
+        r.normalizer_source.starts_with("identity"),
+        "{}",
+        r.normalizer_source
+    );
+    let n = read_normalizers(&tmp.path().join("ck")).unwrap();
+    assert_eq!(n.obs.scale, vec![1.0; 3]);
+}
