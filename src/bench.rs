@@ -103,7 +103,8 @@ pub struct BenchIters {
 }
 
 impl Default for BenchIters {
-    /// About a minute in all (both sides) for Push-T DP-C on a loaded 2-core machine.
+    /// Meant to finish in about a minute; on the shared 2-core machine (load ~4)
+    /// even `--iters 2 --chunk-iters 1` took over 200 s for Push-T DP-C (not yet tuned).
     fn default() -> Self {
         BenchIters {
             forward: 10,
