@@ -9,6 +9,7 @@ pub mod demo;
 pub mod dynamic;
 pub mod ema;
 pub mod eval;
+pub mod import;
 pub mod inspect;
 pub mod plots;
 mod plugins_linked;
