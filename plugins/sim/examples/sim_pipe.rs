@@ -2,7 +2,7 @@
 //! other languages (tools/learnability.py uses it). Commands:
 //!
 //! - `task NAME [MAX_STEPS]`: switch task (default pick-place, 300 steps)
-//! - `demos N SEED`: `D LEN` then LEN lines `state.. | action..`, then `E ends..`
+//! - `demos N SEED [RECOVERY]`: `D LEN` then LEN lines `state.. | action..`, then `E ends..`
 //! - `reset SEED`: `S state..`
 //! - `step a0 a1 ..`: `R state.. | reward done success stage` (or `ERR message`)
 use std::io::{BufRead, Write};
@@ -40,8 +40,10 @@ fn main() {
             Some("demos") => {
                 let n = w.next().and_then(|s| s.parse().ok()).unwrap_or(1);
                 let seed = w.next().and_then(|s| s.parse().ok()).unwrap_or(0);
+                let recovery = w.next().and_then(|s| s.parse().ok()).unwrap_or(0.0);
                 let opts = DemoOptions {
                     sim: cfg.clone(),
+                    recovery,
                     ..DemoOptions::new(cfg.task, n, seed)
                 };
                 match generate_demos(&opts) {

@@ -19,6 +19,10 @@ pub struct DemoOptions {
     pub seed: u64,
     /// Render one frame per step into the buffer.
     pub with_frames: bool,
+    /// Fraction of pick-place demos that show a deliberately missed grasp and
+    /// its recovery (reopen, re-approach, grasp), so a learned policy has seen
+    /// a closed-but-empty gripper. 0 (the default) = clean demos only.
+    pub recovery: f32,
 }
 
 impl DemoOptions {
@@ -29,6 +33,7 @@ impl DemoOptions {
             episodes,
             seed,
             with_frames: false,
+            recovery: 0.0,
         }
     }
 }
@@ -105,10 +110,21 @@ pub fn run_episode(
     }
 }
 
-/// Runs the scripted expert of the env's task for one episode.
+/// Runs the scripted expert of the env's task for one episode (clean demo).
 pub fn expert_episode(env: &mut SimEnv, seed: u64, with_frames: bool) -> Result<Episode, SimError> {
+    expert_episode_with(env, seed, with_frames, 0.0)
+}
+
+/// Runs the scripted expert for one episode; `recovery` is the chance that it
+/// demonstrates a missed grasp and its recovery (see [`DemoOptions::recovery`]).
+pub fn expert_episode_with(
+    env: &mut SimEnv,
+    seed: u64,
+    with_frames: bool,
+    recovery: f32,
+) -> Result<Episode, SimError> {
     let mut rng = seeded(expert_seed(seed));
-    let mut expert = env.config().task.expert(&mut rng);
+    let mut expert = env.config().task.expert(&mut rng, recovery);
     run_episode(env, seed, with_frames, |s| expert.act(s))
 }
 
@@ -127,6 +143,13 @@ pub fn random_episode(env: &mut SimEnv, seed: u64) -> Result<Episode, SimError> 
 /// Generates successful expert demonstrations (the `sim-expert` dataset and
 /// `vadf sim demos`). Deterministic in the options.
 pub fn generate_demos(opts: &DemoOptions) -> Result<Demos, SimError> {
+    if !(0.0..=1.0).contains(&opts.recovery) {
+        return Err(SimError::Param {
+            name: "recovery",
+            value: opts.recovery.to_string(),
+            valid: "0.0 ..= 1.0",
+        });
+    }
     if opts.episodes == 0 {
         return Err(SimError::Param {
             name: "episodes",
@@ -154,7 +177,7 @@ pub fn generate_demos(opts: &DemoOptions) -> Result<Demos, SimError> {
             break;
         }
         let seed = opts.seed.wrapping_add(k as u64);
-        let ep = expert_episode(&mut env, seed, opts.with_frames)?;
+        let ep = expert_episode_with(&mut env, seed, opts.with_frames, opts.recovery)?;
         if !ep.success {
             demos.skipped.push(seed);
             continue;

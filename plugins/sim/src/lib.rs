@@ -30,8 +30,8 @@ mod task;
 
 pub use bench::{benchmark, BenchReport};
 pub use demos::{
-    expert_demos, expert_episode, generate_demos, random_episode, render_step, run_episode,
-    DemoOptions, Demos, Episode,
+    expert_demos, expert_episode, expert_episode_with, generate_demos, random_episode, render_step,
+    run_episode, DemoOptions, Demos, Episode,
 };
 pub use env::{ImageSize, OnBadAction, SimConfig, SimEnv};
 pub use error::SimError;

@@ -249,20 +249,35 @@ pub struct PickPlaceExpert {
     fast: f32,
     slow: f32,
     hold: V2,
+    /// Pending deliberate miss: the first close is made this far off the object.
+    fumble: Option<V2>,
 }
 
 impl PickPlaceExpert {
     /// An expert for one episode; `rng` draws the route and a speed factor.
-    pub fn new(rng: &mut Rng) -> Self {
+    /// With probability `recovery` the episode demonstrates a recovery: the
+    /// first close is made 0.03-0.045 off the object (a miss), then the
+    /// gripper reopens, re-approaches and grasps properly.
+    pub fn new(rng: &mut Rng, recovery: f32) -> Self {
         let left = rng.random_bool(0.5);
         let k: f32 = rng.random_range(0.85..1.15);
+        // Drawn unconditionally so `recovery` never shifts the other draws.
+        let u: f32 = rng.random();
+        let angle: f32 = rng.random_range(0.0..std::f32::consts::TAU);
+        let r: f32 = rng.random_range(0.03..0.045);
         PickPlaceExpert {
             phase: Phase::Reach,
             side_x: if left { 0.12 } else { 0.88 },
             fast: 0.02 * k,
             slow: 0.005 * k,
             hold: V2::default(),
+            fumble: (u < recovery).then(|| V2::new(angle.cos(), angle.sin()) * r),
         }
+    }
+
+    /// Whether this episode will demonstrate a missed grasp and its recovery.
+    pub fn demonstrates_recovery(&self) -> bool {
+        self.fumble.is_some()
     }
 
     /// Whether this episode's route goes left of the wall.
@@ -288,12 +303,17 @@ impl Expert for PickPlaceExpert {
             V2::new(self.side_x, 0.68),
             g + (zone - obj),
         ];
+        // Where to close: on the object, or off it for a deliberate miss.
+        let grasp_at = obj + self.fumble.unwrap_or_default();
         // Phase transitions first, then the command of the current phase.
         loop {
             let next = match self.phase {
-                Phase::Reach if g.dist(obj) < 0.004 => Phase::Close,
+                Phase::Reach if g.dist(grasp_at) < 0.004 => Phase::Close,
                 Phase::Close if held => Phase::Transport(0),
-                Phase::Close if aperture >= 1.0 => Phase::Reopen,
+                Phase::Close if aperture >= 1.0 => {
+                    self.fumble = None;
+                    Phase::Reopen
+                }
                 Phase::Reopen if aperture <= 0.0 => Phase::Reach,
                 Phase::Transport(i) if i < 2 && g.dist(route[i]) < 0.03 => Phase::Transport(i + 1),
                 Phase::Transport(2) if obj.dist(zone) < 0.04 => Phase::Place,
@@ -313,14 +333,14 @@ impl Expert for PickPlaceExpert {
         }
         let (target, grip) = match self.phase {
             Phase::Reach => {
-                let lead = if g.dist(obj) > 0.04 {
+                let lead = if g.dist(grasp_at) > 0.04 {
                     self.fast
                 } else {
                     self.slow
                 };
-                (toward(g, obj, lead), 0.0)
+                (toward(g, grasp_at, lead), 0.0)
             }
-            Phase::Close => (obj, 1.0),
+            Phase::Close => (grasp_at, 1.0),
             Phase::Reopen => (g, 0.0),
             Phase::Transport(i) => (toward(g, route[i], self.fast), 1.0),
             Phase::Place => (toward(g, g + (zone - obj), self.slow), 1.0),

@@ -66,11 +66,14 @@ struct SimExpertParams {
     max_steps: Option<usize>,
     #[serde(default = "one")]
     tolerance_scale: f32,
+    #[serde(default)]
+    recovery: f32,
 }
 
 fn parse_dataset(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<DemoOptions> {
     let p: SimExpertParams = ctx.parse(table)?;
     ctx.check_range("episodes", p.episodes, 1, 100_000)?;
+    ctx.check_range("recovery", p.recovery, 0.0, 1.0)?;
     let sim = SimConfig {
         task: p.task,
         image_size: p.image_size,
@@ -84,6 +87,7 @@ fn parse_dataset(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<De
         episodes: p.episodes,
         seed: p.seed.unwrap_or(ctx.seed),
         with_frames: p.with_frames,
+        recovery: p.recovery,
     })
 }
 

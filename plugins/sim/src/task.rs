@@ -151,10 +151,11 @@ impl TaskKind {
     }
 
     /// The scripted expert of this task for one episode (`rng` draws its
-    /// per-episode choices: route, speed).
-    pub fn expert(self, rng: &mut Rng) -> Box<dyn Expert> {
+    /// per-episode choices: route, speed; `recovery` is the chance that a
+    /// pick-place episode shows a missed grasp and its recovery, unused by push).
+    pub fn expert(self, rng: &mut Rng, recovery: f32) -> Box<dyn Expert> {
         match self {
-            TaskKind::PickPlace => Box::new(pick_place::PickPlaceExpert::new(rng)),
+            TaskKind::PickPlace => Box::new(pick_place::PickPlaceExpert::new(rng, recovery)),
             TaskKind::Push => Box::new(push::PushExpert::new(rng)),
         }
     }

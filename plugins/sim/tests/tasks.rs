@@ -243,3 +243,56 @@ fn tolerance_scale_widens_the_grasp_tolerance() {
     let hit = close_at(&mut e, (s[4] + 0.03, s[5]));
     assert_eq!(hit[3], 1.0);
 }
+
+#[test]
+fn recovery_demos_show_a_missed_grasp_then_succeed() {
+    let clean = generate_demos(&DemoOptions::new(TaskKind::PickPlace, 5, 40)).unwrap();
+    let none = generate_demos(&DemoOptions {
+        recovery: 0.0,
+        ..DemoOptions::new(TaskKind::PickPlace, 5, 40)
+    })
+    .unwrap();
+    assert_eq!(clean, none);
+    let all = generate_demos(&DemoOptions {
+        recovery: 1.0,
+        ..DemoOptions::new(TaskKind::PickPlace, 20, 40)
+    })
+    .unwrap();
+    assert_eq!(
+        all.skipped,
+        Vec::<u64>::new(),
+        "every recovery demo succeeds"
+    );
+    let b = &all.buffer;
+    for e in 0..b.n_episodes() {
+        let rows: Vec<&[f32]> = b.episode_range(e).map(|t| b.state_row(t)).collect();
+        // Closed and empty at some step, then open again, then holding.
+        let miss = rows
+            .iter()
+            .position(|s| s[2] >= 1.0 && s[3] == 0.0)
+            .expect("a missed close");
+        let reopen = miss
+            + rows[miss..]
+                .iter()
+                .position(|s| s[2] == 0.0)
+                .expect("reopens");
+        assert!(
+            rows[reopen..].iter().any(|s| s[3] == 1.0),
+            "episode {e} grasps after the miss"
+        );
+        assert!(rows[..miss].iter().all(|s| s[3] == 0.0));
+    }
+    // Same seeds, same start: the recovery makes each episode longer.
+    assert_eq!(&all.seeds[..5], &clean.seeds[..]);
+    for e in 0..5 {
+        assert!(b.episode_range(e).len() > clean.buffer.episode_range(e).len() + 5);
+    }
+    let bad = DemoOptions {
+        recovery: 1.5,
+        ..DemoOptions::new(TaskKind::PickPlace, 1, 0)
+    };
+    assert!(generate_demos(&bad)
+        .unwrap_err()
+        .to_string()
+        .contains("recovery"));
+}

@@ -108,8 +108,8 @@ class Sim:
             raise RuntimeError(r)
         return r
 
-    def demos(self, n, seed):
-        head = self.cmd(f"demos {n} {seed}")
+    def demos(self, n, seed, recovery=0.0):
+        head = self.cmd(f"demos {n} {seed} {recovery}")
         steps = int(head.split()[1])
         S, A = [], []
         for _ in range(steps):
@@ -151,13 +151,17 @@ def main():
     ap.add_argument("--max-steps", type=int, default=300)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--recovery", type=float, default=0.0, help="fraction of demos showing a missed grasp and its recovery")
+    ap.add_argument("--save", help="write the trained EMA model here")
+    ap.add_argument("--load", help="skip training, load an EMA model written by --save")
+    ap.add_argument("--trace", action="store_true", help="print the state every chunk of the first rollout")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     H, O, NA = 16, 2, 8
     sim = Sim(args.sim, args.task, args.max_steps)
-    S, A, ends = sim.demos(args.episodes, 0)
+    S, A, ends = sim.demos(args.episodes, 0, args.recovery)
     ss, so = limits(S)
     as_, ao = limits(A)
     Sn, An = S * ss + so, A * as_ + ao
@@ -184,6 +188,9 @@ def main():
     Sn_t, An_t = torch.from_numpy(Sn), torch.from_numpy(An)
     print(f"{args.task}: {len(ends)} demos, {len(S)} steps, {len(idx)} windows, {n_params} parameters", flush=True)
     t0 = time.time()
+    if args.load:
+        ema.load_state_dict(torch.load(args.load))
+        args.steps = 0
     for step in range(args.steps):
         b = torch.from_numpy(idx[rng.integers(0, len(idx), args.batch)])
         obs = Sn_t[b[:, :O]].reshape(args.batch, -1)
@@ -204,6 +211,8 @@ def main():
         if step % 500 == 0 or step == args.steps - 1:
             print(f"step {step} loss {loss.item():.4f} {time.time() - t0:.0f}s", flush=True)
     train_s = time.time() - t0
+    if args.save:
+        torch.save(ema.state_dict(), args.save)
     ddim = DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,
                          prediction_type="epsilon", set_alpha_to_one=True, steps_offset=0)
     ddim.set_timesteps(args.ddim)
@@ -215,7 +224,10 @@ def main():
         s = sim.reset(seed)
         hist = [s, s]
         done, ok, stage = False, False, 0
+        max_stage, n = 0, 0
         while not done:
+            if args.trace and k == 0:
+                print("  t", n, "state", np.round(hist[-1], 3).tolist(), "stage", stage, flush=True)
             cond = torch.from_numpy((np.stack(hist[-O:]) * ss + so).reshape(1, -1))
             x = torch.randn(1, H, ad)
             with torch.no_grad():
@@ -225,12 +237,13 @@ def main():
             for a in acts[O - 1:O - 1 + NA]:
                 s, r, done, ok, stage = sim.step(np.clip(a, 0.0, 1.0))
                 hist.append(s)
+                max_stage, n = max(max_stage, stage), n + 1
                 if done:
                     break
         wins += ok
         stage_hist[stage] += 1
-        print(f"eval seed {seed}: {'success' if ok else 'fail'} (last stage {stage})", flush=True)
-    print(f"RESULT task={args.task} demos={len(ends)} steps={args.steps} batch={args.batch} lr={args.lr} "
+        print(f"eval seed {seed}: {'success' if ok else 'fail'} (last stage {stage}, furthest stage {max_stage}, {n} steps)", flush=True)
+    print(f"RESULT task={args.task} demos={len(ends)} recovery={args.recovery} steps={args.steps} batch={args.batch} lr={args.lr} "
           f"down={args.down} params={n_params} train_s={train_s:.0f} eval_s={time.time() - t1:.0f} "
           f"success={wins}/{args.eval} last_stage_hist={stage_hist.tolist()}", flush=True)
 
