@@ -232,13 +232,21 @@ pub fn render_state(s: &[f32], w: u32, h: u32) -> RgbFrame {
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Phase {
     Reach,
+    /// Hovering on the grasp point before closing (steps so far).
+    Settle(usize),
     Close,
     Reopen,
     Transport(usize),
     Place,
+    /// Holding still over the zone before opening (steps so far).
+    Dwell(usize),
     Release,
     Retract,
 }
+
+/// Steps the expert holds still before closing and before opening: timing
+/// slack for a learned policy that executes its chunks open loop.
+pub const DWELL_STEPS: usize = 3;
 
 /// Scripted expert: approaches fast then slowly, closes on the object,
 /// carries it along the route chosen at random per episode (left or right of
@@ -308,7 +316,8 @@ impl Expert for PickPlaceExpert {
         // Phase transitions first, then the command of the current phase.
         loop {
             let next = match self.phase {
-                Phase::Reach if g.dist(grasp_at) < 0.004 => Phase::Close,
+                Phase::Reach if g.dist(grasp_at) < 0.004 => Phase::Settle(0),
+                Phase::Settle(k) if k >= DWELL_STEPS => Phase::Close,
                 Phase::Close if held => Phase::Transport(0),
                 Phase::Close if aperture >= 1.0 => {
                     self.fumble = None;
@@ -319,11 +328,12 @@ impl Expert for PickPlaceExpert {
                 Phase::Transport(2) if obj.dist(zone) < 0.04 => Phase::Place,
                 Phase::Place if obj.dist(zone) < 0.004 => {
                     self.hold = g;
-                    Phase::Release
+                    Phase::Dwell(0)
                 }
+                Phase::Dwell(k) if k >= DWELL_STEPS => Phase::Release,
                 Phase::Release if !held => Phase::Retract,
                 // Dropped on the way (never by this expert, but be safe): start over.
-                Phase::Transport(_) | Phase::Place if !held => Phase::Reach,
+                Phase::Transport(_) | Phase::Place | Phase::Dwell(_) if !held => Phase::Reach,
                 p => p,
             };
             if next == self.phase {
@@ -340,10 +350,18 @@ impl Expert for PickPlaceExpert {
                 };
                 (toward(g, grasp_at, lead), 0.0)
             }
+            Phase::Settle(k) => {
+                self.phase = Phase::Settle(k + 1);
+                (grasp_at, 0.0)
+            }
             Phase::Close => (grasp_at, 1.0),
             Phase::Reopen => (g, 0.0),
             Phase::Transport(i) => (toward(g, route[i], self.fast), 1.0),
             Phase::Place => (toward(g, g + (zone - obj), self.slow), 1.0),
+            Phase::Dwell(k) => {
+                self.phase = Phase::Dwell(k + 1);
+                (self.hold, 1.0)
+            }
             Phase::Release => (self.hold, 0.0),
             Phase::Retract => (toward(g, V2::new(zone.x, zone.y + 0.14), self.fast), 0.0),
         };
