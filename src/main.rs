@@ -145,6 +145,10 @@ enum HvtsCommand {
     Show {
         /// The table file (TOML).
         table: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
 enum BenchCommand {
     /// Forward latency (batch 1, 56) and chunk latency (DDPM-100, DDIM-10) of
     /// the config's backbone, each as a ratio to PyTorch eager on the same weights.
@@ -158,10 +162,13 @@ enum BenchCommand {
         #[arg(long, default_value_t = vadf::bench::BenchIters::default().chunk)]
         chunk_iters: usize,
         /// Python with torch (default: $VADF_VENV/bin/python3, else python3).
+        #[arg(long)]
         python: Option<PathBuf>,
         /// The PyTorch side (default: tools/bench_torch_denoiser.py).
+        #[arg(long)]
         torch_script: Option<PathBuf>,
         /// Also write the results as JSON here.
+        #[arg(long)]
         json: Option<PathBuf>,
     },
 }
@@ -224,26 +231,39 @@ fn sim_demos(
     Ok(())
 }
 
+#[derive(Subcommand)]
 enum ImportCommand {
     /// A Diffusion Policy policy state_dict in safetensors (tools/export_dp_ckpt.py writes one).
     Dp {
         /// safetensors with `model.*` and `normalizer.params_dict.*`.
+        #[arg(long)]
         state_dict: PathBuf,
         /// The vadf config the policy matches ([policy], [backbone] dp-unet, [noise]).
+        #[arg(long)]
         config: PathBuf,
         /// Checkpoint directory to write.
+        #[arg(long)]
+        out: PathBuf,
         /// Normaliser key of the low-dim observation.
         #[arg(long, default_value = "obs")]
         obs_key: String,
+    },
     /// A LeRobot diffusion checkpoint directory (config.json + model.safetensors).
     Lerobot {
         /// The LeRobot checkpoint directory.
+        #[arg(long)]
         dir: PathBuf,
         /// The vadf config the policy matches.
+        #[arg(long)]
         config: PathBuf,
         /// Checkpoint directory to write.
+        #[arg(long)]
+        out: PathBuf,
         /// Write identity normalisers when the checkpoint has no normaliser buffers.
+        #[arg(long)]
         identity_normalizer: bool,
+    },
+}
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
@@ -392,15 +412,20 @@ fn run(cli: Cli) -> Result<()> {
                 },
         } => sim_demos(&task, episodes, seed, frames, image_size, &out),
         Command::Bench {
+            what:
                 BenchCommand::Denoiser {
+                    config,
                     iters,
                     chunk_iters,
                     python,
                     torch_script,
                     json,
+                },
+        } => {
             let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
             let config =
                 config.unwrap_or_else(|| root.join("examples/configs/bench-dpc-pusht.toml"));
+            let comp = Composition::load(&config)?;
             let python = python.unwrap_or_else(|| match std::env::var_os("VADF_VENV") {
                 Some(v) => PathBuf::from(v).join("bin/python3"),
                 None => PathBuf::from("python3"),
@@ -418,27 +443,38 @@ fn run(cli: Cli) -> Result<()> {
                 b.threads,
                 iters.forward,
                 iters.chunk
+            );
             print!("{}", b.table());
             match &b.torch {
                 Ok(about) => println!("ratio = rust / torch; {about}"),
                 Err(why) => println!("PyTorch comparison skipped: {why}"),
+            }
             if let Some(p) = json {
                 let s = serde_json::to_string_pretty(&b)
                     .map_err(|e| vadf_api::VadfError::invalid("bench json", e.to_string()))?;
                 std::fs::write(&p, s).map_err(|e| vadf_api::VadfError::io(&p, e))?;
+            }
+            Ok(())
+        }
         Command::Import { from } => {
             let (r, out) = match from {
                 ImportCommand::Dp {
                     state_dict,
+                    config,
+                    out,
                     obs_key,
                 } => (
                     vadf::import::import_dp(&state_dict, &config, &out, &obs_key)?,
+                    out,
                 ),
                 ImportCommand::Lerobot {
                     dir,
+                    config,
+                    out,
                     identity_normalizer,
                 } => (
                     vadf::import::import_lerobot(&dir, &config, &out, identity_normalizer)?,
+                    out,
                 ),
             };
             println!(
@@ -448,6 +484,9 @@ fn run(cli: Cli) -> Result<()> {
                 vadf::inspect::thousands(r.parameters),
                 r.normalizer_source,
                 r.unused.len()
+            );
+            Ok(())
+        }
         Command::Validate { config } => {
             let comp = Composition::load(&config)?;
             for line in comp.validate()? {
