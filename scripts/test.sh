@@ -8,7 +8,7 @@ source scripts/env.sh
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 echo "test: rustc $(rustc --version | cut -d' ' -f2), torch $(python3 -c 'import torch; print(torch.__version__)'), target dir $CARGO_TARGET_DIR" >&2
 if [ $# -eq 0 ]; then
-  cargo test --workspace
+  cargo test --workspace --no-fail-fast
 else
   cargo test "$@"
 fi

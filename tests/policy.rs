@@ -198,7 +198,15 @@ kind = "aln-reweight"
     assert_eq!(s.trajectory_weights.len(), s.train_episodes.len());
     assert_eq!(s.pi_history.last().unwrap().1.len(), 20);
     let ck = s.last_checkpoint.unwrap();
-    assert_eq!(vadf::checkpoint::read_config(&ck).unwrap(), cfg);
+    // The checkpoint stores the resolved config: the same tables, plus the
+    // source file so relative paths keep resolving against its folder.
+    let stored: toml::Table = toml::from_str(&vadf::checkpoint::read_config(&ck).unwrap()).unwrap();
+    let mut original: toml::Table = toml::from_str(cfg).unwrap();
+    original.insert(
+        "source_file".into(),
+        toml::Value::String(std::path::absolute(&file).unwrap().display().to_string()),
+    );
+    assert_eq!(stored, original);
     let p = Policy::load(&ck, Weights::Ema, 0).unwrap();
     let obs = Observation {
         state: vec![1.0, 2.0],
