@@ -98,6 +98,21 @@ impl<'a> BuildContext<'a> {
         }
     }
 
+    /// Resolves a file path given at key `sub` and errors unless the file exists.
+    pub fn existing_file(&self, sub: &str, p: impl AsRef<Path>) -> Result<PathBuf> {
+        let path = self.resolve_path(p);
+        if !path.is_file() {
+            return Err(self.config_error(
+                sub,
+                format!(
+                    "{} does not exist (paths are relative to the config file)",
+                    path.display()
+                ),
+            ));
+        }
+        Ok(path)
+    }
+
     /// The same context for a nested table `sub` (e.g. `oracle` → `oracle.vlm`).
     pub fn nested(&self, sub: &str) -> BuildContext<'a> {
         BuildContext {

@@ -475,16 +475,7 @@ fn parse_checked(
     ctx.check_range("p_drop_attn", p.p_drop_attn, 0.0, 0.99)?;
     p.to_config(&ctx.policy).map_err(|e| config_error(ctx, e))?;
     if let Some(w) = &p.weights {
-        let path = ctx.resolve_path(w);
-        if !path.is_file() {
-            return Err(ctx.config_error(
-                "weights",
-                format!(
-                    "{} does not exist (paths are relative to the config file)",
-                    path.display()
-                ),
-            ));
-        }
+        ctx.existing_file("weights", w)?;
     }
     Ok(p)
 }

@@ -338,16 +338,7 @@ fn parse_checked(ctx: &BuildContext, table: &vadf_api::toml::Table) -> vadf_api:
     let p: Dp3Params = ctx.parse(table)?;
     p.to_config(&ctx.policy).map_err(|e| config_error(ctx, e))?;
     if let Some(w) = &p.weights {
-        let path = ctx.resolve_path(w);
-        if !path.is_file() {
-            return Err(ctx.config_error(
-                "weights",
-                format!(
-                    "{} does not exist (paths are relative to the config file)",
-                    path.display()
-                ),
-            ));
-        }
+        ctx.existing_file("weights", w)?;
     }
     Ok(p)
 }

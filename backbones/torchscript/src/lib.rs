@@ -345,16 +345,7 @@ fn parse_checked(
     ];
     for (key, f) in files {
         if let Some(f) = f {
-            let path = ctx.resolve_path(f);
-            if !path.is_file() {
-                return Err(ctx.config_error(
-                    key,
-                    format!(
-                        "{} does not exist (paths are relative to the config file)",
-                        path.display()
-                    ),
-                ));
-            }
+            ctx.existing_file(key, f)?;
         }
     }
     Ok(p)
