@@ -24,6 +24,12 @@ pub struct EvalOptions {
     pub max_steps: Option<usize>,
     /// Which weights to evaluate.
     pub weights: Weights,
+    /// Episodes run in parallel, each worker with its own robot, scheduler
+    /// and policy (results do not depend on it: every episode is seeded by its
+    /// reset seed). With more than one, libtorch runs one thread per worker,
+    /// so latencies stay single-thread figures. Only for robots that can be
+    /// built several times (simulators); a physical arm needs 1.
+    pub workers: usize,
     /// The configurations compared; the first is the speedup baseline.
     /// Empty: one variant from the top-level `[noise]` and `[scheduler]`.
     pub variants: Vec<EvalVariant>,
@@ -36,6 +42,7 @@ impl Default for EvalOptions {
             first_seed: 100_000,
             max_steps: None,
             weights: Weights::Ema,
+            workers: 1,
             variants: Vec::new(),
         }
     }
@@ -102,6 +109,13 @@ pub fn eval_options(comp: &Composition) -> Result<EvalOptions> {
             file: comp.file.clone(),
             key: "eval.episodes".into(),
             message: "0 is out of range; valid: 1 ..".into(),
+        });
+    }
+    if opts.workers == 0 || opts.workers > 64 {
+        return Err(VadfError::Config {
+            file: comp.file.clone(),
+            key: "eval.workers".into(),
+            message: format!("{} is out of range; valid: 1 ..= 64", opts.workers),
         });
     }
     for (i, v) in opts.variants.iter().enumerate() {
@@ -187,10 +201,17 @@ pub fn train(comp: &Composition, run_dir: &Path, resume: Option<PathBuf>) -> Res
     let noise = comp
         .registry
         .build_noise_scheduler(&comp.context("noise")?, comp.require("noise", "training")?)?;
-    let ts = comp.registry.build_timestep_sampler(
-        &comp.context("train.timestep_sampler")?,
-        &table_or_default(comp, "train.timestep_sampler", "uniform"),
-    )?;
+    // Without a [train.timestep_sampler], uniform over the noise scheduler's K.
+    let mut ts_table = table_or_default(comp, "train.timestep_sampler", "uniform");
+    if comp.table("train.timestep_sampler").is_none() {
+        ts_table.insert(
+            "num_train_timesteps".into(),
+            toml::Value::Integer(noise.num_train_timesteps() as i64),
+        );
+    }
+    let ts = comp
+        .registry
+        .build_timestep_sampler(&comp.context("train.timestep_sampler")?, &ts_table)?;
     let es = comp.registry.build_episode_sampler(
         &comp.context("train.episode_sampler")?,
         &table_or_default(comp, "train.episode_sampler", "uniform"),
@@ -218,7 +239,7 @@ pub fn train(comp: &Composition, run_dir: &Path, resume: Option<PathBuf>) -> Res
 pub fn evaluate(
     comp: &Composition,
     checkpoint: &Path,
-    mut on_episode: impl FnMut(&str, &EpisodeRecord),
+    mut on_episode: impl FnMut(&str, &EpisodeRecord) + Send,
 ) -> Result<Vec<VariantResult>> {
     let opts = eval_options(comp)?;
     let ckpt_text = checkpoint::read_config(checkpoint)?;
@@ -232,10 +253,21 @@ pub fn evaluate(
     } else {
         opts.variants.clone()
     };
-    let mut robot = comp.registry.build_robot(
-        &comp.context("robot")?,
-        comp.require("robot", "evaluation")?,
-    )?;
+    let workers = opts.workers.min(opts.episodes);
+    let mut robots = (0..workers)
+        .map(|_| {
+            comp.registry.build_robot(
+                &comp.context("robot")?,
+                comp.require("robot", "evaluation")?,
+            )
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let threads = (workers > 1).then(|| {
+        let before = tch::get_num_threads();
+        tch::set_num_threads(1);
+        before
+    });
+    let on_episode = std::sync::Mutex::new(&mut on_episode);
     let mut results: Vec<VariantResult> = Vec::new();
     for (i, v) in variants.iter().enumerate() {
         let key = if opts.variants.is_empty() {
@@ -253,44 +285,92 @@ pub fn evaluate(
             .clone()
             .map(Ok)
             .unwrap_or_else(|| comp.require("scheduler", "evaluation").cloned())?;
-        let noise = comp
-            .registry
-            .build_noise_scheduler(&comp.context(&format!("{key}noise"))?, &noise_t)?;
-        let mut scheduler = comp
-            .registry
-            .build_scheduler(&comp.context(&format!("{key}scheduler"))?, &sched_t)?;
-        let denoiser = ckpt_comp.registry.build_denoiser(
-            &ckpt_comp.context("backbone")?,
-            ckpt_comp.require("backbone", "the checkpoint")?,
-        )?;
-        let mut policy = Policy::from_checkpoint(
-            checkpoint,
-            denoiser,
-            noise,
-            opts.weights,
-            Some(&comp.config.policy),
-            comp.device()?,
-            comp.config.seed,
-        )?;
-        let mut episodes = Vec::with_capacity(opts.episodes);
-        for e in 0..opts.episodes as u64 {
-            let seed = opts.first_seed + e;
-            policy.rng = seeded(comp.config.seed ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-            let rec = run_episode(
-                robot.as_mut(),
-                &mut policy,
-                scheduler.as_mut(),
-                seed,
-                opts.max_steps,
+        // Worker `w` runs episodes w, w + workers, ...; each builds its own
+        // scheduler and policy.
+        let run_worker = |w: usize,
+                          robot: &mut Box<dyn vadf_api::RobotIo>|
+         -> Result<Vec<EpisodeRecord>> {
+            let noise = comp
+                .registry
+                .build_noise_scheduler(&comp.context(&format!("{key}noise"))?, &noise_t)?;
+            let mut scheduler = comp
+                .registry
+                .build_scheduler(&comp.context(&format!("{key}scheduler"))?, &sched_t)?;
+            let denoiser = ckpt_comp.registry.build_denoiser(
+                &ckpt_comp.context("backbone")?,
+                ckpt_comp.require("backbone", "the checkpoint")?,
             )?;
-            on_episode(&v.label, &rec);
-            episodes.push(rec);
+            let mut policy = Policy::from_checkpoint(
+                checkpoint,
+                denoiser,
+                noise,
+                opts.weights,
+                Some(&comp.config.policy),
+                comp.device()?,
+                comp.config.seed,
+            )?;
+            let mut out = Vec::new();
+            for e in (w..opts.episodes).step_by(workers) {
+                let seed = opts.first_seed + e as u64;
+                policy.rng = seeded(comp.config.seed ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+                let rec = run_episode(
+                    robot.as_mut(),
+                    &mut policy,
+                    scheduler.as_mut(),
+                    seed,
+                    opts.max_steps,
+                )?;
+                (on_episode.lock().unwrap_or_else(|p| p.into_inner()))(&v.label, &rec);
+                out.push(rec);
+            }
+            Ok(out)
+        };
+        let per_worker: Vec<Result<Vec<EpisodeRecord>>> = if workers == 1 {
+            vec![run_worker(0, &mut robots[0])]
+        } else {
+            std::thread::scope(|s| {
+                let handles: Vec<_> = robots
+                    .iter_mut()
+                    .enumerate()
+                    .map(|(w, robot)| s.spawn(move || run_worker(w, robot)))
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| {
+                        h.join().unwrap_or_else(|_| {
+                            Err(VadfError::invalid(
+                                "evaluation",
+                                "an evaluation worker panicked",
+                            ))
+                        })
+                    })
+                    .collect()
+            })
+        };
+        let mut by_worker = Vec::with_capacity(workers);
+        for r in per_worker {
+            match r {
+                Ok(eps) => by_worker.push(eps.into_iter()),
+                Err(e) => {
+                    if let Some(n) = threads {
+                        tch::set_num_threads(n);
+                    }
+                    return Err(e);
+                }
+            }
         }
+        // Back into seed order: episode e came from worker e % workers.
+        let episodes: Vec<EpisodeRecord> = (0..opts.episodes)
+            .filter_map(|e| by_worker[e % workers].next())
+            .collect();
         let mut summary = EvalSummary::from_episodes(v.label.clone(), &episodes);
         if let Some(base) = results.first() {
             summary.compare_to(&base.summary);
         }
         results.push(VariantResult { summary, episodes });
+    }
+    if let Some(n) = threads {
+        tch::set_num_threads(n);
     }
     if let Some(first) = results.first_mut() {
         let base = first.summary.clone();

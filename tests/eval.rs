@@ -1,0 +1,123 @@
+//! `vadf eval`'s episode workers: the records do not depend on how many
+//! workers ran the episodes, and a bad `workers` value is a config error.
+mod train_support;
+
+use vadf::rollout::EpisodeRecord;
+
+const CONFIG: &str = r#"
+name = "eval-workers"
+seed = 5
+
+[policy]
+state_dim = 6
+action_dim = 2
+horizon = 8
+n_obs_steps = 2
+n_action_steps = 4
+
+[backbone]
+kind = "test-mlp"
+hidden = 32
+
+[noise]
+kind = "ddpm"
+num_train_timesteps = 20
+
+[dataset]
+kind = "sim-expert"
+task = "push"
+episodes = 3
+
+[robot]
+kind = "sim"
+task = "push"
+max_steps = 24
+
+[train]
+steps = 15
+batch_size = 8
+warmup_steps = 2
+val_ratio = 0.0
+log_every = 5
+
+[eval]
+episodes = 5
+WORKERS
+
+[[eval.variants]]
+label = "ddim 3"
+noise = { kind = "ddim", num_train_timesteps = 20 }
+scheduler = { kind = "fixed", n_action_steps = 4, n_denoise_steps = 3 }
+
+[[eval.variants]]
+label = "ddpm 20"
+scheduler = { kind = "fixed", n_action_steps = 3, n_denoise_steps = 20 }
+"#;
+
+/// Everything of a record but the wall-clock latencies.
+fn strip(r: &EpisodeRecord) -> (u64, bool, usize, u32, Vec<(usize, usize, usize)>) {
+    (
+        r.seed,
+        r.success,
+        r.steps,
+        r.max_reward.to_bits(),
+        r.chunks
+            .iter()
+            .map(|c| (c.step, c.n_action_steps, c.n_denoise_steps))
+            .collect(),
+    )
+}
+
+#[test]
+fn episode_records_do_not_depend_on_the_number_of_workers() {
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("run.toml");
+    std::fs::write(&file, CONFIG.replace("WORKERS", "")).unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let s = vadf::run::train(&comp, &tmp.path().join("run"), None).unwrap();
+    let ck = s.last_checkpoint.unwrap();
+
+    let mut runs = Vec::new();
+    for workers in [1, 2, 3] {
+        std::fs::write(
+            &file,
+            CONFIG.replace("WORKERS", &format!("workers = {workers}")),
+        )
+        .unwrap();
+        let comp = vadf::Composition::load(&file).unwrap();
+        let mut seen = Vec::new();
+        let res = vadf::run::evaluate(&comp, &ck, |label, r| {
+            seen.push((label.to_string(), r.seed))
+        })
+        .unwrap();
+        assert_eq!(seen.len(), 10, "every episode is reported once");
+        assert_eq!(res.len(), 2);
+        let seeds: Vec<u64> = res[0].episodes.iter().map(|r| r.seed).collect();
+        assert_eq!(
+            seeds,
+            (100_000..100_005).collect::<Vec<_>>(),
+            "records in seed order"
+        );
+        runs.push(
+            res.iter()
+                .map(|v| v.episodes.iter().map(strip).collect::<Vec<_>>())
+                .collect::<Vec<_>>(),
+        );
+    }
+    assert!(runs[0][0].iter().all(|r| !r.4.is_empty()));
+    assert_eq!(runs[0], runs[1], "1 vs 2 workers");
+    assert_eq!(runs[0], runs[2], "1 vs 3 workers");
+    // libtorch's thread count is restored afterwards.
+    assert_eq!(tch::get_num_threads(), 1);
+}
+
+#[test]
+fn zero_workers_is_a_config_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("run.toml");
+    std::fs::write(&file, CONFIG.replace("WORKERS", "workers = 0")).unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let e = vadf::run::eval_options(&comp).unwrap_err().to_string();
+    assert!(e.contains("eval.workers") && e.contains("1 ..= 64"), "{e}");
+}
