@@ -69,7 +69,7 @@ vadf_api::inventory::submit! {
 vadf_api::inventory::submit! {
     vadf_api::PluginEntry {
         name: "trajectory",
-        description: "HVTS stage oracle without a VLM: stages from demo signals (gripper, speed, velocity, curvature)",
+        description: "HVTS stage oracle without a VLM: stages from demo signals (gripper, speed, velocity, curvature, keypoint distances and speeds, state channels)",
         validate: trajectory::validate,
         build: vadf_api::Constructor::StageOracle(trajectory::build),
     }

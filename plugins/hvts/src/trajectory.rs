@@ -1,16 +1,24 @@
 //! The `trajectory` stage oracle: VLM-free and offline. It segments
-//! demonstrations into K stages from their state signals (gripper events,
-//! speed, signed velocity, curvature), gives budgets from measured stage
-//! difficulty, and recognises the current stage online by the nearest stage
-//! prototype under a forward-progress prior.
+//! demonstrations into K stages from their state signals, gives budgets from
+//! measured stage difficulty, and recognises the current stage online by the
+//! nearest stage prototype under a forward-progress prior.
+//!
+//! Signals (`features`): the dynamics of the motion (gripper value, speed,
+//! signed velocity, curvature), and task-relative signals a user declares:
+//! `dist(A, B)`, the log distance between two named keypoints of the state
+//! (`keypoints = { gripper = [0, 1], object = [4, 5] }`), and `state(I)`, the
+//! raw value of one state dim (a binary contact/holding channel).
 //!
 //! Segmentation: per-step features are standardised over all demos, and each
 //! demo is split into K contiguous segments by dynamic programming that
 //! minimises the within-segment squared deviation (piecewise-constant fit),
-//! with a minimum segment length. Segment k of every demo forms stage k's
-//! prototype: per-feature mean and standard deviation in raw units, stored in
-//! the stage template's `signature` (so a table read from disk classifies on
-//! its own; layout in [`Prototype`]).
+//! with a minimum segment length. Segment k of every demo forms stage k's prototype: per-feature mean and standard
+//! deviation in raw units, stored in the stage template's `signature` (so a
+//! table read from disk classifies on its own; layout in [`Prototype`]).
+use std::collections::BTreeMap;
+use std::fmt;
+use std::str::FromStr;
+
 use serde::{Deserialize, Serialize};
 use vadf_api::{
     async_trait, BudgetRanges, BuildContext, DemoTrace, Result, StageBelief, StageBudget,
@@ -19,45 +27,159 @@ use vadf_api::{
 
 use crate::{budgets, HvtsError};
 
-/// A per-step demonstration signal.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
+/// A per-step demonstration signal, as written in `features`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
 pub enum Feature {
-    /// The gripper state value (one column).
+    /// `gripper`: the gripper state value (one column).
     Gripper,
-    /// Log speed of the position dims (one column; see [`SPEED_FLOOR`]).
+    /// `speed`: log speed of the position dims (one column; see [`SPEED_FLOOR`]).
     Speed,
-    /// Signed velocity of each position dim (one column per dim).
+    /// `velocity`: signed velocity of each position dim (one column per dim).
     Velocity,
-    /// Turning angle of the velocity direction, radians (one column).
+    /// `curvature`: turning angle of the velocity direction, radians (one column).
     Curvature,
+    /// `dist(A, B)`: `ln(|A - B| + floor)` between two declared keypoints (one column).
+    Dist(String, String),
+    /// `state(I)`: the raw value of state dim `I`, e.g. a holding/contact flag (one column).
+    State(usize),
+    /// `speed(A)`: log speed of a declared keypoint, e.g. the object (one column).
+    SpeedOf(String),
+}
+
+const FEATURE_SYNTAX: &str =
+    "gripper, speed, velocity, curvature, dist(A, B) and speed(A) with A, B names from `keypoints`, state(I) with I a state index";
+
+impl FromStr for Feature {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let t = s.trim();
+        let call = |name: &str| -> Option<&str> {
+            t.strip_prefix(name)
+                .map(str::trim_start)
+                .and_then(|r| r.strip_prefix('('))
+                .and_then(|r| r.strip_suffix(')'))
+                .map(str::trim)
+        };
+        match t {
+            "gripper" => return Ok(Feature::Gripper),
+            "speed" => return Ok(Feature::Speed),
+            "velocity" => return Ok(Feature::Velocity),
+            "curvature" => return Ok(Feature::Curvature),
+            _ => {}
+        }
+        if let Some(args) = call("dist") {
+            let parts: Vec<&str> = args.split(',').map(str::trim).collect();
+            if parts.len() != 2 || parts.iter().any(|p| p.is_empty()) {
+                return Err(format!(
+                    "feature `{s}`: dist takes two keypoint names, e.g. dist(gripper, object)"
+                ));
+            }
+            return Ok(Feature::Dist(parts[0].into(), parts[1].into()));
+        }
+        if let Some(arg) = call("speed") {
+            if arg.is_empty() || arg.contains(',') {
+                return Err(format!(
+                    "feature `{s}`: speed takes one keypoint name, e.g. speed(object)"
+                ));
+            }
+            return Ok(Feature::SpeedOf(arg.into()));
+        }
+        if let Some(arg) = call("state") {
+            return arg
+                .parse::<usize>()
+                .map(Feature::State)
+                .map_err(|_| format!("feature `{s}`: state takes one state index, e.g. state(3)"));
+        }
+        Err(format!(
+            "unknown feature `{s}`; choose from {FEATURE_SYNTAX}"
+        ))
+    }
+}
+
+impl fmt::Display for Feature {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Feature::Gripper => write!(f, "gripper"),
+            Feature::Speed => write!(f, "speed"),
+            Feature::Velocity => write!(f, "velocity"),
+            Feature::Curvature => write!(f, "curvature"),
+            Feature::Dist(a, b) => write!(f, "dist({a}, {b})"),
+            Feature::State(i) => write!(f, "state({i})"),
+            Feature::SpeedOf(a) => write!(f, "speed({a})"),
+        }
+    }
+}
+
+impl TryFrom<String> for Feature {
+    type Error = String;
+    fn try_from(s: String) -> std::result::Result<Self, String> {
+        s.parse()
+    }
+}
+
+impl From<Feature> for String {
+    fn from(f: Feature) -> String {
+        f.to_string()
+    }
 }
 
 impl Feature {
-    fn code(self) -> f32 {
-        match self {
-            Feature::Gripper => 1.0,
-            Feature::Speed => 2.0,
-            Feature::Velocity => 3.0,
-            Feature::Curvature => 4.0,
-        }
-    }
-    fn from_code(c: f32) -> Option<Self> {
-        match c as i32 {
-            1 => Some(Feature::Gripper),
-            2 => Some(Feature::Speed),
-            3 => Some(Feature::Velocity),
-            4 => Some(Feature::Curvature),
-            _ => None,
-        }
-    }
-    fn default_weight(self) -> f32 {
+    fn default_weight(&self) -> f32 {
         match self {
             Feature::Gripper => 2.0,
             Feature::Speed => 1.0,
             Feature::Velocity => 0.5,
             Feature::Curvature => 0.25,
+            Feature::Dist(..) => 2.0,
+            Feature::State(_) => 2.0,
+            Feature::SpeedOf(_) => 1.0,
         }
+    }
+}
+
+/// A resolved signal: [`Feature`] with keypoints turned into state indices.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Signal {
+    /// The gripper value (state dim [`Layout::gripper_dim`]).
+    Gripper,
+    /// Log speed of the position dims.
+    Speed,
+    /// Signed velocity of each position dim.
+    Velocity,
+    /// Turning angle of the velocity direction.
+    Curvature,
+    /// `ln(|s[a] - s[b]| + floor)`.
+    Dist {
+        /// State indices of the first point.
+        a: Vec<usize>,
+        /// State indices of the second point (same length).
+        b: Vec<usize>,
+        /// Added before the log, in state units.
+        floor: f32,
+    },
+    /// The raw value of one state dim.
+    State(usize),
+    /// Log speed of the point at these state indices.
+    SpeedOf(Vec<usize>),
+}
+
+impl Signal {
+    fn code(&self) -> f32 {
+        match self {
+            Signal::Gripper => 1.0,
+            Signal::Speed => 2.0,
+            Signal::Velocity => 3.0,
+            Signal::Curvature => 4.0,
+            Signal::Dist { .. } => 5.0,
+            Signal::State(_) => 6.0,
+            Signal::SpeedOf(_) => 7.0,
+        }
+    }
+    /// Whether the signal is a function of the current state alone (online:
+    /// the newest step is used, not the mean of the recent window).
+    pub fn is_instant(&self) -> bool {
+        matches!(self, Signal::Dist { .. } | Signal::State(_))
     }
 }
 
@@ -111,13 +233,23 @@ impl Default for ProgressPrior {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrajectoryParams {
-    /// Signals used, in this order (default: gripper, speed, velocity, curvature).
+    /// Signals used, in this order (default: gripper, speed, velocity, curvature;
+    /// also `dist(A, B)` over `keypoints` and `state(I)`).
     #[serde(default = "default_features")]
     pub features: Vec<Feature>,
     /// Per-feature weights in segmentation and classification, same order as
-    /// `features` (default: gripper 2, speed 1, velocity 0.5, curvature 0.25).
+    /// `features` (default: gripper 2, speed 1, velocity 0.5, curvature 0.25,
+    /// dist 2, state 2).
     #[serde(default)]
     pub weights: Option<Vec<f32>>,
+    /// Named points of the state, each a list of state indices (e.g.
+    /// `object = [4, 5]`), for `dist(A, B)` features.
+    #[serde(default)]
+    pub keypoints: BTreeMap<String, Vec<usize>>,
+    /// Added to distances before the log, in state units; absent: 2% of the
+    /// 95th percentile of that distance over the demos.
+    #[serde(default)]
+    pub dist_floor: Option<f32>,
     /// State index of the gripper; absent: detected as the most step-like dim.
     #[serde(default)]
     pub gripper_dim: Option<usize>,
@@ -143,6 +275,8 @@ impl Default for TrajectoryParams {
         TrajectoryParams {
             features: default_features(),
             weights: None,
+            keypoints: BTreeMap::new(),
+            dist_floor: None,
             gripper_dim: None,
             position_dims: None,
             smooth: default_smooth(),
@@ -153,30 +287,136 @@ impl Default for TrajectoryParams {
     }
 }
 
-fn check(ctx: &BuildContext, p: &TrajectoryParams) -> Result<()> {
+/// Checks of the params that need no demos; `state_dim` (when known, > 0)
+/// bounds every state index. The message names the key and what to change.
+fn check_params(
+    p: &TrajectoryParams,
+    state_dim: Option<usize>,
+) -> std::result::Result<(), (String, String)> {
+    let err = |k: &str, m: String| Err((k.to_string(), m));
     if p.features.is_empty() {
-        return Err(ctx.config_error(
-            "features",
-            "empty; choose from gripper, speed, velocity, curvature",
-        ));
+        return err("features", format!("empty; choose from {FEATURE_SYNTAX}"));
     }
     if let Some(w) = &p.weights {
         if w.len() != p.features.len() {
-            return Err(ctx.config_error(
+            return err(
                 "weights",
                 format!(
                     "{} weights for {} features; give one per feature",
                     w.len(),
                     p.features.len()
                 ),
-            ));
+            );
         }
         if w.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
-            return Err(ctx.config_error("weights", "weights must be finite and >= 0"));
+            return err("weights", "weights must be finite and >= 0".into());
         }
     }
-    ctx.check_range("smooth", p.smooth, 1, 100)?;
-    ctx.check_range("min_stage_frac", p.min_stage_frac, 0.0, 0.5)?;
+    let in_state = |key: &str, i: usize| -> std::result::Result<(), (String, String)> {
+        match state_dim {
+            Some(n) if n > 0 && i >= n => Err((
+                key.to_string(),
+                format!(
+                    "state index {i} is out of range: the state has {n} values (indices 0 ..= {})",
+                    n - 1
+                ),
+            )),
+            _ => Ok(()),
+        }
+    };
+    for (name, dims) in &p.keypoints {
+        let key = format!("keypoints.{name}");
+        if name.trim().is_empty() || name.contains([',', '(', ')']) {
+            return err(
+                "keypoints",
+                format!(
+                    "`{name}` is not a usable keypoint name (a word without commas or parentheses)"
+                ),
+            );
+        }
+        if dims.is_empty() {
+            return err(
+                &key,
+                "no state indices; give its coordinates, e.g. [4, 5]".into(),
+            );
+        }
+        for &d in dims {
+            in_state(&key, d)?;
+        }
+    }
+    let declared = || {
+        if p.keypoints.is_empty() {
+            "no keypoints are declared; add e.g. keypoints = { gripper = [0, 1], object = [4, 5] }"
+                .to_string()
+        } else {
+            format!(
+                "declared keypoints: {}",
+                p.keypoints.keys().cloned().collect::<Vec<_>>().join(", ")
+            )
+        }
+    };
+    for f in &p.features {
+        match f {
+            Feature::Dist(a, b) => {
+                for n in [a, b] {
+                    if !p.keypoints.contains_key(n) {
+                        return err(
+                            "features",
+                            format!("`{f}`: unknown keypoint `{n}`; {}", declared()),
+                        );
+                    }
+                }
+                if a == b {
+                    return err(
+                        "features",
+                        format!("`{f}`: a distance needs two different keypoints"),
+                    );
+                }
+                let (la, lb) = (p.keypoints[a].len(), p.keypoints[b].len());
+                if la != lb {
+                    return err(
+                        "features",
+                        format!("`{f}`: keypoint `{a}` has {la} coordinates but `{b}` has {lb}"),
+                    );
+                }
+            }
+            Feature::SpeedOf(a) if !p.keypoints.contains_key(a) => {
+                return err(
+                    "features",
+                    format!("`{f}`: unknown keypoint `{a}`; {}", declared()),
+                );
+            }
+            Feature::State(i) => {
+                in_state("features", *i).map_err(|(k, m)| (k, format!("`{f}`: {m}")))?
+            }
+            _ => {}
+        }
+    }
+    if let Some(g) = p.gripper_dim {
+        in_state("gripper_dim", g)?;
+    }
+    if let Some(pd) = &p.position_dims {
+        for &d in pd {
+            in_state("position_dims", d)?;
+        }
+    }
+    if let Some(f) = p.dist_floor {
+        if !(f.is_finite() && f > 0.0) {
+            return err("dist_floor", format!("{f}: must be finite and > 0"));
+        }
+    }
+    if p.smooth < 1 || p.smooth > 100 {
+        return err(
+            "smooth",
+            format!("{} is out of range; valid: 1 ..= 100", p.smooth),
+        );
+    }
+    if !(0.0..=0.5).contains(&p.min_stage_frac) {
+        return err(
+            "min_stage_frac",
+            format!("{} is out of range; valid: 0 ..= 0.5", p.min_stage_frac),
+        );
+    }
     let pr = p.prior;
     for (k, v) in [
         ("stay", pr.stay),
@@ -186,20 +426,24 @@ fn check(ctx: &BuildContext, p: &TrajectoryParams) -> Result<()> {
         ("other", pr.other),
     ] {
         if !(v.is_finite() && v >= 0.0) {
-            return Err(ctx.config_error(&format!("prior.{k}"), "must be finite and >= 0"));
+            return err(&format!("prior.{k}"), "must be finite and >= 0".into());
         }
     }
     if let Some(n) = &p.stage_names {
         for s in n {
             if crate::repair::normalise_name(s) != *s || s.is_empty() {
-                return Err(ctx.config_error(
+                return err(
                     "stage_names",
                     format!("`{s}`: names are lowercase words joined by underscores"),
-                ));
+                );
             }
         }
     }
     Ok(())
+}
+
+fn check(ctx: &BuildContext, p: &TrajectoryParams) -> Result<()> {
+    check_params(p, Some(ctx.policy.state_dim)).map_err(|(k, m)| ctx.config_error(&k, m))
 }
 
 pub(crate) fn validate(ctx: &BuildContext, table: &toml::Table) -> Result<()> {
@@ -217,8 +461,11 @@ pub(crate) fn build(ctx: &BuildContext, table: &toml::Table) -> Result<Box<dyn S
 /// mean/std in raw units, plus difficulty measures.
 ///
 /// Encoded in [`StageTemplate::signature`] as
-/// `[1 (version), gripper_dim or -1, n_pos, pos dims.., n_feat, feature codes..,
-/// smooth, n_cols, weights.., means.., stds.., mean_speed, gripper_events, frac]`.
+/// `[2 (version), gripper_dim or -1, n_pos, pos dims.., n_signals, signals..,
+/// smooth, n_cols, weights.., means.., stds.., mean_speed, gripper_events, frac]`,
+/// a signal being its code (1 gripper, 2 speed, 3 velocity, 4 curvature) or
+/// `5, n, a dims.., n, b dims.., floor` (dist) or `6, dim` (state).
+/// Version 1 (codes 1–4 only, same layout) is read too.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Prototype {
     /// The feature layout.
@@ -237,30 +484,54 @@ pub struct Prototype {
     pub frac: f32,
 }
 
-/// Which state dims and features make a feature vector.
+/// Which state dims and signals make a feature vector.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Layout {
     /// Gripper state index.
     pub gripper_dim: Option<usize>,
     /// Position state indices.
     pub position_dims: Vec<usize>,
-    /// Features in column order.
-    pub features: Vec<Feature>,
+    /// Signals in column order.
+    pub signals: Vec<Signal>,
     /// Velocity smoothing window.
     pub smooth: usize,
 }
 
 impl Layout {
+    fn width(&self, s: &Signal) -> usize {
+        match s {
+            Signal::Velocity => self.position_dims.len(),
+            Signal::Gripper => usize::from(self.gripper_dim.is_some()),
+            _ => 1,
+        }
+    }
+
     /// Number of feature columns.
     pub fn n_cols(&self) -> usize {
-        self.features
+        self.signals.iter().map(|s| self.width(s)).sum()
+    }
+
+    /// The signal of every column.
+    pub fn column_signals(&self) -> Vec<&Signal> {
+        self.signals
             .iter()
-            .map(|f| match f {
-                Feature::Velocity => self.position_dims.len(),
-                Feature::Gripper => usize::from(self.gripper_dim.is_some()),
-                _ => 1,
-            })
-            .sum()
+            .flat_map(|s| std::iter::repeat_n(s, self.width(s)))
+            .collect()
+    }
+
+    /// Largest state index the layout reads.
+    pub fn max_dim(&self) -> Option<usize> {
+        let mut dims: Vec<usize> = self.position_dims.clone();
+        dims.extend(self.gripper_dim);
+        for s in &self.signals {
+            match s {
+                Signal::Dist { a, b, .. } => dims.extend(a.iter().chain(b)),
+                Signal::State(i) => dims.push(*i),
+                Signal::SpeedOf(a) => dims.extend(a),
+                _ => {}
+            }
+        }
+        dims.into_iter().max()
     }
 
     /// Per-step feature rows of a state sequence.
@@ -269,44 +540,9 @@ impl Layout {
         if t == 0 {
             return Vec::new();
         }
-        let p = self.position_dims.len();
-        let pos: Vec<Vec<f32>> = states
-            .iter()
-            .map(|s| {
-                self.position_dims
-                    .iter()
-                    .map(|&d| s.get(d).copied().unwrap_or(0.0))
-                    .collect()
-            })
-            .collect();
-        // Central differences, then a centred moving average.
-        let raw_vel: Vec<Vec<f32>> = (0..t)
-            .map(|i| {
-                if t == 1 {
-                    return vec![0.0; p];
-                }
-                let (a, b) = if i == 0 {
-                    (0, 1)
-                } else if i == t - 1 {
-                    (t - 2, t - 1)
-                } else {
-                    (i - 1, i + 1)
-                };
-                let dt = (b - a) as f32;
-                (0..p).map(|j| (pos[b][j] - pos[a][j]) / dt).collect()
-            })
-            .collect();
+        let at = |s: &Vec<f32>, d: usize| s.get(d).copied().unwrap_or(0.0);
         let h = self.smooth / 2;
-        let vel: Vec<Vec<f32>> = (0..t)
-            .map(|i| {
-                let lo = i.saturating_sub(h);
-                let hi = (i + h + 1).min(t);
-                let n = (hi - lo) as f32;
-                (0..p)
-                    .map(|j| raw_vel[lo..hi].iter().map(|v| v[j]).sum::<f32>() / n)
-                    .collect()
-            })
-            .collect();
+        let vel = smoothed_velocity(states, &self.position_dims, self.smooth);
         let speed: Vec<f32> = vel
             .iter()
             .map(|v| v.iter().map(|x| x * x).sum::<f32>().sqrt())
@@ -324,19 +560,36 @@ impl Layout {
                 (dot / (speed[a] * speed[b])).clamp(-1.0, 1.0).acos()
             })
             .collect();
+        // Per signal: the log speed series of a `speed(A)` point.
+        let point_speeds: Vec<Vec<f32>> = self
+            .signals
+            .iter()
+            .map(|s| match s {
+                Signal::SpeedOf(dims) => smoothed_velocity(states, dims, self.smooth)
+                    .iter()
+                    .map(|v| (v.iter().map(|x| x * x).sum::<f32>().sqrt() + SPEED_FLOOR).ln())
+                    .collect(),
+                _ => Vec::new(),
+            })
+            .collect();
         (0..t)
             .map(|i| {
                 let mut row = Vec::with_capacity(self.n_cols());
-                for f in &self.features {
-                    match f {
-                        Feature::Gripper => {
+                for (k, s) in self.signals.iter().enumerate() {
+                    match s {
+                        Signal::Gripper => {
                             if let Some(g) = self.gripper_dim {
-                                row.push(states[i].get(g).copied().unwrap_or(0.0));
+                                row.push(at(&states[i], g));
                             }
                         }
-                        Feature::Speed => row.push((speed[i] + SPEED_FLOOR).ln()),
-                        Feature::Velocity => row.extend_from_slice(&vel[i]),
-                        Feature::Curvature => row.push(curv[i]),
+                        Signal::Speed => row.push((speed[i] + SPEED_FLOOR).ln()),
+                        Signal::Velocity => row.extend_from_slice(&vel[i]),
+                        Signal::Curvature => row.push(curv[i]),
+                        Signal::Dist { a, b, floor } => {
+                            row.push((distance(&states[i], a, b) + floor).ln())
+                        }
+                        Signal::State(d) => row.push(at(&states[i], *d)),
+                        Signal::SpeedOf(_) => row.push(point_speeds[k][i]),
                     }
                 }
                 row
@@ -345,15 +598,86 @@ impl Layout {
     }
 }
 
+/// Per-step velocity of the point at state indices `dims`: central
+/// differences, then a centred moving average over `smooth` steps.
+fn smoothed_velocity(states: &[Vec<f32>], dims: &[usize], smooth: usize) -> Vec<Vec<f32>> {
+    let t = states.len();
+    let p = dims.len();
+    let pos: Vec<Vec<f32>> = states
+        .iter()
+        .map(|s| {
+            dims.iter()
+                .map(|&d| s.get(d).copied().unwrap_or(0.0))
+                .collect()
+        })
+        .collect();
+    let raw_vel: Vec<Vec<f32>> = (0..t)
+        .map(|i| {
+            if t == 1 {
+                return vec![0.0; p];
+            }
+            let (a, b) = if i == 0 {
+                (0, 1)
+            } else if i == t - 1 {
+                (t - 2, t - 1)
+            } else {
+                (i - 1, i + 1)
+            };
+            let dt = (b - a) as f32;
+            (0..p).map(|j| (pos[b][j] - pos[a][j]) / dt).collect()
+        })
+        .collect();
+    let h = smooth / 2;
+    (0..t)
+        .map(|i| {
+            let lo = i.saturating_sub(h);
+            let hi = (i + h + 1).min(t);
+            let n = (hi - lo) as f32;
+            (0..p)
+                .map(|j| raw_vel[lo..hi].iter().map(|v| v[j]).sum::<f32>() / n)
+                .collect()
+        })
+        .collect()
+}
+
+/// Euclidean distance between the points at state indices `a` and `b`.
+fn distance(s: &[f32], a: &[usize], b: &[usize]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(&i, &j)| {
+            let d = s.get(i).copied().unwrap_or(0.0) - s.get(j).copied().unwrap_or(0.0);
+            d * d
+        })
+        .sum::<f32>()
+        .sqrt()
+}
+
 impl Prototype {
     /// Encodes into a signature vector.
     pub fn to_signature(&self) -> Vec<f32> {
         let l = &self.layout;
-        let mut s = vec![1.0, l.gripper_dim.map(|g| g as f32).unwrap_or(-1.0)];
+        let mut s = vec![2.0, l.gripper_dim.map(|g| g as f32).unwrap_or(-1.0)];
         s.push(l.position_dims.len() as f32);
         s.extend(l.position_dims.iter().map(|&d| d as f32));
-        s.push(l.features.len() as f32);
-        s.extend(l.features.iter().map(|f| f.code()));
+        s.push(l.signals.len() as f32);
+        for sig in &l.signals {
+            s.push(sig.code());
+            match sig {
+                Signal::Dist { a, b, floor } => {
+                    s.push(a.len() as f32);
+                    s.extend(a.iter().map(|&d| d as f32));
+                    s.push(b.len() as f32);
+                    s.extend(b.iter().map(|&d| d as f32));
+                    s.push(*floor);
+                }
+                Signal::State(d) => s.push(*d as f32),
+                Signal::SpeedOf(a) => {
+                    s.push(a.len() as f32);
+                    s.extend(a.iter().map(|&d| d as f32));
+                }
+                _ => {}
+            }
+        }
         s.push(l.smooth as f32);
         s.push(self.mean.len() as f32);
         s.extend(&self.weights);
@@ -371,31 +695,72 @@ impl Prototype {
                 .ok_or_else(|| format!("signature ends before {what}"))
         };
         let version = next("the version")?;
-        if version != 1.0 {
+        if version != 1.0 && version != 2.0 {
             return Err(format!(
-                "signature version {version} is not 1; re-plan the table with the trajectory oracle"
+                "signature version {version} is not 1 or 2; re-plan the table with the trajectory oracle"
             ));
         }
+        let index = |v: f32, what: &str| -> std::result::Result<usize, String> {
+            if v >= 0.0 && v.fract() == 0.0 && v < 1e6 {
+                Ok(v as usize)
+            } else {
+                Err(format!("{what} {v} is not a state index"))
+            }
+        };
         let g = next("gripper_dim")?;
-        let gripper_dim = (g >= 0.0).then_some(g as usize);
-        let n_pos = next("n_pos")? as usize;
+        let gripper_dim = if g >= 0.0 {
+            Some(index(g, "gripper_dim")?)
+        } else {
+            None
+        };
+        let n_pos = index(next("n_pos")?, "n_pos")?;
         let mut position_dims = Vec::new();
         for _ in 0..n_pos {
-            position_dims.push(next("position dims")? as usize);
+            position_dims.push(index(next("position dims")?, "position dim")?);
         }
-        let n_feat = next("n_feat")? as usize;
-        let mut features = Vec::new();
-        for _ in 0..n_feat {
-            let c = next("features")?;
-            features
-                .push(Feature::from_code(c).ok_or_else(|| format!("unknown feature code {c}"))?);
+        let n_sig = index(next("n_signals")?, "n_signals")?;
+        let mut signals = Vec::new();
+        for _ in 0..n_sig {
+            let c = next("signals")?;
+            let s = match c as i32 {
+                1 => Signal::Gripper,
+                2 => Signal::Speed,
+                3 => Signal::Velocity,
+                4 => Signal::Curvature,
+                5 if version >= 2.0 => {
+                    let mut point = |what: &str| -> std::result::Result<Vec<usize>, String> {
+                        let n = index(next(what)?, what)?;
+                        (0..n).map(|_| index(next(what)?, what)).collect()
+                    };
+                    let a = point("dist point a")?;
+                    let b = point("dist point b")?;
+                    if a.len() != b.len() || a.is_empty() {
+                        return Err("dist points of different sizes".into());
+                    }
+                    let floor = next("dist floor")?;
+                    Signal::Dist { a, b, floor }
+                }
+                6 if version >= 2.0 => Signal::State(index(next("state dim")?, "state dim")?),
+                7 if version >= 2.0 => {
+                    let n = index(next("speed point")?, "speed point")?;
+                    let a = (0..n)
+                        .map(|_| index(next("speed point")?, "speed point"))
+                        .collect::<std::result::Result<Vec<_>, _>>()?;
+                    if a.is_empty() {
+                        return Err("a speed point without coordinates".into());
+                    }
+                    Signal::SpeedOf(a)
+                }
+                _ => return Err(format!("unknown signal code {c}")),
+            };
+            signals.push(s);
         }
-        let smooth = next("smooth")? as usize;
-        let n_cols = next("n_cols")? as usize;
+        let smooth = index(next("smooth")?, "smooth")?;
+        let n_cols = index(next("n_cols")?, "n_cols")?;
         let layout = Layout {
             gripper_dim,
             position_dims,
-            features,
+            signals,
             smooth: smooth.max(1),
         };
         if layout.n_cols() != n_cols {
@@ -411,6 +776,9 @@ impl Prototype {
         let mean = take(n_cols, "means")?;
         let std = take(n_cols, "stds")?;
         let rest = take(3, "difficulty measures")?;
+        if std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err("a standard deviation is not positive".into());
+        }
         Ok(Prototype {
             layout,
             weights,
@@ -424,8 +792,13 @@ impl Prototype {
 
     /// Log-likelihood of a feature row (weighted diagonal Gaussian).
     pub fn log_likelihood(&self, x: &[f32]) -> f32 {
+        self.log_likelihood_where(x, |_| true)
+    }
+
+    /// [`Prototype::log_likelihood`] over the columns `use_col` accepts.
+    fn log_likelihood_where(&self, x: &[f32], use_col: impl Fn(usize) -> bool) -> f32 {
         let mut ll = 0.0;
-        for j in 0..self.mean.len().min(x.len()) {
+        for j in (0..self.mean.len().min(x.len())).filter(|&j| use_col(j)) {
             let z = (x[j] - self.mean[j]) / self.std[j];
             ll -= 0.5 * self.weights[j] * (z * z) + self.weights[j] * self.std[j].ln();
         }
@@ -567,13 +940,15 @@ impl TrajectoryOracle {
                 )));
             }
         }
+        check_params(&self.params, Some(dim)).map_err(|(k, m)| {
+            HvtsError::Input(format!(
+                "trajectory oracle `{k}` does not fit the demos: {m}"
+            ))
+        })?;
+        let uses_gripper = self.params.features.contains(&Feature::Gripper);
         let gripper_dim = match self.params.gripper_dim {
-            Some(g) if g >= dim => {
-                return Err(HvtsError::Input(format!(
-                    "gripper_dim = {g} but states have {dim} values"
-                )))
-            }
             Some(g) => Some(g),
+            None if !uses_gripper => None,
             None => {
                 let g = detect_gripper(demos);
                 match g {
@@ -588,40 +963,58 @@ impl TrajectoryOracle {
             }
         };
         let position_dims = match &self.params.position_dims {
-            Some(p) => {
-                if let Some(&bad) = p.iter().find(|&&d| d >= dim) {
-                    return Err(HvtsError::Input(format!(
-                        "position_dims contains {bad} but states have {dim} values"
-                    )));
-                }
-                p.clone()
-            }
+            Some(p) => p.clone(),
             None => (0..dim).filter(|&d| Some(d) != gripper_dim).collect(),
         };
+        let signals = self
+            .params
+            .features
+            .iter()
+            .map(|f| match f {
+                Feature::Gripper => Signal::Gripper,
+                Feature::Speed => Signal::Speed,
+                Feature::Velocity => Signal::Velocity,
+                Feature::Curvature => Signal::Curvature,
+                Feature::State(i) => Signal::State(*i),
+                Feature::SpeedOf(a) => Signal::SpeedOf(self.params.keypoints[a].clone()),
+                Feature::Dist(a, b) => {
+                    let (a, b) = (
+                        self.params.keypoints[a].clone(),
+                        self.params.keypoints[b].clone(),
+                    );
+                    let floor = self.params.dist_floor.unwrap_or_else(|| {
+                        let mut d: Vec<f32> = demos
+                            .iter()
+                            .flat_map(|x| x.states.iter().map(|s| distance(s, &a, &b)))
+                            .collect();
+                        d.sort_by(f32::total_cmp);
+                        let p95 = d[((d.len() - 1) as f32 * 0.95) as usize];
+                        (0.02 * p95).max(1e-6)
+                    });
+                    Signal::Dist { a, b, floor }
+                }
+            })
+            .collect();
         Ok(Layout {
             gripper_dim,
             position_dims,
-            features: self.params.features.clone(),
+            signals,
             smooth: self.params.smooth,
         })
     }
 
     fn column_weights(&self, layout: &Layout) -> Vec<f32> {
         let mut w = Vec::new();
-        for (i, f) in layout.features.iter().enumerate() {
+        for (i, (f, s)) in self.params.features.iter().zip(&layout.signals).enumerate() {
             let wf = self
                 .params
                 .weights
                 .as_ref()
                 .map(|w| w[i])
                 .unwrap_or(f.default_weight());
-            let n = match f {
-                Feature::Velocity => layout.position_dims.len(),
-                Feature::Gripper => usize::from(layout.gripper_dim.is_some()),
-                _ => 1,
-            };
+            let n = layout.width(s);
             // Velocity's weight is shared by its columns.
-            let per = if n > 0 && *f == Feature::Velocity {
+            let per = if n > 0 && *s == Signal::Velocity {
                 wf / n as f32
             } else {
                 wf
@@ -701,7 +1094,7 @@ impl TrajectoryOracle {
             let std: Vec<f32> = (0..c)
                 .map(|j| {
                     let v = rows.iter().map(|r| (r[j] - mean[j]).powi(2)).sum::<f32>() / m;
-                    v.sqrt().max(0.15 * sd[j] as f32).max(1e-6)
+                    v.sqrt().max(STD_FLOOR * sd[j] as f32).max(1e-6)
                 })
                 .collect();
             let mut mean_speed = 0.0;
@@ -711,9 +1104,14 @@ impl TrajectoryOracle {
                 let idx: Vec<usize> = (0..l.len()).filter(|&t| l[t] == s).collect();
                 frac += idx.len() as f32 / l.len() as f32 / demos.len() as f32;
                 if let Some(g) = layout.gripper_dim {
+                    // A crossing between steps t and t + 1 belongs to step t's
+                    // stage (the stage that closes or opens the gripper, also
+                    // when the crossing ends it).
                     let mid = gripper_mid(demos, g);
-                    for w in idx.windows(2) {
-                        if (d.states[w[0]][g] > mid) != (d.states[w[1]][g] > mid) {
+                    for &t in &idx {
+                        if t + 1 < d.states.len()
+                            && (d.states[t][g] > mid) != (d.states[t + 1][g] > mid)
+                        {
                             events += 1.0 / demos.len() as f32;
                         }
                     }
@@ -745,16 +1143,12 @@ impl TrajectoryOracle {
             .fold(0.0f32, f32::max)
             .max(1e-9);
         let curv = |p: &Prototype| -> f32 {
-            let mut col = 0;
-            for f in &p.layout.features {
-                match f {
-                    Feature::Curvature => return p.mean[col],
-                    Feature::Velocity => col += p.layout.position_dims.len(),
-                    Feature::Gripper => col += usize::from(p.layout.gripper_dim.is_some()),
-                    Feature::Speed => col += 1,
-                }
-            }
-            0.0
+            p.layout
+                .column_signals()
+                .iter()
+                .position(|s| **s == Signal::Curvature)
+                .map(|j| p.mean[j])
+                .unwrap_or(0.0)
         };
         let max_curv = protos.iter().map(curv).fold(0.0f32, f32::max).max(1e-9);
         protos
@@ -781,26 +1175,33 @@ impl TrajectoryOracle {
             return Err(HvtsError::Input("the query has no states".into()));
         }
         let layout = &first.layout;
-        let need = layout
-            .position_dims
-            .iter()
-            .chain(layout.gripper_dim.iter())
-            .max()
-            .copied()
-            .unwrap_or(0);
-        if states.iter().any(|s| s.len() <= need) {
+        let need = layout.max_dim().unwrap_or(0);
+        if let Some(bad) = states.iter().find(|s| s.len() <= need) {
             return Err(HvtsError::Input(format!(
                 "query states have {} values but the table's layout reads dim {need}",
-                states[0].len()
+                bad.len()
             )));
         }
         let rows = layout.features_of(states);
-        // Summarise the newest part of the buffer (the smoothing window).
+        // Dynamics: the mean over the newest part of the buffer (the smoothing
+        // window); state functions (dist, state): the newest step. A single
+        // state has no motion: then only the state functions count, if any.
         let w = layout.smooth.max(1).min(rows.len());
         let recent = &rows[rows.len() - w..];
-        let c = layout.n_cols();
-        let x: Vec<f32> = (0..c)
-            .map(|j| recent.iter().map(|r| r[j]).sum::<f32>() / w as f32)
+        let newest = &rows[rows.len() - 1];
+        let cols = layout.column_signals();
+        let instant: Vec<bool> = cols.iter().map(|s| s.is_instant()).collect();
+        let only_instant = states.len() < 2 && instant.iter().any(|&i| i);
+        let x: Vec<f32> = cols
+            .iter()
+            .enumerate()
+            .map(|(j, s)| {
+                if s.is_instant() {
+                    newest[j]
+                } else {
+                    recent.iter().map(|r| r[j]).sum::<f32>() / w as f32
+                }
+            })
             .collect();
         let k = protos.len();
         let pr = self.params.prior;
@@ -815,7 +1216,10 @@ impl TrajectoryOracle {
             }
         };
         let logp: Vec<f32> = (0..k)
-            .map(|s| protos[s].log_likelihood(&x) + prior(s).max(1e-12).ln())
+            .map(|s| {
+                protos[s].log_likelihood_where(&x, |j| instant[j] || !only_instant)
+                    + prior(s).max(1e-12).ln()
+            })
             .collect();
         let m = logp.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
         let e: Vec<f32> = logp.iter().map(|l| (l - m).exp()).collect();
@@ -826,6 +1230,10 @@ impl TrajectoryOracle {
         Ok(ranked)
     }
 }
+
+/// Prototype standard deviations are at least this fraction of the feature's
+/// overall standard deviation.
+const STD_FLOOR: f32 = 0.15;
 
 fn gripper_mid(demos: &[DemoTrace], g: usize) -> f32 {
     let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
@@ -840,7 +1248,7 @@ fn gripper_mid(demos: &[DemoTrace], g: usize) -> f32 {
 
 fn speeds_of(layout: &Layout, states: &[Vec<f32>]) -> Vec<f32> {
     let l = Layout {
-        features: vec![Feature::Velocity],
+        signals: vec![Signal::Velocity],
         ..layout.clone()
     };
     l.features_of(states)

@@ -181,6 +181,168 @@ fn signature_round_trip_and_gripper_detection() {
     for p in &protos {
         let back = vadf_hvts::trajectory::Prototype::from_signature(&p.to_signature()).unwrap();
         assert_eq!(&back, p);
+        // Tables written before relations (signature version 1) still load.
+        let mut v1 = p.to_signature();
+        v1[0] = 1.0;
+        assert_eq!(
+            &vadf_hvts::trajectory::Prototype::from_signature(&v1).unwrap(),
+            p
+        );
     }
     assert!(vadf_hvts::trajectory::Prototype::from_signature(&[2.0]).is_err());
+}
+
+fn build_ctx(reg: &vadf_api::Registry, state_dim: usize) -> vadf_api::BuildContext<'_> {
+    vadf_api::BuildContext {
+        registry: reg,
+        policy: vadf_api::PolicyDims {
+            state_dim,
+            action_dim: 3,
+            horizon: 16,
+            n_obs_steps: 2,
+            n_action_steps: 8,
+            image_size: None,
+            n_points: None,
+        },
+        device: vadf_api::tch::Device::Cpu,
+        file: "demo.toml".into(),
+        key: "scheduler.oracle".into(),
+        seed: 0,
+    }
+}
+
+#[test]
+fn relation_params_validate_with_clear_errors() {
+    let reg = vadf_api::Registry::with_builtins().unwrap();
+    let ctx = build_ctx(&reg, 8);
+    let validate = |src: &str| {
+        let t: toml::Table = format!("kind = \"trajectory\"\n{src}").parse().unwrap();
+        reg.validate(&ctx, vadf_api::PluginKind::StageOracle, &t)
+            .map_err(|e| e.to_string())
+    };
+    let kp = "keypoints = { gripper = [0, 1], object = [4, 5], zone = [6, 7] }\n";
+    validate(&format!(
+        "{kp}features = [\"state(3)\", \"dist(gripper, object)\", \"speed(object)\", \"speed\"]"
+    ))
+    .unwrap();
+    // (params, what the message must say)
+    for (src, want) in [
+        (
+            format!("{kp}features = [\"dist(gripper, cube)\"]"),
+            vec![
+                "scheduler.oracle.features",
+                "unknown keypoint `cube`",
+                "declared keypoints: gripper, object, zone",
+            ],
+        ),
+        (
+            "features = [\"dist(gripper, object)\"]".to_string(),
+            vec!["unknown keypoint `gripper`", "no keypoints are declared"],
+        ),
+        (
+            format!("{kp}features = [\"speed(cube)\"]"),
+            vec!["`speed(cube)`: unknown keypoint `cube`"],
+        ),
+        (
+            "keypoints = { gripper = [0, 1], zone = [6, 9] }\nfeatures = [\"dist(gripper, zone)\"]"
+                .to_string(),
+            vec![
+                "scheduler.oracle.keypoints.zone",
+                "state index 9 is out of range",
+                "8 values",
+            ],
+        ),
+        (
+            format!("{kp}features = [\"state(8)\"]"),
+            vec!["`state(8)`", "state index 8 is out of range"],
+        ),
+        (
+            format!("{kp}gripper_dim = 12"),
+            vec!["scheduler.oracle.gripper_dim", "state index 12"],
+        ),
+        (
+            "keypoints = { a = [0, 1], b = [2, 3, 4] }\nfeatures = [\"dist(a, b)\"]".to_string(),
+            vec!["keypoint `a` has 2 coordinates but `b` has 3"],
+        ),
+        (
+            format!("{kp}features = [\"dist(gripper)\"]"),
+            vec!["dist takes two keypoint names"],
+        ),
+        (
+            format!("{kp}features = [\"distance(gripper, object)\"]"),
+            vec!["unknown feature `distance(gripper, object)`", "dist(A, B)"],
+        ),
+        (
+            "keypoints = { a = [] }".to_string(),
+            vec!["keypoints.a", "no state indices"],
+        ),
+        (format!("{kp}dist_floor = 0.0"), vec!["dist_floor", "> 0"]),
+    ] {
+        let e = validate(&src).expect_err(&src);
+        for w in want {
+            assert!(e.contains(w), "`{src}`: {e} lacks {w:?}");
+        }
+    }
+}
+
+#[test]
+fn relation_layout_checked_against_the_demos_and_round_trips() {
+    let rt = rt();
+    // Synthetic states are [x, y, z, gripper]: a keypoint at dims 4..6 does not fit.
+    let bad = TrajectoryOracle::new(
+        toml::from_str::<TrajectoryParams>(
+            "keypoints = { hand = [0, 1, 2], goal = [4, 5, 6] }\nfeatures = [\"dist(hand, goal)\"]",
+        )
+        .unwrap(),
+    );
+    let e = rt
+        .block_on(bad.decompose(&task(0..2)))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("keypoints.goal")
+            && e.contains("state index 4 is out of range")
+            && e.contains("4 values"),
+        "{e}"
+    );
+    let o = TrajectoryOracle::new(
+        toml::from_str::<TrajectoryParams>(
+            "keypoints = { hand = [0, 1, 2], origin = [3, 3, 3] }\nfeatures = [\"gripper\", \"dist(hand, origin)\", \"speed(hand)\", \"state(3)\", \"velocity\"]",
+        )
+        .unwrap(),
+    );
+    let (labels, protos) = o.segment(&task(0..3).demos, 5).unwrap();
+    assert_eq!(labels.len(), 3);
+    // gripper 1 + dist 1 + speed(hand) 1 + state 1 + velocity 3 (x, y, z: all but the gripper)
+    assert_eq!(protos[0].layout.n_cols(), 7);
+    for p in &protos {
+        let sig = p.to_signature();
+        let back = vadf_hvts::trajectory::Prototype::from_signature(&sig).unwrap();
+        assert_eq!(&back, p);
+        assert!(vadf_hvts::trajectory::Prototype::from_signature(&sig[..sig.len() - 1]).is_err());
+    }
+    // A table from these prototypes classifies a query; a too-short state is refused.
+    let stages = rt.block_on(o.decompose(&task(0..3))).unwrap();
+    let (d, _) = common::demo(300);
+    let q = StageQuery {
+        states: d.states[..8].to_vec(),
+        current_stage: Some(0),
+        ..StageQuery::default()
+    };
+    let b = rt.block_on(o.classify(&stages, &q, 2)).unwrap();
+    assert_eq!(b.ranked.len(), 2);
+    assert!(b
+        .ranked
+        .iter()
+        .all(|(n, p)| stages.iter().any(|s| &s.name == n) && *p > 0.0));
+    assert!(b.ranked.iter().map(|r| r.1).sum::<f32>() <= 1.0 + 1e-4);
+    let q = StageQuery {
+        states: vec![vec![0.0; 3]],
+        ..StageQuery::default()
+    };
+    let e = rt
+        .block_on(o.classify(&stages, &q, 2))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("reads dim 3"), "{e}");
 }
