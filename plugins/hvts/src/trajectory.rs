@@ -6,15 +6,17 @@
 //! Signals (`features`): the dynamics of the motion (gripper value, speed,
 //! signed velocity, curvature), and task-relative signals a user declares:
 //! `dist(A, B)`, the log distance between two named keypoints of the state
-//! (`keypoints = { gripper = [0, 1], object = [4, 5] }`), and `state(I)`, the
-//! raw value of one state dim (a binary contact/holding channel).
+//! (`keypoints = { gripper = [0, 1], object = [4, 5] }`), `speed(A)`, the log
+//! speed of one keypoint, and `state(I)`, the raw value of one state dim (a
+//! binary contact/holding channel).
 //!
 //! Segmentation: per-step features are standardised over all demos, and each
 //! demo is split into K contiguous segments by dynamic programming that
 //! minimises the within-segment squared deviation (piecewise-constant fit),
-//! with a minimum segment length. Segment k of every demo forms stage k's prototype: per-feature mean and standard
-//! deviation in raw units, stored in the stage template's `signature` (so a
-//! table read from disk classifies on its own; layout in [`Prototype`]).
+//! with a minimum segment length. Segment k of every demo forms stage k's
+//! prototype: per-feature mean and standard deviation in raw units, stored in
+//! the stage template's `signature` (so a table read from disk classifies on
+//! its own; layout in [`Prototype`]).
 use std::collections::BTreeMap;
 use std::fmt;
 use std::str::FromStr;
