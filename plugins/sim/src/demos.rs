@@ -3,7 +3,7 @@ use rand::Rng as _;
 use vadf_api::rng::{seeded, Rng};
 use vadf_api::{EpisodeBuffer, RgbFrame};
 
-use crate::env::{ActionMode, ImageSize, SimConfig, SimEnv};
+use crate::env::{ImageSize, SimConfig, SimEnv};
 use crate::task::TaskKind;
 use crate::SimError;
 
@@ -125,25 +125,12 @@ pub fn expert_episode_with(
 ) -> Result<Episode, SimError> {
     let mut rng = seeded(expert_seed(seed));
     let mut expert = env.config().task.expert(&mut rng, recovery);
-    let relative = env.config().actions == ActionMode::Relative;
-    run_episode(env, seed, with_frames, |s| {
-        // The expert thinks in absolute targets; a relative env gets offsets.
-        let mut a = expert.act(s);
-        if relative {
-            a[0] -= s[0];
-            a[1] -= s[1];
-        }
-        a
-    })
+    run_episode(env, seed, with_frames, |s| expert.act(s))
 }
 
 /// Runs a policy drawing every action uniformly within the action limits.
 pub fn random_episode(env: &mut SimEnv, seed: u64) -> Result<Episode, SimError> {
-    use vadf_api::RobotIo;
-    let (low, high) = (
-        env.spec().action_low.clone(),
-        env.spec().action_high.clone(),
-    );
+    let (low, high) = env.config().task.action_limits();
     let mut rng: Rng = seeded(expert_seed(seed).rotate_left(17));
     run_episode(env, seed, false, |_| {
         low.iter()

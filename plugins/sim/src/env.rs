@@ -82,23 +82,6 @@ fn one() -> f32 {
     1.0
 }
 
-/// How the position part of an action (`target_x`, `target_y`) is read.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum ActionMode {
-    /// The target position in the workspace, `[0, 1]` (Push-T style).
-    #[default]
-    Absolute,
-    /// The target as an offset from the body's current position, within
-    /// `±RELATIVE_LIMIT` (delta end-effector control). Small numbers the
-    /// policy needs no workspace-scale precision for.
-    Relative,
-}
-
-/// Largest offset per axis a `relative` action may command (2.5 control
-/// steps at full speed; the expert never exceeds 0.023).
-pub const RELATIVE_LIMIT: f32 = 0.1;
-
 /// Configuration of a simulated robot (the `[robot]` table of `kind = "sim"`).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -120,9 +103,6 @@ pub struct SimConfig {
     /// Multiplies every success tolerance of the task (1 = the documented values).
     #[serde(default = "one")]
     pub tolerance_scale: f32,
-    /// How actions' positions are read (default absolute targets).
-    #[serde(default)]
-    pub actions: ActionMode,
 }
 
 impl SimConfig {
@@ -135,7 +115,6 @@ impl SimConfig {
             on_bad_action: OnBadAction::Reject,
             obs_image: false,
             tolerance_scale: 1.0,
-            actions: ActionMode::Absolute,
         }
     }
 
@@ -197,11 +176,7 @@ impl SimEnv {
     /// Builds the task and resets it with `seed`.
     pub fn new(cfg: SimConfig, seed: u64) -> std::result::Result<Self, SimError> {
         cfg.check()?;
-        let (mut low, mut high) = cfg.task.action_limits();
-        if cfg.actions == ActionMode::Relative {
-            low[..2].fill(-RELATIVE_LIMIT);
-            high[..2].fill(RELATIVE_LIMIT);
-        }
+        let (low, high) = cfg.task.action_limits();
         let spec = RobotSpec {
             name: format!("sim/{}", cfg.task),
             state_dim: cfg.task.state_dim(),
@@ -315,13 +290,7 @@ impl SimEnv {
                 max_steps: self.spec.max_steps,
             });
         }
-        let mut a = self.check_action(action)?;
-        if self.cfg.actions == ActionMode::Relative {
-            // Both tasks put the controlled body's position first in the state.
-            let s = self.task.state();
-            a[0] += s[0];
-            a[1] += s[1];
-        }
+        let a = self.check_action(action)?;
         self.task.step(&a);
         self.steps += 1;
         let success = self.task.success();

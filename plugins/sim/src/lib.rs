@@ -33,7 +33,7 @@ pub use demos::{
     expert_demos, expert_episode, expert_episode_with, generate_demos, random_episode, render_step,
     run_episode, DemoOptions, Demos, Episode,
 };
-pub use env::{ActionMode, ImageSize, OnBadAction, SimConfig, SimEnv, RELATIVE_LIMIT};
+pub use env::{ImageSize, OnBadAction, SimConfig, SimEnv};
 pub use error::SimError;
 pub use plugin::SimExpertDataset;
 pub use task::{Expert, TaskKind, CONTROL_DT, CONTROL_HZ, SUBSTEPS};

@@ -5,7 +5,7 @@ use vadf_api::{
 };
 
 use crate::demos::{generate_demos, DemoOptions};
-use crate::env::{ActionMode, ImageSize, SimConfig, SimEnv};
+use crate::env::{ImageSize, SimConfig, SimEnv};
 use crate::task::TaskKind;
 use crate::SimError;
 
@@ -68,8 +68,6 @@ struct SimExpertParams {
     tolerance_scale: f32,
     #[serde(default)]
     recovery: f32,
-    #[serde(default)]
-    actions: ActionMode,
 }
 
 fn parse_dataset(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<DemoOptions> {
@@ -81,7 +79,6 @@ fn parse_dataset(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<De
         image_size: p.image_size,
         max_steps: p.max_steps,
         tolerance_scale: p.tolerance_scale,
-        actions: p.actions,
         ..SimConfig::new(p.task)
     };
     sim.check().map_err(|e| config_error(ctx, e))?;

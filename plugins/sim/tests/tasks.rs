@@ -1,8 +1,8 @@
 //! Task-level behaviour: experts solve, random policies do not, demos are
 //! deterministic and (for pick-place) bimodal, stages and tolerances hold.
 use vadf_sim::{
-    expert_episode, generate_demos, pick_place, push, random_episode, ActionMode, DemoOptions,
-    SimConfig, SimEnv, TaskKind,
+    expert_episode, generate_demos, pick_place, push, random_episode, DemoOptions, SimConfig,
+    SimEnv, TaskKind,
 };
 
 fn env(task: TaskKind) -> SimEnv {
@@ -295,41 +295,4 @@ fn recovery_demos_show_a_missed_grasp_then_succeed() {
         .unwrap_err()
         .to_string()
         .contains("recovery"));
-}
-
-#[test]
-fn relative_actions_move_by_offsets_and_keep_the_expert_perfect() {
-    let rel = |task| SimConfig {
-        actions: ActionMode::Relative,
-        ..SimConfig::new(task)
-    };
-    for task in [TaskKind::PickPlace, TaskKind::Push] {
-        // The same expert episode, read as absolute targets or as offsets.
-        let mut abs_env = SimEnv::new(SimConfig::new(task), 0).unwrap();
-        let mut rel_env = SimEnv::new(rel(task), 0).unwrap();
-        for seed in 0..10 {
-            let a = vadf_sim::expert_episode(&mut abs_env, seed, false).unwrap();
-            let r = vadf_sim::expert_episode(&mut rel_env, seed, false).unwrap();
-            assert!(r.success, "{task} seed {seed}");
-            assert_eq!(a.states, r.states, "{task} seed {seed}: same motion");
-            for (x, (sa, aa)) in r.actions.iter().zip(r.states.iter().zip(&a.actions)) {
-                assert!((x[0] + sa[0] - aa[0]).abs() < 1e-6 && (x[1] + sa[1] - aa[1]).abs() < 1e-6);
-                assert!(
-                    x[0].abs() <= vadf_sim::RELATIVE_LIMIT
-                        && x[1].abs() <= vadf_sim::RELATIVE_LIMIT
-                );
-            }
-        }
-    }
-    // An offset beyond the limit is refused, naming the limit.
-    let mut e = SimEnv::new(rel(TaskKind::PickPlace), 0).unwrap();
-    let err = e.step(&[0.3, 0.0, 0.0]).unwrap_err().to_string();
-    assert!(
-        err.contains("0.3") && err.contains("-0.1") && err.contains("0.1"),
-        "{err}"
-    );
-    // Zero offset: the gripper stays where it is.
-    let s0 = e.state();
-    e.step(&[0.0, 0.0, 0.0]).unwrap();
-    assert!((e.state()[0] - s0[0]).abs() < 1e-6 && (e.state()[1] - s0[1]).abs() < 1e-6);
 }
