@@ -87,7 +87,7 @@ enum Command {
         #[command(subcommand)]
         what: InspectCommand,
     },
-    /// Timings against PyTorch eager, measured side by side in one run.
+    /// Benchmarks, each measured side by side in one run.
     Bench {
         #[command(subcommand)]
         what: BenchCommand,
@@ -170,6 +170,21 @@ enum BenchCommand {
         /// Also write the results as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+    },
+    /// Fixed vs HVTS with DDPM and DDIM on the same seeds: success, mean N_d,
+    /// latency, speedup vs fixed DDPM, against the paper's 1.35× / 2.46×.
+    Hvts {
+        /// The TOML config with the variants (default: runs/demo/config.toml, what `vadf demo` ran).
+        config: Option<PathBuf>,
+        /// Checkpoint directory (default: runs/demo/train/checkpoints/last, what `vadf demo` trains).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// Episodes per variant (50 or more).
+        #[arg(long, default_value_t = vadf::bench_hvts::MIN_EPISODES)]
+        episodes: usize,
+        /// Output folder.
+        #[arg(long, default_value = "runs/bench-hvts")]
+        out: PathBuf,
     },
 }
 
@@ -454,6 +469,32 @@ fn run(cli: Cli) -> Result<()> {
                     .map_err(|e| vadf_api::VadfError::invalid("bench json", e.to_string()))?;
                 std::fs::write(&p, s).map_err(|e| vadf_api::VadfError::io(&p, e))?;
             }
+            Ok(())
+        }
+        Command::Bench {
+            what:
+                BenchCommand::Hvts {
+                    config,
+                    checkpoint,
+                    episodes,
+                    out,
+                },
+        } => {
+            let config = config.unwrap_or_else(|| PathBuf::from("runs/demo/config.toml"));
+            let checkpoint =
+                checkpoint.unwrap_or_else(|| PathBuf::from("runs/demo/train/checkpoints/last"));
+            if !checkpoint.is_dir() {
+                return Err(vadf_api::VadfError::invalid(
+                    "--checkpoint",
+                    format!(
+                        "{} is not a checkpoint directory; run `vadf demo` first or pass --checkpoint",
+                        checkpoint.display()
+                    ),
+                ));
+            }
+            let b = vadf::bench_hvts::bench_hvts(&config, &checkpoint, episodes, &out)?;
+            print!("{}", b.markdown());
+            println!("written: {}", out.join("bench-hvts.md").display());
             Ok(())
         }
         Command::Import { from } => {

@@ -121,3 +121,42 @@ fn zero_workers_is_a_config_error() {
     let e = vadf::run::eval_options(&comp).unwrap_err().to_string();
     assert!(e.contains("eval.workers") && e.contains("1 ..= 64"), "{e}");
 }
+
+#[test]
+fn bench_hvts_needs_a_fixed_ddpm_baseline_and_a_fixed_twin_per_hvts_variant() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("run.toml");
+    // The config above has no hvts variant.
+    std::fs::write(&file, CONFIG.replace("WORKERS", "")).unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let e = vadf::bench_hvts::variant_kinds(&comp).unwrap_err().to_string();
+    assert!(e.contains("first variant must be the baseline"), "{e}");
+    // Baseline first, an hvts variant with ddim but no fixed ddim.
+    let cfg = CONFIG.replace("WORKERS", "").replace(
+        r#"[[eval.variants]]
+label = "ddim 3""#,
+        r#"[[eval.variants]]
+label = "ddpm fixed"
+scheduler = { kind = "fixed", n_action_steps = 4, n_denoise_steps = 20 }
+
+[[eval.variants]]
+label = "ddim hvts"
+noise = { kind = "ddim", num_train_timesteps = 20 }
+scheduler = { kind = "hvts", table = "t.toml", task = "push", n_stages = 2, oracle = { kind = "trajectory" } }
+
+[[eval.variants]]
+label = "ddim 3""#,
+    );
+    std::fs::write(&file, cfg.replace(r#"label = "ddim 3"
+noise = { kind = "ddim", num_train_timesteps = 20 }"#, r#"label = "ddpm 3"
+noise = { kind = "ddpm", num_train_timesteps = 20 }"#)).unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let e = vadf::bench_hvts::variant_kinds(&comp).unwrap_err().to_string();
+    assert!(e.contains("`ddim hvts`") && e.contains("no fixed variant with noise `ddim`"), "{e}");
+    // With the fixed ddim variant it is accepted.
+    std::fs::write(&file, &cfg).unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let kinds = vadf::bench_hvts::variant_kinds(&comp).unwrap();
+    assert_eq!(kinds.len(), 4);
+    assert_eq!(kinds[1].2, "hvts");
+}
