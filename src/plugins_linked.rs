@@ -11,5 +11,7 @@ use vadf_hvts as _;
 use vadf_noise as _;
 use vadf_ollama as _;
 use vadf_openai as _;
+#[cfg(feature = "qwen-local")]
+use vadf_qwen_local as _;
 use vadf_sim as _;
 use vadf_torchscript as _;

@@ -1,0 +1,227 @@
+//! The real path on a tiny randomly initialised Qwen2-VL written by
+//! `tools/make_tiny_qwen2vl.py` (transformers): load through `qwen-local`,
+//! send two images and a prompt, get text back. The reply's content is
+//! noise; tokens, images and the shared engine are checked.
+//!
+//! Needs the `engine` feature and Python with transformers
+//! (scripts/requirements-tools.txt):
+//!
+//!     cargo --config vlm-providers/qwen-local/fast-build.toml test -p vadf-qwen-local --features engine
+#![cfg(feature = "engine")]
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::{Arc, OnceLock};
+
+use vadf_api::{ContentPart, Decoding, Registry, RgbFrame, Vlm, VlmRequest};
+
+/// The fixture, written once per target dir.
+fn fixture() -> PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("tiny-qwen2vl-seed0");
+        if !dir.join("model.safetensors").is_file() {
+            let script = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+                .join("../../tools/make_tiny_qwen2vl.py");
+            let python = std::env::var("VADF_PYTHON").unwrap_or_else(|_| "python3".into());
+            let out = Command::new(&python)
+                .arg(&script)
+                .arg(&dir)
+                .args(["--seed", "0"])
+                .output()
+                .unwrap_or_else(|e| panic!("cannot run {python}: {e}"));
+            assert!(
+                out.status.success(),
+                "{} failed (needs transformers: pip install -r scripts/requirements-tools.txt):\n{}",
+                script.display(),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        dir
+    })
+    .clone()
+}
+
+fn ctx(reg: &Registry) -> vadf_api::BuildContext<'_> {
+    vadf_api::BuildContext {
+        registry: reg,
+        policy: vadf_api::PolicyDims {
+            state_dim: 2,
+            action_dim: 2,
+            horizon: 16,
+            n_obs_steps: 2,
+            n_action_steps: 8,
+            image_size: None,
+            n_points: None,
+        },
+        device: vadf_api::tch::Device::Cpu,
+        file: "test.toml".into(),
+        key: "scheduler.oracle.vlm".into(),
+        seed: 0,
+    }
+}
+
+fn table(extra: &str) -> toml::Table {
+    toml::from_str(&format!(
+        "kind = \"qwen-local\"\nmodel_dir = \"{}\"\ndevice = \"cpu\"\n{extra}",
+        fixture().display()
+    ))
+    .unwrap()
+}
+
+fn gradient(w: u32, h: u32, seed: u8) -> RgbFrame {
+    let mut data = Vec::with_capacity((w * h * 3) as usize);
+    for y in 0..h {
+        for x in 0..w {
+            data.extend_from_slice(&[
+                (x as u8).wrapping_mul(3).wrapping_add(seed),
+                (y as u8).wrapping_mul(5),
+                seed,
+            ]);
+        }
+    }
+    RgbFrame {
+        width: w,
+        height: h,
+        data,
+    }
+}
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+#[test]
+fn tiny_qwen2vl_answers_two_images_and_a_prompt() {
+    let reg = Registry::with_builtins().unwrap();
+    assert!(
+        reg.names(vadf_api::PluginKind::Vlm).contains(&"qwen-local"),
+        "qwen-local is registered"
+    );
+    let t = table("");
+    reg.validate(&ctx(&reg), vadf_api::PluginKind::Vlm, &t)
+        .unwrap();
+    let vlm = reg.build_vlm(&ctx(&reg), &t).unwrap();
+    assert_eq!(vlm.describe(), "qwen-local/tiny-qwen2vl-seed0");
+
+    let request = VlmRequest {
+        system: Some("You are a robot task planner.".into()),
+        parts: vec![
+            ContentPart::Image(gradient(320, 240, 0)),
+            ContentPart::Image(gradient(96, 128, 90)),
+            ContentPart::Text("Which stage is the robot in? Answer in JSON.".into()),
+        ],
+        decoding: Decoding {
+            max_tokens: 24,
+            ..Decoding::default()
+        },
+    };
+    let reply = rt().block_on(vlm.chat(&request)).unwrap();
+    let usage = reply.usage.expect("the engine reports usage");
+    // Two 448x448 images are 2 x (448/14)^2 / 2^2 = 2 x 256 image tokens,
+    // plus the chat template and the text.
+    assert!(
+        usage.prompt_tokens > 512 && usage.prompt_tokens < 700,
+        "prompt tokens {}",
+        usage.prompt_tokens
+    );
+    assert!(
+        usage.completion_tokens >= 1 && usage.completion_tokens <= 24,
+        "generated {} tokens (limit 24)",
+        usage.completion_tokens
+    );
+    // Noise, but something came back unless the model stopped at once.
+    assert!(
+        !reply.text.is_empty() || usage.completion_tokens <= 1,
+        "{reply:?}"
+    );
+
+    // Text only, on the same model, from inside a multi-thread runtime.
+    let text_only = VlmRequest {
+        system: None,
+        parts: vec![ContentPart::Text("List the stages.".into())],
+        decoding: Decoding {
+            max_tokens: 8,
+            temperature: 0.0,
+            ..Decoding::default()
+        },
+    };
+    let mt = tokio::runtime::Runtime::new().unwrap();
+    let r2 = mt.block_on(vlm.chat(&text_only)).unwrap();
+    let u2 = r2.usage.unwrap();
+    assert!(
+        u2.prompt_tokens < 100,
+        "no image tokens: {}",
+        u2.prompt_tokens
+    );
+    assert!(u2.completion_tokens <= 8);
+    // Greedy decoding is reproducible.
+    let r3 = mt.block_on(vlm.chat(&text_only)).unwrap();
+    assert_eq!(r2.text, r3.text);
+}
+
+#[test]
+fn one_engine_per_model_and_options() {
+    let reg = Registry::with_builtins().unwrap();
+    let params = |extra: &str| vadf_qwen_local::check(&ctx(&reg), &table(extra)).unwrap();
+    let (p1, d1) = params("");
+    let a = vadf_qwen_local::QwenLocalVlm::load(p1, d1).unwrap();
+    // Other image options and max_images share the engine ...
+    let (p2, d2) =
+        params("max_images = 2\nimage = { size = 224, min_pixels = 3136, max_pixels = 1003520 }");
+    let b = vadf_qwen_local::QwenLocalVlm::load(p2, d2).unwrap();
+    assert!(Arc::ptr_eq(a.engine(), b.engine()));
+    assert_eq!(a.engine().device(), "cpu");
+    assert_eq!(a.engine().arch(), vadf_qwen_local::Arch::Qwen2Vl);
+    // ... another dtype is another engine.
+    let (p3, d3) = params("dtype = \"f32\"");
+    let c = vadf_qwen_local::QwenLocalVlm::load(p3, d3).unwrap();
+    assert!(!Arc::ptr_eq(a.engine(), c.engine()));
+    let r = rt()
+        .block_on(c.chat(&VlmRequest {
+            system: None,
+            parts: vec![
+                ContentPart::Image(gradient(64, 64, 7)),
+                ContentPart::Text("stage?".into()),
+            ],
+            decoding: Decoding {
+                max_tokens: 4,
+                ..Decoding::default()
+            },
+        }))
+        .unwrap();
+    assert!(r.usage.unwrap().prompt_tokens > 256);
+}
+
+#[test]
+fn bad_weights_fail_with_the_loader_message_not_a_panic() {
+    // A copy of the fixture whose weights are truncated.
+    let src = fixture();
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("tiny-qwen2vl-truncated");
+    std::fs::create_dir_all(&dir).unwrap();
+    for e in std::fs::read_dir(&src).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, dir.join(p.file_name().unwrap())).unwrap();
+    }
+    let w = dir.join("model.safetensors");
+    let bytes = std::fs::read(&w).unwrap();
+    std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
+    let reg = Registry::with_builtins().unwrap();
+    let t: toml::Table = toml::from_str(&format!(
+        "kind = \"qwen-local\"\nmodel_dir = \"{}\"\ndevice = \"cpu\"",
+        dir.display()
+    ))
+    .unwrap();
+    let e = reg
+        .build_vlm(&ctx(&reg), &t)
+        .err()
+        .expect("truncated weights fail")
+        .to_string();
+    assert!(
+        e.contains("loading") && e.contains("tiny-qwen2vl-truncated"),
+        "{e}"
+    );
+}
