@@ -3,6 +3,7 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod bench_aln;
 pub mod checkpoint;
 pub mod config;
 pub mod demo;

@@ -87,7 +87,7 @@ enum Command {
         #[command(subcommand)]
         what: InspectCommand,
     },
-    /// Timings against PyTorch eager, measured side by side in one run.
+    /// Benchmarks measured side by side in one run (denoiser vs PyTorch eager; uniform vs ALN training).
     Bench {
         #[command(subcommand)]
         what: BenchCommand,
@@ -170,6 +170,27 @@ enum BenchCommand {
         /// Also write the results as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+    },
+    /// Uniform vs ALN(+reweight) from the same seeds: steps to a target
+    /// validation loss, validation loss at the step budget, ALN's step-time overhead.
+    Aln {
+        /// The TOML config; its sampler tables are the ALN arm (default: examples/configs/bench-aln.toml).
+        config: Option<PathBuf>,
+        /// Seeds per arm (the config's seed, +1, ...).
+        #[arg(long, default_value_t = 3)]
+        seeds: usize,
+        /// Steps per run (default: the config's train.steps).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Target validation loss (default: the uniform arm's final mean val loss x 1.1).
+        #[arg(long)]
+        target_loss: Option<f64>,
+        /// torch intra-op threads (default: tch's count).
+        #[arg(long)]
+        threads: Option<i32>,
+        /// Output folder: report.json, report.md, val_loss.svg, runs/.
+        #[arg(long, default_value = "runs/bench-aln")]
+        out: PathBuf,
     },
 }
 
@@ -454,6 +475,33 @@ fn run(cli: Cli) -> Result<()> {
                     .map_err(|e| vadf_api::VadfError::invalid("bench json", e.to_string()))?;
                 std::fs::write(&p, s).map_err(|e| vadf_api::VadfError::io(&p, e))?;
             }
+            Ok(())
+        }
+        Command::Bench {
+            what:
+                BenchCommand::Aln {
+                    config,
+                    seeds,
+                    steps,
+                    target_loss,
+                    threads,
+                    out,
+                },
+        } => {
+            let config = config.unwrap_or_else(|| {
+                PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/configs/bench-aln.toml")
+            });
+            let r = vadf::bench_aln::bench_aln(&vadf::bench_aln::AlnBenchOptions {
+                config,
+                seeds,
+                steps,
+                target_loss,
+                out: out.clone(),
+                threads,
+                verbose: true,
+            })?;
+            print!("{}\n{}", r.table(), r.notes());
+            println!("report: {}", out.join("report.md").display());
             Ok(())
         }
         Command::Import { from } => {

@@ -157,6 +157,21 @@ pub fn resolved_config(comp: &Composition) -> Result<String> {
 
 /// Trains the config's backbone on its dataset; writes into `run_dir`.
 pub fn train(comp: &Composition, run_dir: &Path, resume: Option<PathBuf>) -> Result<TrainSummary> {
+    let (parts, opts) = train_parts(comp)?;
+    let run = RunSpec {
+        run_dir: run_dir.to_path_buf(),
+        config_toml: resolved_config(comp)?,
+        resume,
+    };
+    let (summary, _) = trainer::train(parts, opts, run)?;
+    Ok(summary)
+}
+
+/// Builds what [`train`] trains (dataset loaded and checked against the
+/// policy dims, backbone, noise scheduler, both samplers) and the `[train]`
+/// options, without training: for callers that wrap a component first
+/// (e.g. `vadf bench aln` times the samplers).
+pub fn train_parts(comp: &Composition) -> Result<(TrainParts, TrainOptions)> {
     comp.validate()?;
     let opts = train_options(comp)?;
     let dataset_ctx = comp.context("dataset")?;
@@ -204,13 +219,7 @@ pub fn train(comp: &Composition, run_dir: &Path, resume: Option<PathBuf>) -> Res
         dims: p.clone(),
         device: comp.device()?,
     };
-    let run = RunSpec {
-        run_dir: run_dir.to_path_buf(),
-        config_toml: resolved_config(comp)?,
-        resume,
-    };
-    let (summary, _) = trainer::train(parts, opts, run)?;
-    Ok(summary)
+    Ok((parts, opts))
 }
 
 /// Evaluates a checkpoint with every variant of the config's `[eval]`,

@@ -340,6 +340,10 @@ pub struct AlnSampler {
     opt: Adam,
     probs: Vec<f64>,
     cum: Vec<f64>,
+    /// log π with its autograd graph, from the forward that computed `probs`
+    /// (the current weights): the next update back-propagates through it
+    /// instead of running the same forward again.
+    lp_graph: Option<Tensor>,
     /// Updates received (≈ optimiser steps of the backbone).
     step: usize,
     /// Whether the last `sample` call drew from π (false in warm-up).
@@ -409,6 +413,7 @@ impl AlnSampler {
             opt,
             probs: vec![],
             cum: vec![],
+            lp_graph: None,
             step: 0,
             last_from_pi: false,
         };
@@ -433,11 +438,16 @@ impl AlnSampler {
             .log_softmax(0, Kind::Float)
     }
 
+    /// Recomputes π from the current weights; the forward keeps its graph
+    /// for the next [`TimestepSampler::update`], so a training step costs one
+    /// forward, one backward and one Adam step of π_φ (not two forwards).
     fn refresh(&mut self) {
-        let lp = tch::no_grad(|| self.log_probs().exp().to_kind(Kind::Double));
-        let p: Vec<f64> = Vec::<f64>::try_from(&lp).unwrap_or_default();
+        let lp = self.log_probs();
+        let p = tch::no_grad(|| lp.detach().exp().to_kind(Kind::Double));
+        let p: Vec<f64> = Vec::<f64>::try_from(&p).unwrap_or_default();
         self.cum = cumulative(&p);
         self.probs = p;
+        self.lp_graph = Some(lp);
     }
 
     fn in_warmup(&self) -> bool {
@@ -494,7 +504,13 @@ impl TimestepSampler for AlnSampler {
         }
         let c = Tensor::from_slice(&c);
         self.opt.zero_grad();
-        let lp = self.log_probs();
+        // the graph of the forward that gave the π these timesteps were drawn
+        // from (the weights have not changed since)
+        let lp = match self.lp_graph.take() {
+            // (a refresh under a caller's no_grad has no graph to reuse)
+            Some(lp) if lp.requires_grad() => lp,
+            _ => self.log_probs(),
+        };
         let h = -(lp.exp() * &lp).sum(Kind::Float);
         let loss = -(c * &lp).sum(Kind::Float) - h * self.params.entropy_coef;
         loss.f_backward().map_err(AlnError::from)?;
@@ -590,5 +606,44 @@ impl TimestepSampler for AlnSampler {
             .unwrap_or(false);
         self.refresh();
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Reusing the refresh forward's graph gives exactly the updates of a
+    /// fresh forward in every step.
+    #[test]
+    fn cached_forward_updates_exactly_like_a_fresh_one() {
+        tch::set_num_threads(1);
+        let p = AlnParams {
+            num_train_timesteps: 12,
+            embed_dim: 8,
+            hidden: 16,
+            warmup_steps: 2,
+            entropy_coef: 0.5,
+            ..Default::default()
+        };
+        let mut a = AlnSampler::new(p.clone(), 3).unwrap();
+        let mut b = AlnSampler::new(p, 3).unwrap();
+        let (mut ra, mut rb) = (vadf_api::rng::seeded(1), vadf_api::rng::seeded(1));
+        for step in 0..8 {
+            let pr = TrainProgress {
+                step,
+                total_steps: 8,
+            };
+            let ta = a.sample(16, &mut ra).unwrap();
+            let tb = b.sample(16, &mut rb).unwrap();
+            assert_eq!(ta, tb);
+            let losses: Vec<f32> = ta.iter().map(|&t| (t as f32 - 4.0).abs()).collect();
+            assert!(a.lp_graph.is_some());
+            b.lp_graph = None; // forces the second forward the sampler used to run
+            a.update(&ta, &losses, pr).unwrap();
+            b.update(&tb, &losses, pr).unwrap();
+            assert_eq!(a.probs(), b.probs(), "step {step}");
+        }
+        assert!(a.probs().iter().any(|&x| (x - 1.0 / 12.0).abs() > 1e-4));
     }
 }
