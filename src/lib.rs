@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod bench_aln;
+pub mod bench_hvts;
 pub mod checkpoint;
 pub mod config;
 pub mod demo;
