@@ -267,7 +267,10 @@ mod tests {
         assert_eq!(v[1].paper_speedup, PAPER_DDIM_SPEEDUP);
         assert!(!v[1].met, "fast, but 88% < the fixed DDIM's 90%");
         let slow = [row("ddpm fixed", 0.8, 1.0), row("ddpm hvts", 0.9, 1.2)];
-        assert!(!verdicts(&kinds[..2], &slow)[0].met, "1.2x is below the paper's 1.35x");
+        assert!(
+            !verdicts(&kinds[..2], &slow)[0].met,
+            "1.2x is below the paper's 1.35x"
+        );
         let md = HvtsBench {
             checkpoint: "ck".into(),
             episodes: 50,
@@ -276,6 +279,9 @@ mod tests {
             verdicts: v,
         }
         .markdown();
-        assert!(md.contains("**met**") && md.contains("**not met**") && md.contains("7..57"), "{md}");
+        assert!(
+            md.contains("**met**") && md.contains("**not met**") && md.contains("7..57"),
+            "{md}"
+        );
     }
 }

@@ -129,7 +129,9 @@ fn bench_hvts_needs_a_fixed_ddpm_baseline_and_a_fixed_twin_per_hvts_variant() {
     // The config above has no hvts variant.
     std::fs::write(&file, CONFIG.replace("WORKERS", "")).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
-    let e = vadf::bench_hvts::variant_kinds(&comp).unwrap_err().to_string();
+    let e = vadf::bench_hvts::variant_kinds(&comp)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("first variant must be the baseline"), "{e}");
     // Baseline first, an hvts variant with ddim but no fixed ddim.
     let cfg = CONFIG.replace("WORKERS", "").replace(
@@ -147,12 +149,24 @@ scheduler = { kind = "hvts", table = "t.toml", task = "push", n_stages = 2, orac
 [[eval.variants]]
 label = "ddim 3""#,
     );
-    std::fs::write(&file, cfg.replace(r#"label = "ddim 3"
-noise = { kind = "ddim", num_train_timesteps = 20 }"#, r#"label = "ddpm 3"
-noise = { kind = "ddpm", num_train_timesteps = 20 }"#)).unwrap();
+    std::fs::write(
+        &file,
+        cfg.replace(
+            r#"label = "ddim 3"
+noise = { kind = "ddim", num_train_timesteps = 20 }"#,
+            r#"label = "ddpm 3"
+noise = { kind = "ddpm", num_train_timesteps = 20 }"#,
+        ),
+    )
+    .unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
-    let e = vadf::bench_hvts::variant_kinds(&comp).unwrap_err().to_string();
-    assert!(e.contains("`ddim hvts`") && e.contains("no fixed variant with noise `ddim`"), "{e}");
+    let e = vadf::bench_hvts::variant_kinds(&comp)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("`ddim hvts`") && e.contains("no fixed variant with noise `ddim`"),
+        "{e}"
+    );
     // With the fixed ddim variant it is accepted.
     std::fs::write(&file, &cfg).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
