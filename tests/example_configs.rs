@@ -50,6 +50,18 @@ const FREE_FORM: &[&str] = &[
 
 /// The run configs: every `*.toml` in examples/configs except the schedule
 /// tables `vadf hvts plan` writes next to them (`schedule*.toml`, git-ignored).
+/// Configs whose plugins are behind a cargo feature of the root package, and
+/// the plugin an unfeatured build does not know.
+const FEATURE_GATED: &[(&str, &str)] = &[("hvts-qwen-local.toml", "qwen-local")];
+
+/// Whether this build has the plugin a feature-gated config needs.
+fn has_feature_plugin(config: &Path) -> bool {
+    FEATURE_GATED
+        .iter()
+        .find(|(n, _)| name(config) == *n)
+        .is_none_or(|_| cfg!(feature = "qwen-local"))
+}
+
 fn configs() -> Vec<PathBuf> {
     let dir = common::root().join(CONFIGS);
     let mut out: Vec<PathBuf> = std::fs::read_dir(&dir)
@@ -197,6 +209,13 @@ fn every_example_config_validates() {
     let mut failures = Vec::new();
     for config in &all {
         let path = placed(config, scratch.path());
+        if !has_feature_plugin(config) {
+            // Without the feature the config is refused, naming the plugin.
+            let plugin = FEATURE_GATED.iter().find(|(n, _)| name(config) == *n).unwrap().1;
+            let e = vadf::error_chain(&validate(&path).unwrap_err());
+            assert!(e.contains(&format!("unknown vlm plugin `{plugin}`")), "{}: {e}", name(config));
+            continue;
+        }
         let comp = match validate(&path) {
             Ok(c) => c,
             Err(e) => {
@@ -390,7 +409,7 @@ fn a_misspelt_key_in_any_table_of_any_example_is_refused() {
     const TYPO: &str = "vadf_typo_key";
     let scratch = tempfile::tempdir().unwrap();
     let mut accepted = Vec::new();
-    for config in configs() {
+    for config in configs().into_iter().filter(|c| has_feature_plugin(c)) {
         // In the scratch tree: the mutants are written next to the config.
         let path = mirrored(&config, scratch.path());
         let d = doc(&std::fs::read_to_string(&path).unwrap());
