@@ -25,7 +25,7 @@ if [ "$(cat "$_vadf_stamp" 2>/dev/null)" != "$_vadf_root" ]; then
       | python3 -c 'import json,sys; print(" ".join("-p " + p["name"] for p in json.load(sys.stdin)["packages"]))')"
     echo "env: $CARGO_TARGET_DIR was last used by $(cat "$_vadf_stamp" 2>/dev/null || echo "an unknown checkout"); cleaning this workspace's crates" >&2
     # shellcheck disable=SC2086
-    (cd "$_vadf_root" && cargo clean --offline $_vadf_pkgs -q) || true
+    [ -n "$_vadf_pkgs" ] && { (cd "$_vadf_root" && cargo clean --offline $_vadf_pkgs -q) || true; }
   fi
   mkdir -p "$CARGO_TARGET_DIR" && echo "$_vadf_root" > "$_vadf_stamp"
 fi
