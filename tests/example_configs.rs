@@ -212,7 +212,10 @@ fn every_example_config_validates() {
         if !has_feature_plugin(config) {
             // Without the feature the config is refused, naming the plugin.
             let plugin = FEATURE_GATED.iter().find(|(n, _)| name(config) == *n).unwrap().1;
-            let e = vadf::error_chain(&validate(&path).unwrap_err());
+            let Err(e) = validate(&path) else {
+                panic!("{} validated in a build without the `{plugin}` feature", name(config));
+            };
+            let e = vadf::error_chain(&e);
             assert!(e.contains(&format!("unknown vlm plugin `{plugin}`")), "{}: {e}", name(config));
             continue;
         }
