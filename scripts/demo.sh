@@ -1,8 +1,13 @@
 #!/usr/bin/env bash
 # The main job: `vadf demo` on the embedded simulator (set-up included).
 # Extra arguments go to `vadf demo` (see `vadf demo --help`).
+#
+# It runs the binary of the dev profile, the build `scripts/test.sh` makes too
+# (Cargo.toml: opt-level 1, dependencies 2; the numeric work is libtorch's,
+# which is optimised either way), so the two commands share one build and
+# neither waits for a second one.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 source scripts/env.sh
-cargo build --release --bin vadf
-exec "$CARGO_TARGET_DIR/release/vadf" demo "$@"
+cargo build --bin vadf
+exec "$CARGO_TARGET_DIR/debug/vadf" demo "$@"
