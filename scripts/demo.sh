@@ -2,10 +2,10 @@
 # The main job: `vadf demo` on the embedded simulator (set-up included).
 # Extra arguments go to `vadf demo` (see `vadf demo --help`).
 #
-# It runs the binary of the dev profile, the build `scripts/test.sh` makes too
+# It runs the binary of the dev profile, the profile `scripts/test.sh` builds
 # (Cargo.toml: opt-level 1, dependencies 2; the numeric work is libtorch's,
-# which is optimised either way), so the two commands share one build and
-# neither waits for a second one.
+# which is optimised either way), so the two commands share most artifacts
+# (a few dependencies differ in features between the two and build apart).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 source scripts/env.sh
