@@ -211,12 +211,23 @@ fn every_example_config_validates() {
         let path = placed(config, scratch.path());
         if !has_feature_plugin(config) {
             // Without the feature the config is refused, naming the plugin.
-            let plugin = FEATURE_GATED.iter().find(|(n, _)| name(config) == *n).unwrap().1;
+            let plugin = FEATURE_GATED
+                .iter()
+                .find(|(n, _)| name(config) == *n)
+                .unwrap()
+                .1;
             let Err(e) = validate(&path) else {
-                panic!("{} validated in a build without the `{plugin}` feature", name(config));
+                panic!(
+                    "{} validated in a build without the `{plugin}` feature",
+                    name(config)
+                );
             };
             let e = vadf::error_chain(&e);
-            assert!(e.contains(&format!("unknown vlm plugin `{plugin}`")), "{}: {e}", name(config));
+            assert!(
+                e.contains(&format!("unknown vlm plugin `{plugin}`")),
+                "{}: {e}",
+                name(config)
+            );
             continue;
         }
         let comp = match validate(&path) {

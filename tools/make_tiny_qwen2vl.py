@@ -195,7 +195,10 @@ def main():
         tie_word_embeddings=False,
         torch_dtype="bfloat16",
         use_cache=True,
-        vision_config=dict(vision, in_chans=3, spatial_patch_size=14),
+        # As published for Qwen2-VL-7B-Instruct: no `hidden_act` (QuickGELU
+        # is the loaders' default; transformers would write "quick_gelu").
+        vision_config={k: v for k, v in vision.items() if k != "hidden_act"}
+        | dict(in_chans=3, spatial_patch_size=14),
     )
     write_json(out, "config.json", hub_cfg)
     write_json(

@@ -180,6 +180,21 @@ fn unsupported_architecture_names_what_config_json_says() {
 }
 
 #[test]
+fn vision_activation_spelt_the_transformers_way_is_refused_with_the_fix() {
+    let mut c = qwen2vl_config();
+    c["vision_config"]["hidden_act"] = json!("quick_gelu");
+    let d = complete_dir(c.clone());
+    let e = err(d.path());
+    assert!(
+        e.contains("vision_config.hidden_act = \"quick_gelu\"") && e.contains("remove the key"),
+        "{e}"
+    );
+    // The spelling the loader reads, and the Hub's file (no key), pass.
+    c["vision_config"]["hidden_act"] = json!("quickgelu");
+    assert!(inspect(complete_dir(c).path(), None).is_ok());
+}
+
+#[test]
 fn transformers5_nested_config_gets_a_layout_hint() {
     let c = json!({
         "architectures": ["Qwen2VLForConditionalGeneration"],
