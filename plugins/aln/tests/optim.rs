@@ -16,7 +16,10 @@ fn model(seed: i64) -> (nn::VarStore, nn::Sequential) {
 fn matches_torch_adamw() {
     tch::set_num_threads(1);
     let (vs1, net1) = model(0);
-    let (vs2, net2) = model(0);
+    let (mut vs2, net2) = model(0);
+    // The seed is process-global and other tests in this binary reseed it
+    // concurrently: copy the weights instead of relying on two seeded inits.
+    vs2.copy(&vs1).unwrap();
     let cfg = AdamConfig {
         lr: 1e-2,
         beta1: 0.95,
