@@ -129,6 +129,9 @@ pub struct DpUnet {
 impl DpUnet {
     /// Builds the network on `device`. Initialisation is PyTorch's default,
     /// drawn after `tch::manual_seed(seed)` (this reseeds torch's global RNG).
+    /// Seeding and drawing hold a process-wide lock, so two networks built
+    /// at once on different threads (parallel tests, eval workers) still get
+    /// the initialisation of their own seed.
     pub fn new(
         config: &DpUnetConfig,
         dims: &PolicyDims,
@@ -136,9 +139,12 @@ impl DpUnet {
         seed: u64,
     ) -> std::result::Result<Self, DpUnetError> {
         let ucfg = config.unet_config(dims)?;
+        static SEEDED_INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let guard = SEEDED_INIT.lock().unwrap_or_else(|p| p.into_inner());
         tch::manual_seed(seed as i64);
         let vs = VarStore::new(device);
         let net = ConditionalUnet1D::new(&vs.root(), &ucfg)?;
+        drop(guard);
         Ok(DpUnet {
             vs,
             net,
