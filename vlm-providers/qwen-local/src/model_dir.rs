@@ -225,16 +225,12 @@ fn check_config_layout(config_path: &Path, config: &Value) -> Result<(), QwenLoc
         };
         // The Hub's file leaves the vision activation out (mistral.rs then
         // uses QuickGELU); transformers' `save_pretrained` writes it as
-        // "quick_gelu", a spelling mistral.rs 0.8.1 does not accept.
-        if let Some(act) = vision.get("hidden_act").and_then(Value::as_str) {
-            if act != "quickgelu" {
-                return Err(QwenLocalError::BadFile {
-                    path: config_path.to_path_buf(),
-                    problem: format!(
-                        "has `vision_config.hidden_act = \"{act}\"`; the loader (mistral.rs 0.8.1) only runs Qwen2-VL's vision tower with QuickGELU, which it reads when the key is absent (as in the config.json published with the model) or spelt \"quickgelu\": remove the key or respell it"
-                    ),
-                });
-            }
+        // "quick_gelu", a spelling mistral.rs 0.8.1 does not parse.
+        if vision.get("hidden_act").and_then(Value::as_str) == Some("quick_gelu") {
+            return Err(QwenLocalError::BadFile {
+                path: config_path.to_path_buf(),
+                problem: "has `vision_config.hidden_act = \"quick_gelu\"`, transformers' spelling, which the loader (mistral.rs 0.8.1) does not parse: remove the key (QuickGELU is the loader's default, and the config.json published with the model leaves it out) or spell it \"quickgelu\"".into(),
+            });
         }
         return Ok(());
     }

@@ -1,6 +1,10 @@
 //! Model-directory checks, config checks and prompt preparation: what runs
 //! before (and without) the engine.
+mod common;
+
 use std::path::Path;
+
+use common::ctx;
 
 use serde_json::json;
 use vadf_api::{ContentPart, Decoding, RgbFrame, VlmRequest};
@@ -298,25 +302,6 @@ fn prompt_thins_images_and_rejects_empty_and_bad_frames() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("image 0") && e.contains("48"), "{e}");
-}
-
-fn ctx<'a>(reg: &'a vadf_api::Registry, file: &Path) -> vadf_api::BuildContext<'a> {
-    vadf_api::BuildContext {
-        registry: reg,
-        policy: vadf_api::PolicyDims {
-            state_dim: 2,
-            action_dim: 2,
-            horizon: 16,
-            n_obs_steps: 2,
-            n_action_steps: 8,
-            image_size: None,
-            n_points: None,
-        },
-        device: vadf_api::tch::Device::Cpu,
-        file: file.to_path_buf(),
-        key: "scheduler.oracle.vlm".into(),
-        seed: 0,
-    }
 }
 
 #[test]

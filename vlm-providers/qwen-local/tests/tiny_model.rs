@@ -9,10 +9,13 @@
 //!     cargo --config vlm-providers/qwen-local/fast-build.toml test -p vadf-qwen-local --features engine
 #![cfg(feature = "engine")]
 
-use std::path::PathBuf;
+mod common;
+
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::{Arc, OnceLock};
 
+use common::ctx;
 use vadf_api::{ContentPart, Decoding, Registry, RgbFrame, Vlm, VlmRequest};
 
 /// The fixture, written once per target dir.
@@ -40,25 +43,6 @@ fn fixture() -> PathBuf {
         dir
     })
     .clone()
-}
-
-fn ctx(reg: &Registry) -> vadf_api::BuildContext<'_> {
-    vadf_api::BuildContext {
-        registry: reg,
-        policy: vadf_api::PolicyDims {
-            state_dim: 2,
-            action_dim: 2,
-            horizon: 16,
-            n_obs_steps: 2,
-            n_action_steps: 8,
-            image_size: None,
-            n_points: None,
-        },
-        device: vadf_api::tch::Device::Cpu,
-        file: "test.toml".into(),
-        key: "scheduler.oracle.vlm".into(),
-        seed: 0,
-    }
 }
 
 fn table(extra: &str) -> toml::Table {
@@ -102,9 +86,15 @@ fn tiny_qwen2vl_answers_two_images_and_a_prompt() {
         "qwen-local is registered"
     );
     let t = table("");
-    reg.validate(&ctx(&reg), vadf_api::PluginKind::Vlm, &t)
+    reg.validate(
+        &ctx(&reg, Path::new("test.toml")),
+        vadf_api::PluginKind::Vlm,
+        &t,
+    )
+    .unwrap();
+    let vlm = reg
+        .build_vlm(&ctx(&reg, Path::new("test.toml")), &t)
         .unwrap();
-    let vlm = reg.build_vlm(&ctx(&reg), &t).unwrap();
     assert_eq!(vlm.describe(), "qwen-local/tiny-qwen2vl-seed0");
 
     let request = VlmRequest {
@@ -166,7 +156,9 @@ fn tiny_qwen2vl_answers_two_images_and_a_prompt() {
 #[test]
 fn one_engine_per_model_and_options() {
     let reg = Registry::with_builtins().unwrap();
-    let params = |extra: &str| vadf_qwen_local::check(&ctx(&reg), &table(extra)).unwrap();
+    let params = |extra: &str| {
+        vadf_qwen_local::check(&ctx(&reg, Path::new("test.toml")), &table(extra)).unwrap()
+    };
     let (p1, d1) = params("");
     let a = vadf_qwen_local::QwenLocalVlm::load(p1, d1).unwrap();
     // Other image options and max_images share the engine ...
@@ -216,7 +208,7 @@ fn bad_weights_fail_with_the_loader_message_not_a_panic() {
     ))
     .unwrap();
     let e = reg
-        .build_vlm(&ctx(&reg), &t)
+        .build_vlm(&ctx(&reg, Path::new("test.toml")), &t)
         .err()
         .expect("truncated weights fail")
         .to_string();
