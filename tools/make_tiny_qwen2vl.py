@@ -123,6 +123,12 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("out_dir")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--init-std",
+        type=float,
+        help="redraw every weight matrix from N(0, std^2); transformers' 0.02 "
+        "makes attention nearly uniform, blind to positions",
+    )
     args = ap.parse_args()
     out = args.out_dir
     os.makedirs(out, exist_ok=True)
@@ -169,6 +175,11 @@ def main():
         tie_word_embeddings=False,
     )
     model = Qwen2VLForConditionalGeneration(cfg).eval()
+    if args.init_std is not None:
+        with torch.no_grad():
+            for p in model.parameters():
+                if p.dim() >= 2:
+                    p.normal_(0.0, args.init_std)
     state = {}
     for k, v in model.state_dict().items():
         if k.startswith("model.language_model."):

@@ -18,6 +18,16 @@ use vadf_api::{async_trait, Decoding, Result, TokenUsage, Vlm, VlmReply, VlmRequ
 use crate::model_dir::{self, gib, Arch, ModelDir};
 use crate::{prompt, DTypeChoice, DeviceChoice, QwenLocalError, QwenLocalParams};
 
+// The engine needs mistral.rs 0.8.1 with patches/mistralrs-core-0.8.1.patch:
+// on the crates.io source every Qwen2-VL / Qwen2.5-VL decode step fails
+// (mistral.rs#1786). A build that stops here ("cannot find value
+// `VADF_QWEN_ROPE_INDEX_PATCH`") used that source: build through
+// scripts/qwen-engine.sh, which applies the patch.
+const _: () = assert!(
+    mistralrs::core::VADF_QWEN_ROPE_INDEX_PATCH == 2,
+    "mistral.rs carries another revision of patches/mistralrs-core-0.8.1.patch: build through scripts/qwen-engine.sh"
+);
+
 /// What makes two `qwen-local` instances share one engine.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 struct EngineKey {

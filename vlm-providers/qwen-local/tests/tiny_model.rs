@@ -1,48 +1,65 @@
-//! The real path on a tiny randomly initialised Qwen2-VL written by
+//! The real path on tiny randomly initialised Qwen2-VLs written by
 //! `tools/make_tiny_qwen2vl.py` (transformers): load through `qwen-local`,
-//! send two images and a prompt, get text back. The reply's content is
-//! noise; tokens, images and the shared engine are checked.
+//! send two images and a prompt, get text back; greedy decoding gives the
+//! tokens transformers gives on the same model, prompt and images. The
+//! replies' content is noise; tokens, images and the shared engine are checked.
 //!
-//! Needs the `engine` feature and Python with transformers
-//! (scripts/requirements-tools.txt):
-//!
-//!     cargo --config vlm-providers/qwen-local/fast-build.toml test -p vadf-qwen-local --features engine
+//! Needs the `engine` feature (built with the patched mistral.rs) and Python
+//! with transformers and pillow (scripts/requirements-qwen.txt); all of it is
+//! what `scripts/qwen-engine.sh` sets up and runs.
 #![cfg(feature = "engine")]
 
 mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock};
 
 use common::ctx;
 use vadf_api::{ContentPart, Decoding, Registry, RgbFrame, Vlm, VlmRequest};
 
-/// The fixture, written once per target dir.
+fn python() -> String {
+    std::env::var("VADF_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+fn tool(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tools")
+        .join(name)
+}
+
+/// The fixture of `seed` (weights drawn with `init_std`, else transformers'
+/// init), written once per target dir.
+fn fixture_with(seed: u64, init_std: Option<f64>) -> PathBuf {
+    static WRITING: Mutex<()> = Mutex::new(());
+    let _one_at_a_time = WRITING.lock().unwrap_or_else(|e| e.into_inner());
+    let mut name = format!("tiny-qwen2vl-seed{seed}");
+    let mut cmd = Command::new(python());
+    cmd.arg(tool("make_tiny_qwen2vl.py"))
+        .args(["--seed", &seed.to_string()]);
+    if let Some(std) = init_std {
+        name.push_str(&format!("-std{std}"));
+        cmd.args(["--init-std", &std.to_string()]);
+    }
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
+    if !dir.join("model.safetensors").is_file() {
+        let out = cmd
+            .arg(&dir)
+            .output()
+            .unwrap_or_else(|e| panic!("cannot run {}: {e}", python()));
+        assert!(
+            out.status.success(),
+            "make_tiny_qwen2vl.py failed (needs transformers: pip install -r scripts/requirements-qwen.txt):\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    dir
+}
+
+/// The fixture most tests use.
 fn fixture() -> PathBuf {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("tiny-qwen2vl-seed0");
-        if !dir.join("model.safetensors").is_file() {
-            let script = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-                .join("../../tools/make_tiny_qwen2vl.py");
-            let python = std::env::var("VADF_PYTHON").unwrap_or_else(|_| "python3".into());
-            let out = Command::new(&python)
-                .arg(&script)
-                .arg(&dir)
-                .args(["--seed", "0"])
-                .output()
-                .unwrap_or_else(|e| panic!("cannot run {python}: {e}"));
-            assert!(
-                out.status.success(),
-                "{} failed (needs transformers: pip install -r scripts/requirements-tools.txt):\n{}",
-                script.display(),
-                String::from_utf8_lossy(&out.stderr)
-            );
-        }
-        dir
-    })
-    .clone()
+    DIR.get_or_init(|| fixture_with(0, None)).clone()
 }
 
 fn table(extra: &str) -> toml::Table {
@@ -216,4 +233,102 @@ fn bad_weights_fail_with_the_loader_message_not_a_panic() {
         e.contains("loading") && e.contains("tiny-qwen2vl-truncated"),
         "{e}"
     );
+}
+
+/// What `tools/qwen2vl_reference.py` prints.
+#[derive(serde::Deserialize, Debug)]
+struct Reference {
+    prompt_tokens: u64,
+    completion_ids: Vec<u32>,
+    completion_tokens: u64,
+    text: String,
+    min_logit_gap: f64,
+}
+
+#[test]
+fn greedy_decoding_of_three_images_matches_transformers() {
+    // Three images, then 16 decode steps whose M-RoPE positions follow
+    // them. Against the crates.io mistral.rs 0.8.1 every decode step failed
+    // (mistral.rs#1786), decoded positions were one too far and the third
+    // image took the second's embeddings (patches/mistralrs-core-0.8.1.patch).
+    // Weights of std 0.5 (not transformers' 0.02, under which attention is
+    // nearly uniform, blind to positions and images) make each of those
+    // change the tokens; this seed does not stop early and has no near-ties.
+    let dir = fixture_with(1, Some(0.5));
+    let work = tempfile::tempdir().unwrap();
+    let frames = [
+        gradient(448, 448, 0),
+        gradient(448, 448, 90),
+        gradient(448, 448, 180),
+    ];
+    let system = "You are a robot task planner.";
+    let text = "Which stage is the robot in? Answer in JSON.";
+    let placeholder = vadf_qwen_local::prompt::IMAGE_PLACEHOLDER;
+    let mut reference = Command::new(python());
+    reference
+        .arg(tool("qwen2vl_reference.py"))
+        .arg(&dir)
+        .args(["--system", system, "--max-new-tokens", "16"])
+        .arg("--user")
+        .arg(format!("{}{text}", placeholder.repeat(frames.len())));
+    // The images as qwen-local sends them (fitted and padded to 448x448).
+    for (i, f) in frames.iter().enumerate() {
+        let img = vadf_openai::preprocess::preprocess(f, &Default::default()).unwrap();
+        let path = work.path().join(format!("image{i}.png"));
+        img.save(&path).unwrap();
+        reference.arg("--image").arg(path);
+    }
+    let out = reference.output().unwrap();
+    assert!(
+        out.status.success(),
+        "qwen2vl_reference.py failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let want: Reference = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
+    assert_eq!(
+        want.completion_tokens, 16,
+        "the reference stopped early: {want:?}"
+    );
+    assert_eq!(want.completion_ids.len(), 16);
+    // Two engines' float rounding (~1e-6) must not decide a greedy choice.
+    assert!(
+        want.min_logit_gap > 1e-3,
+        "the fixture has a near-tie (gap {}); pick another seed",
+        want.min_logit_gap
+    );
+
+    let reg = Registry::with_builtins().unwrap();
+    let t: toml::Table = toml::from_str(&format!(
+        "kind = \"qwen-local\"\nmodel_dir = \"{}\"\ndevice = \"cpu\"\ndtype = \"f32\"",
+        dir.display()
+    ))
+    .unwrap();
+    let vlm = reg
+        .build_vlm(&ctx(&reg, Path::new("test.toml")), &t)
+        .unwrap();
+    let reply = rt()
+        .block_on(
+            vlm.chat(&VlmRequest {
+                system: Some(system.into()),
+                parts: frames
+                    .into_iter()
+                    .map(ContentPart::Image)
+                    .chain([ContentPart::Text(text.into())])
+                    .collect(),
+                decoding: Decoding {
+                    max_tokens: 16,
+                    temperature: 0.0,
+                    ..Decoding::default()
+                },
+            }),
+        )
+        .unwrap();
+    let usage = reply.usage.unwrap();
+    assert_eq!(
+        usage.prompt_tokens, want.prompt_tokens,
+        "same prompt tokens"
+    );
+    assert_eq!(usage.completion_tokens, want.completion_tokens);
+    assert_eq!(reply.text, want.text, "mistral.rs vs transformers {want:?}");
 }
