@@ -42,7 +42,11 @@ if [ "$(cat "$patched/.vadf-patch" 2>/dev/null)" != "$want" ]; then
   echo "qwen-engine: patching $crate into $patched" >&2
   work="$(mktemp -d "$HOME/.cache/vadf-rs/patched.XXXXXX")"
   tar -xzf "$(archive)" -C "$work"
-  (cd "$work/$crate" && patch -p1 --quiet --forward < "$patch_file")
+  if command -v patch >/dev/null; then
+    (cd "$work/$crate" && patch -p1 --quiet --forward < "$patch_file")
+  else
+    (cd "$work/$crate" && git apply -p1 "$patch_file")
+  fi
   echo "$want" > "$work/$crate/.vadf-patch"
   rm -rf "$patched"
   mkdir -p "$(dirname "$patched")"
@@ -55,8 +59,12 @@ cp Cargo.lock "$lock_backup"
 trap 'cp "$lock_backup" Cargo.lock; rm -f "$lock_backup"' EXIT
 export VADF_PYTHON="$VIRTUAL_ENV/bin/python"
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
+# The --config flags go after the subcommand: external ones (clippy) forward
+# their arguments to cargo but not cargo's own options before them.
 cargo_qwen() {
-  cargo --config vlm-providers/qwen-local/fast-build.toml \
+  local sub="$1"
+  shift
+  cargo "$sub" --config vlm-providers/qwen-local/fast-build.toml \
     --config "patch.crates-io.mistralrs-core.path=\"$patched\"" "$@"
 }
 if [ $# -eq 0 ]; then

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The test command: set-up (idempotent, cached), then every test of the workspace.
+# The test command: set-up (idempotent, cached), then every test of the workspace,
+# and the qwen-local engine tests (scripts/qwen-engine.sh).
 # Extra arguments go to `cargo test` (e.g. `scripts/test.sh -p vadf-api`).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -8,7 +9,12 @@ source scripts/env.sh
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 echo "test: rustc $(rustc --version | cut -d' ' -f2), torch $(python3 -c 'import torch; print(torch.__version__)'), target dir $CARGO_TARGET_DIR" >&2
 if [ $# -eq 0 ]; then
-  cargo test --workspace --no-fail-fast
+  status=0
+  cargo test --workspace --no-fail-fast || status=$?
+  # The qwen-local engine (mistral.rs, patched) in a target dir of its own:
+  # the tiny-model tests, `vadf plugins` and `vadf hvts plan` with it.
+  bash scripts/qwen-engine.sh || status=$?
+  exit "$status"
 else
   cargo test "$@"
 fi

@@ -12,7 +12,9 @@
 //! `qwen-local` feature turns it on; `cuda` adds CUDA kernels). Without it
 //! this crate builds only what needs no engine (the config, the model
 //! directory checks, the prompt and image preparation) and registers no
-//! plugin, so the default workspace build stays lean.
+//! plugin, so the default workspace build stays lean. The engine needs
+//! mistral.rs 0.8.1 with `patches/mistralrs-core-0.8.1.patch` (Qwen2-VL
+//! decoding fixes); `scripts/qwen-engine.sh` applies it and runs cargo.
 //!
 //! Defaults are the paper's: images fitted and centre-padded to 448×448 and
 //! held to Qwen2-VL's pixel bounds (the same preprocessing as the HTTP
@@ -222,7 +224,7 @@ pub fn check(ctx: &BuildContext, table: &toml::Table) -> Result<(QwenLocalParams
     if p.device == DeviceChoice::Cuda && !cfg!(feature = "cuda") {
         return Err(ctx.config_error(
             "device",
-            "`cuda` needs a build with the `cuda` feature (cargo build --features qwen-local,vadf-qwen-local/cuda); use `auto` or `cpu`",
+            "`cuda` needs a build with the `cuda` feature (scripts/qwen-engine.sh build --release --features qwen-local,vadf-qwen-local/cuda); use `auto` or `cpu`",
         ));
     }
     if let Some(m) = p.max_images {
