@@ -3,13 +3,17 @@
 vadf-qwen-local tests (the content of its replies is noise; the loading and
 inference path is the real one).
 
-    python3 tools/make_tiny_qwen2vl.py OUT_DIR [--seed 0]
+    python3 tools/make_tiny_qwen2vl.py OUT_DIR [--seed 0] [--arch qwen2_5_vl] [--init-std 0.5]
 
 The network is built by Hugging Face `transformers`
 (`Qwen2VLForConditionalGeneration`, pinned in scripts/requirements-tools.txt)
 from a small config: 2 text layers of width 64 (4 heads, 2 KV heads, M-RoPE
 sections [2, 3, 3]), a 2-block vision tower of width 32 with Qwen2-VL's real
-patching (14-pixel patches, 2x2 merge, temporal patch 2). The directory has
+patching (14-pixel patches, 2x2 merge, temporal patch 2); with `--arch
+qwen2_5_vl`, `Qwen2_5_VLForConditionalGeneration` with Qwen2.5-VL's tower
+(RMSNorm, SwiGLU, a windowed block then a full-attention one). `--init-std`
+redraws the weight matrices with a larger spread, so that the tokens depend
+on positions and images (the token-for-token test's model). The directory has
 the same files, names and layout as Qwen/Qwen2-VL-7B-Instruct on the Hub:
 
 - config.json: the Hub's flat layout (text fields at the top level,
@@ -36,7 +40,12 @@ import os
 import torch
 from safetensors.torch import save_file
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
-from transformers import Qwen2VLConfig, Qwen2VLForConditionalGeneration
+from transformers import (
+    Qwen2_5_VLConfig,
+    Qwen2_5_VLForConditionalGeneration,
+    Qwen2VLConfig,
+    Qwen2VLForConditionalGeneration,
+)
 
 # Qwen2's special tokens in Qwen's order.
 SPECIAL = [
@@ -124,6 +133,12 @@ def main():
     ap.add_argument("out_dir")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
+        "--arch",
+        choices=["qwen2_vl", "qwen2_5_vl"],
+        default="qwen2_vl",
+        help="Qwen2-VL (default) or Qwen2.5-VL (windowed RMSNorm/SwiGLU vision tower)",
+    )
+    ap.add_argument(
         "--init-std",
         type=float,
         help="redraw every weight matrix from N(0, std^2); transformers' 0.02 "
@@ -153,19 +168,46 @@ def main():
         max_window_layers=2,
         rope_scaling={"type": "mrope", "mrope_section": [2, 3, 3]},
     )
-    vision = dict(
-        depth=2,
-        embed_dim=32,
-        hidden_size=64,
-        hidden_act="quick_gelu",
-        mlp_ratio=2,
-        num_heads=2,
-        in_channels=3,
-        patch_size=14,
-        spatial_merge_size=2,
-        temporal_patch_size=2,
-    )
-    cfg = Qwen2VLConfig(
+    if args.arch == "qwen2_vl":
+        vision = dict(
+            depth=2,
+            embed_dim=32,
+            hidden_size=64,
+            hidden_act="quick_gelu",
+            mlp_ratio=2,
+            num_heads=2,
+            in_channels=3,
+            patch_size=14,
+            spatial_merge_size=2,
+            temporal_patch_size=2,
+        )
+        # As published for Qwen2-VL-7B-Instruct: no `hidden_act` (QuickGELU
+        # is the loaders' default; transformers would write "quick_gelu").
+        hub_vision = {k: v for k, v in vision.items() if k != "hidden_act"}
+        config_cls, model_cls = Qwen2VLConfig, Qwen2VLForConditionalGeneration
+        architecture = "Qwen2VLForConditionalGeneration"
+    else:
+        # Qwen2.5-VL's tower: block 0 attends within 112-pixel windows (4x4
+        # merged patches), block 1 over the whole image, as 7B's 32 blocks do.
+        vision = dict(
+            depth=2,
+            hidden_size=32,
+            out_hidden_size=64,
+            intermediate_size=64,
+            hidden_act="silu",
+            num_heads=2,
+            in_channels=3,
+            patch_size=14,
+            spatial_merge_size=2,
+            temporal_patch_size=2,
+            window_size=112,
+            fullatt_block_indexes=[1],
+            tokens_per_second=2,
+        )
+        hub_vision = dict(vision)
+        config_cls, model_cls = Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+        architecture = "Qwen2_5_VLForConditionalGeneration"
+    cfg = config_cls(
         text_config=dict(text, bos_token_id=ids["<|endoftext|>"], eos_token_id=ids["<|im_end|>"]),
         vision_config=dict(vision),
         image_token_id=ids["<|image_pad|>"],
@@ -174,7 +216,7 @@ def main():
         vision_end_token_id=ids["<|vision_end|>"],
         tie_word_embeddings=False,
     )
-    model = Qwen2VLForConditionalGeneration(cfg).eval()
+    model = model_cls(cfg).eval()
     if args.init_std is not None:
         with torch.no_grad():
             for p in model.parameters():
@@ -192,8 +234,8 @@ def main():
     # The Hub's flat config.json layout.
     hub_cfg = dict(text)
     hub_cfg.update(
-        architectures=["Qwen2VLForConditionalGeneration"],
-        model_type="qwen2_vl",
+        architectures=[architecture],
+        model_type=args.arch,
         attention_dropout=0.0,
         bos_token_id=ids["<|endoftext|>"],
         eos_token_id=ids["<|im_end|>"],
@@ -206,10 +248,7 @@ def main():
         tie_word_embeddings=False,
         torch_dtype="bfloat16",
         use_cache=True,
-        # As published for Qwen2-VL-7B-Instruct: no `hidden_act` (QuickGELU
-        # is the loaders' default; transformers would write "quick_gelu").
-        vision_config={k: v for k, v in vision.items() if k != "hidden_act"}
-        | dict(in_chans=3, spatial_patch_size=14),
+        vision_config=hub_vision | dict(in_chans=3, spatial_patch_size=14),
     )
     write_json(out, "config.json", hub_cfg)
     write_json(

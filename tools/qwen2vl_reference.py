@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Greedy decoding of a Qwen2-VL model directory with Hugging Face
+"""Greedy decoding of a Qwen2-VL or Qwen2.5-VL model directory with Hugging Face
 `transformers` (f32, CPU): the reference the vadf-qwen-local engine test
 compares mistral.rs against, token for token.
 
@@ -24,7 +24,12 @@ import json
 
 import torch
 from PIL import Image
-from transformers import AutoTokenizer, Qwen2VLForConditionalGeneration
+from transformers import (
+    AutoConfig,
+    AutoTokenizer,
+    Qwen2_5_VLForConditionalGeneration,
+    Qwen2VLForConditionalGeneration,
+)
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import (
     Qwen2VLImageProcessorPil,
 )
@@ -43,9 +48,12 @@ def main():
 
     tokenizer = AutoTokenizer.from_pretrained(args.model_dir)
     image_processor = Qwen2VLImageProcessorPil.from_pretrained(args.model_dir)
-    model = Qwen2VLForConditionalGeneration.from_pretrained(
-        args.model_dir, dtype=torch.float32
-    ).eval()
+    arch = AutoConfig.from_pretrained(args.model_dir).architectures[0]
+    model_cls = {
+        "Qwen2VLForConditionalGeneration": Qwen2VLForConditionalGeneration,
+        "Qwen2_5_VLForConditionalGeneration": Qwen2_5_VLForConditionalGeneration,
+    }[arch]
+    model = model_cls.from_pretrained(args.model_dir, dtype=torch.float32).eval()
     messages = []
     if args.system is not None:
         messages.append({"role": "system", "content": args.system})

@@ -28,15 +28,18 @@ fn tool(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// The fixture of `seed` (weights drawn with `init_std`, else transformers'
-/// init), written once per target dir.
-fn fixture_with(seed: u64, init_std: Option<f64>) -> PathBuf {
+/// The fixture of `arch` and `seed` (weights drawn with `init_std`, else
+/// transformers' init), written once per target dir.
+fn fixture_with(arch: &str, seed: u64, init_std: Option<f64>) -> PathBuf {
     static WRITING: Mutex<()> = Mutex::new(());
     let _one_at_a_time = WRITING.lock().unwrap_or_else(|e| e.into_inner());
-    let mut name = format!("tiny-qwen2vl-seed{seed}");
+    let mut name = match arch {
+        "qwen2_vl" => format!("tiny-qwen2vl-seed{seed}"),
+        _ => format!("tiny-{arch}-seed{seed}"),
+    };
     let mut cmd = Command::new(python());
     cmd.arg(tool("make_tiny_qwen2vl.py"))
-        .args(["--seed", &seed.to_string()]);
+        .args(["--arch", arch, "--seed", &seed.to_string()]);
     if let Some(std) = init_std {
         name.push_str(&format!("-std{std}"));
         cmd.args(["--init-std", &std.to_string()]);
@@ -59,7 +62,8 @@ fn fixture_with(seed: u64, init_std: Option<f64>) -> PathBuf {
 /// The fixture most tests use.
 fn fixture() -> PathBuf {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| fixture_with(0, None)).clone()
+    DIR.get_or_init(|| fixture_with("qwen2_vl", 0, None))
+        .clone()
 }
 
 fn table(extra: &str) -> toml::Table {
@@ -254,7 +258,19 @@ fn greedy_decoding_of_three_images_matches_transformers() {
     // Weights of std 0.5 (not transformers' 0.02, under which attention is
     // nearly uniform, blind to positions and images) make each of those
     // change the tokens; this seed does not stop early and has no near-ties.
-    let dir = fixture_with(1, Some(0.5));
+    matches_transformers(&fixture_with("qwen2_vl", 1, Some(0.5)), "qwen2_vl");
+}
+
+#[test]
+fn greedy_decoding_of_three_images_matches_transformers_qwen2_5_vl() {
+    // The same for Qwen2.5-VL (the patch fixes both): its vision tower
+    // attends within windows in one block and over the image in the other.
+    matches_transformers(&fixture_with("qwen2_5_vl", 1, Some(0.5)), "qwen2_5_vl");
+}
+
+/// Greedy decoding of three images and a prompt through `qwen-local` (f32)
+/// gives transformers' text and token counts on the model in `dir`.
+fn matches_transformers(dir: &Path, arch: &str) {
     let work = tempfile::tempdir().unwrap();
     let frames = [
         gradient(448, 448, 0),
@@ -267,7 +283,7 @@ fn greedy_decoding_of_three_images_matches_transformers() {
     let mut reference = Command::new(python());
     reference
         .arg(tool("qwen2vl_reference.py"))
-        .arg(&dir)
+        .arg(dir)
         .args(["--system", system, "--max-new-tokens", "16"])
         .arg("--user")
         .arg(format!("{}{text}", placeholder.repeat(frames.len())));
@@ -304,6 +320,12 @@ fn greedy_decoding_of_three_images_matches_transformers() {
         dir.display()
     ))
     .unwrap();
+    let (_, found) = vadf_qwen_local::check(&ctx(&reg, Path::new("test.toml")), &t).unwrap();
+    assert_eq!(
+        found.arch.as_str(),
+        arch,
+        "architecture read from config.json"
+    );
     let vlm = reg
         .build_vlm(&ctx(&reg, Path::new("test.toml")), &t)
         .unwrap();
@@ -330,5 +352,8 @@ fn greedy_decoding_of_three_images_matches_transformers() {
         "same prompt tokens"
     );
     assert_eq!(usage.completion_tokens, want.completion_tokens);
-    assert_eq!(reply.text, want.text, "mistral.rs vs transformers {want:?}");
+    assert_eq!(
+        reply.text, want.text,
+        "{arch}: mistral.rs vs transformers {want:?}"
+    );
 }
