@@ -40,7 +40,8 @@ if [ "$(cat "$patched/.vadf-patch" 2>/dev/null)" != "$want" ]; then
   fi
   [ -n "$(archive)" ] || { echo "qwen-engine: cargo fetch did not download $crate" >&2; exit 1; }
   echo "qwen-engine: patching $crate into $patched" >&2
-  work="$(mktemp -d "$HOME/.cache/vadf-rs/patched.XXXXXX")"
+  mkdir -p "$(dirname "$patched")"
+  work="$(mktemp -d "$patched.XXXXXX")"
   tar -xzf "$(archive)" -C "$work"
   if command -v patch >/dev/null; then
     (cd "$work/$crate" && patch -p1 --quiet --forward < "$patch_file")
@@ -49,7 +50,6 @@ if [ "$(cat "$patched/.vadf-patch" 2>/dev/null)" != "$want" ]; then
   fi
   echo "$want" > "$work/$crate/.vadf-patch"
   rm -rf "$patched"
-  mkdir -p "$(dirname "$patched")"
   mv "$work/$crate" "$patched"
   rmdir "$work"
 fi
