@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Cargo for anything built with vadf-qwen-local's `engine` (the root
-# `qwen-local` feature): mistral.rs 0.8.1 with our fix for its Qwen2-VL /
-# Qwen2.5-VL decode positions (mistral.rs#1786; the crates.io source fails
-# every decode step), the fast dev-build overlay and a target dir of its own.
+# `qwen-local` feature): mistral.rs 0.8.1 with our fixes to its Qwen2-VL /
+# Qwen2.5-VL decoding (the crates.io source fails every decode step,
+# mistral.rs#1786; see vlm-providers/qwen-local/README.md), the fast
+# dev-build overlay and a target dir of its own.
 #
 #   scripts/qwen-engine.sh            the engine tests: tiny model against transformers,
 #                                     `vadf plugins` and `vadf hvts plan` on it

@@ -9,7 +9,7 @@ compares mistral.rs against, token for token.
 `--user` carries one `<|vision_start|><|image_pad|><|vision_end|>` per
 `--image`, in order (what vadf-qwen-local sends); the images are used as
 given (the processor's smart resize keeps sizes that are multiples of 28).
-Prints one JSON object: prompt_tokens, completion_ids, completion_tokens,
+Prints one JSON object: prompt_tokens, completion_ids,
 text (the completion decoded without special tokens) and min_logit_gap (the
 smallest margin of a greedy choice over the runner-up: a test comparing
 another engine's tokens needs it well above float rounding).
@@ -93,13 +93,13 @@ def main():
         )
     prompt_len = inputs["input_ids"].shape[1]
     completion = out.sequences[0, prompt_len:].tolist()
-    gaps = [float(s[0].topk(2).values[0] - s[0].topk(2).values[1]) for s in out.scores]
+    top2 = [s[0].topk(2).values for s in out.scores]
+    gaps = [float(t[0] - t[1]) for t in top2]
     print(
         json.dumps(
             {
                 "prompt_tokens": prompt_len,
                 "completion_ids": completion,
-                "completion_tokens": len(completion),
                 "text": tokenizer.decode(completion, skip_special_tokens=True),
                 "min_logit_gap": min(gaps),
             }

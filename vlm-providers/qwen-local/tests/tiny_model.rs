@@ -1,7 +1,7 @@
 //! The real path on tiny randomly initialised Qwen2-VLs written by
 //! `tools/make_tiny_qwen2vl.py` (transformers): load through `qwen-local`,
-//! send two images and a prompt, get text back; greedy decoding gives the
-//! tokens transformers gives on the same model, prompt and images. The
+//! send images and a prompt, get text back; greedy decoding of three images
+//! gives the tokens transformers gives on the same model and prompt. The
 //! replies' content is noise; tokens, images and the shared engine are checked.
 //!
 //! Needs the `engine` feature (built with the patched mistral.rs) and Python
@@ -13,7 +13,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, Mutex};
 
 use common::ctx;
 use vadf_api::{ContentPart, Decoding, Registry, RgbFrame, Vlm, VlmRequest};
@@ -29,25 +29,36 @@ fn tool(name: &str) -> PathBuf {
 }
 
 /// The fixture of `arch` and `seed` (weights drawn with `init_std`, else
-/// transformers' init), written once per target dir.
+/// transformers' init), written once per target dir and version of the
+/// script (its folder name carries a hash of the script, so a changed
+/// script is not served a stale model), whole or not at all.
 fn fixture_with(arch: &str, seed: u64, init_std: Option<f64>) -> PathBuf {
     static WRITING: Mutex<()> = Mutex::new(());
     let _one_at_a_time = WRITING.lock().unwrap_or_else(|e| e.into_inner());
-    let mut name = match arch {
-        "qwen2_vl" => format!("tiny-qwen2vl-seed{seed}"),
-        _ => format!("tiny-{arch}-seed{seed}"),
-    };
-    let mut cmd = Command::new(python());
-    cmd.arg(tool("make_tiny_qwen2vl.py"))
-        .args(["--arch", arch, "--seed", &seed.to_string()]);
+    let script = tool("make_tiny_qwen2vl.py");
+    let mut hasher = std::collections::hash_map::DefaultHasher::new();
+    std::hash::Hash::hash(&std::fs::read(&script).unwrap(), &mut hasher);
+    let version = std::hash::Hasher::finish(&hasher);
+    let mut args = vec![
+        "--arch".to_string(),
+        arch.into(),
+        "--seed".into(),
+        seed.to_string(),
+    ];
+    let mut name = format!("tiny-{arch}-seed{seed}");
     if let Some(std) = init_std {
         name.push_str(&format!("-std{std}"));
-        cmd.args(["--init-std", &std.to_string()]);
+        args.extend(["--init-std".into(), std.to_string()]);
     }
-    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
-    if !dir.join("model.safetensors").is_file() {
-        let out = cmd
-            .arg(&dir)
+    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+    let dir = tmp.join(format!("{name}-{version:016x}"));
+    if !dir.is_dir() {
+        let partial = tmp.join(format!("{name}-{version:016x}.partial"));
+        let _ = std::fs::remove_dir_all(&partial);
+        let out = Command::new(python())
+            .arg(&script)
+            .arg(&partial)
+            .args(&args)
             .output()
             .unwrap_or_else(|e| panic!("cannot run {}: {e}", python()));
         assert!(
@@ -55,15 +66,14 @@ fn fixture_with(arch: &str, seed: u64, init_std: Option<f64>) -> PathBuf {
             "make_tiny_qwen2vl.py failed (needs transformers: pip install -r scripts/requirements-qwen.txt):\n{}",
             String::from_utf8_lossy(&out.stderr)
         );
+        std::fs::rename(&partial, &dir).unwrap();
     }
     dir
 }
 
 /// The fixture most tests use.
 fn fixture() -> PathBuf {
-    static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| fixture_with("qwen2_vl", 0, None))
-        .clone()
+    fixture_with("qwen2_vl", 0, None)
 }
 
 fn table(extra: &str) -> toml::Table {
@@ -116,7 +126,13 @@ fn tiny_qwen2vl_answers_two_images_and_a_prompt() {
     let vlm = reg
         .build_vlm(&ctx(&reg, Path::new("test.toml")), &t)
         .unwrap();
-    assert_eq!(vlm.describe(), "qwen-local/tiny-qwen2vl-seed0");
+    let name = fixture()
+        .file_name()
+        .unwrap()
+        .to_string_lossy()
+        .into_owned();
+    assert!(name.starts_with("tiny-qwen2_vl-seed0-"), "{name}");
+    assert_eq!(vlm.describe(), format!("qwen-local/{name}"));
 
     let request = VlmRequest {
         system: Some("You are a robot task planner.".into()),
@@ -244,7 +260,6 @@ fn bad_weights_fail_with_the_loader_message_not_a_panic() {
 struct Reference {
     prompt_tokens: u64,
     completion_ids: Vec<u32>,
-    completion_tokens: u64,
     text: String,
     min_logit_gap: f64,
 }
@@ -303,10 +318,10 @@ fn matches_transformers(dir: &Path, arch: &str) {
     let want: Reference = serde_json::from_slice(&out.stdout)
         .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
     assert_eq!(
-        want.completion_tokens, 16,
+        want.completion_ids.len(),
+        16,
         "the reference stopped early: {want:?}"
     );
-    assert_eq!(want.completion_ids.len(), 16);
     // Two engines' float rounding (~1e-6) must not decide a greedy choice.
     assert!(
         want.min_logit_gap > 1e-3,
@@ -351,7 +366,7 @@ fn matches_transformers(dir: &Path, arch: &str) {
         usage.prompt_tokens, want.prompt_tokens,
         "same prompt tokens"
     );
-    assert_eq!(usage.completion_tokens, want.completion_tokens);
+    assert_eq!(usage.completion_tokens, want.completion_ids.len() as u64);
     assert_eq!(
         reply.text, want.text,
         "{arch}: mistral.rs vs transformers {want:?}"
