@@ -1,5 +1,6 @@
-//! Links every built-in plugin crate into the runtime so their `inventory`
-//! registrations are present in the `vadf` binary.
+//! Links every built-in plugin crate into the application so their
+//! `inventory` registrations reach the runtime's registry (the runtime itself
+//! names no concrete plugin).
 use vadf_aln as _;
 use vadf_arx5 as _;
 use vadf_data as _;

@@ -3,7 +3,7 @@
 //! report files; and its input errors. Nothing here asserts on time.
 use std::path::Path;
 
-use vadf::bench_aln::{bench_aln, AlnBenchOptions, AlnBenchReport};
+use vadf::bench::aln::{bench_aln, AlnBenchOptions, AlnBenchReport};
 
 const TINY: &str = r#"
 name = "bench-aln-tiny"

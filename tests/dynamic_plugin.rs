@@ -139,7 +139,7 @@ fn tamper(envs: &[(&str, &str)], features: &[&str]) -> PathBuf {
 
 fn refusal(lib: &Path) -> (String, String, String) {
     let mut reg = Registry::empty();
-    match vadf::dynamic::load_library(lib, &mut reg) {
+    match vadf_runtime::dynamic::load_library(lib, &mut reg) {
         Err(VadfError::PluginRefused {
             library,
             field,
@@ -163,7 +163,8 @@ fn tampered_headers_are_refused_field_by_field() {
     // The untampered fixture loads: the refusals below are due to the field alone.
     let mut reg = Registry::empty();
     let good = tamper(&[], &[]);
-    let loaded = vadf::dynamic::load_library(&good, &mut reg).expect("untampered fixture loads");
+    let loaded =
+        vadf_runtime::dynamic::load_library(&good, &mut reg).expect("untampered fixture loads");
     assert_eq!(
         loaded.plugins,
         vec![(PluginKind::Scheduler, "tamper-scheduler-test")]
@@ -233,7 +234,7 @@ fn missing_file_non_library_and_missing_symbol_are_refused() {
 fn panicking_register_is_caught_and_the_process_goes_on() {
     let lib = tamper(&[("TAMPER_PANIC", "1")], &[]);
     let mut reg = Registry::empty();
-    let e = vadf::dynamic::load_library(&lib, &mut reg).unwrap_err();
+    let e = vadf_runtime::dynamic::load_library(&lib, &mut reg).unwrap_err();
     assert!(matches!(e, VadfError::Panicked { .. }), "{e}");
     assert!(
         e.to_string().contains("register panicked on purpose"),

@@ -2,7 +2,7 @@
 //! workers ran the episodes, and a bad `workers` value is a config error.
 mod train_support;
 
-use vadf::rollout::EpisodeRecord;
+use vadf_runtime::rollout::EpisodeRecord;
 
 const CONFIG: &str = r#"
 name = "eval-workers"
@@ -75,7 +75,7 @@ fn episode_records_do_not_depend_on_the_number_of_workers() {
     let file = tmp.path().join("run.toml");
     std::fs::write(&file, CONFIG.replace("WORKERS", "")).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
-    let s = vadf::run::train(&comp, &tmp.path().join("run"), None).unwrap();
+    let s = vadf_runtime::train::train(&comp, &tmp.path().join("run"), None).unwrap();
     let ck = s.last_checkpoint.unwrap();
 
     let mut runs = Vec::new();
@@ -87,7 +87,7 @@ fn episode_records_do_not_depend_on_the_number_of_workers() {
         .unwrap();
         let comp = vadf::Composition::load(&file).unwrap();
         let mut seen = Vec::new();
-        let res = vadf::run::evaluate(&comp, &ck, |label, r| {
+        let res = vadf_runtime::eval::evaluate(&comp, &ck, |label, r| {
             seen.push((label.to_string(), r.seed))
         })
         .unwrap();
@@ -118,7 +118,9 @@ fn zero_workers_is_a_config_error() {
     let file = tmp.path().join("run.toml");
     std::fs::write(&file, CONFIG.replace("WORKERS", "workers = 0")).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
-    let e = vadf::run::eval_options(&comp).unwrap_err().to_string();
+    let e = vadf_runtime::eval::eval_options(&comp)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("eval.workers") && e.contains("1 ..= 64"), "{e}");
 }
 
@@ -129,7 +131,7 @@ fn bench_hvts_needs_a_fixed_ddpm_baseline_and_a_fixed_twin_per_hvts_variant() {
     // The config above has no hvts variant.
     std::fs::write(&file, CONFIG.replace("WORKERS", "")).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
-    let e = vadf::bench_hvts::variant_kinds(&comp)
+    let e = vadf::bench::hvts::variant_kinds(&comp)
         .unwrap_err()
         .to_string();
     assert!(e.contains("first variant must be the baseline"), "{e}");
@@ -160,7 +162,7 @@ noise = { kind = "ddpm", num_train_timesteps = 20 }"#,
     )
     .unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
-    let e = vadf::bench_hvts::variant_kinds(&comp)
+    let e = vadf::bench::hvts::variant_kinds(&comp)
         .unwrap_err()
         .to_string();
     assert!(
@@ -170,7 +172,7 @@ noise = { kind = "ddpm", num_train_timesteps = 20 }"#,
     // With the fixed ddim variant it is accepted.
     std::fs::write(&file, &cfg).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
-    let kinds = vadf::bench_hvts::variant_kinds(&comp).unwrap();
+    let kinds = vadf::bench::hvts::variant_kinds(&comp).unwrap();
     assert_eq!(kinds.len(), 4);
     assert_eq!(kinds[1].2, "hvts");
 }

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use tch::Tensor;
-use vadf::checkpoint::{read_normalizers, Weights};
+use vadf_runtime::checkpoint::{read_normalizers, Weights};
 
 fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/import")
@@ -33,7 +33,7 @@ fn forward_error(ckpt: &Path, tmp: &Path) -> f64 {
     )
     .unwrap();
     let out = tmp.join("out.safetensors");
-    vadf::inspect::forward(ckpt, &inputs, &out, Weights::Ema).unwrap();
+    vadf::cli::inspect::forward(ckpt, &inputs, &out, Weights::Ema).unwrap();
     let got = get(&Tensor::read_safetensors(&out).unwrap(), "output");
     (got - get(&e, "output")).abs().max().double_value(&[])
 }
@@ -53,7 +53,7 @@ fn close(a: &[f32], b: &Tensor, what: &str) {
 fn dp_state_dict_imports_and_matches_pytorch() {
     let tmp = tempfile::tempdir().unwrap();
     let ckpt = tmp.path().join("ck");
-    let r = vadf::import::import_dp(
+    let r = vadf::cli::import::import_dp(
         &fixtures().join("dp_policy.safetensors"),
         &fixtures().join("tiny.toml"),
         &ckpt,
@@ -82,7 +82,7 @@ fn dp_state_dict_imports_and_matches_pytorch() {
 fn lerobot_checkpoint_imports_and_matches_pytorch() {
     let tmp = tempfile::tempdir().unwrap();
     let ckpt = tmp.path().join("ck");
-    let r = vadf::import::import_lerobot(
+    let r = vadf::cli::import::import_lerobot(
         &fixtures().join("lerobot"),
         &fixtures().join("tiny.toml"),
         &ckpt,
@@ -122,7 +122,7 @@ fn missing_tensor_is_named() {
         .collect();
     let f = tmp.path().join("sd.safetensors");
     Tensor::write_safetensors(&t, &f).unwrap();
-    let e = vadf::import::import_dp(
+    let e = vadf::cli::import::import_dp(
         &f,
         &fixtures().join("tiny.toml"),
         &tmp.path().join("ck"),
@@ -141,7 +141,7 @@ fn missing_tensor_is_named() {
         .filter(|(n, _)| n != "normalizer.params_dict.action.offset")
         .collect();
     Tensor::write_safetensors(&t, &f).unwrap();
-    let e = vadf::import::import_dp(
+    let e = vadf::cli::import::import_dp(
         &f,
         &fixtures().join("tiny.toml"),
         &tmp.path().join("ck"),
@@ -160,7 +160,7 @@ fn shape_mismatch_names_the_tensor_and_both_shapes() {
         .replace("kernel_size = 5", "kernel_size = 3");
     let c = tmp.path().join("k3.toml");
     std::fs::write(&c, cfg).unwrap();
-    let e = vadf::import::import_dp(
+    let e = vadf::cli::import::import_dp(
         &fixtures().join("dp_policy.safetensors"),
         &c,
         &tmp.path().join("ck"),
@@ -175,7 +175,7 @@ fn shape_mismatch_names_the_tensor_and_both_shapes() {
     );
     assert!(e.contains("[8, 2, 3]") && e.contains("[8, 2, 5]"), "{e}");
     // LeRobot names in LeRobot's own spelling
-    let e = vadf::import::import_lerobot(
+    let e = vadf::cli::import::import_lerobot(
         &fixtures().join("lerobot"),
         &c,
         &tmp.path().join("ck"),
@@ -194,7 +194,7 @@ fn lerobot_settings_and_normalisers_are_checked() {
         .replace("n_groups = 4", "n_groups = 8");
     let c = tmp.path().join("g8.toml");
     std::fs::write(&c, cfg).unwrap();
-    let e = vadf::import::import_lerobot(
+    let e = vadf::cli::import::import_lerobot(
         &fixtures().join("lerobot"),
         &c,
         &tmp.path().join("ck"),
@@ -219,14 +219,14 @@ fn lerobot_settings_and_normalisers_are_checked() {
             .collect();
     Tensor::write_safetensors(&t, dir.join("model.safetensors")).unwrap();
     let tiny = fixtures().join("tiny.toml");
-    let e = vadf::import::import_lerobot(&dir, &tiny, &tmp.path().join("ck"), false)
+    let e = vadf::cli::import::import_lerobot(&dir, &tiny, &tmp.path().join("ck"), false)
         .unwrap_err()
         .to_string();
     assert!(
         e.contains("normalize_inputs.buffer_observation_state"),
         "{e}"
     );
-    let r = vadf::import::import_lerobot(&dir, &tiny, &tmp.path().join("ck"), true).unwrap();
+    let r = vadf::cli::import::import_lerobot(&dir, &tiny, &tmp.path().join("ck"), true).unwrap();
     assert!(
         r.normalizer_source.starts_with("identity"),
         "{}",

@@ -2,12 +2,12 @@
 mod train_support;
 
 use train_support::*;
-use vadf::checkpoint::Weights;
-use vadf::policy::Policy;
-use vadf::rollout::ChunkPolicy;
-use vadf::trainer::{train, RunSpec, TrainOptions, TrainParts};
 use vadf_aln::{UniformEpisodes, UniformTimesteps};
 use vadf_api::{rng::seeded, Budget, Observation};
+use vadf_runtime::checkpoint::Weights;
+use vadf_runtime::policy::Policy;
+use vadf_runtime::rollout::ChunkPolicy;
+use vadf_runtime::trainer::{train, RunSpec, TrainOptions, TrainParts};
 
 const K: usize = 20;
 
@@ -35,7 +35,7 @@ fn policy_from_checkpoint_predicts_the_demonstrated_motion() {
         log_every: 100,
         seed: 1,
         progress: false,
-        ema: vadf::ema::EmaOptions {
+        ema: vadf_runtime::ema::EmaOptions {
             max_value: 0.99,
             ..Default::default()
         },
@@ -192,7 +192,7 @@ kind = "aln-reweight"
     std::fs::write(&file, cfg).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
     let run = tmp.path().join("run");
-    let s = vadf::run::train(&comp, &run, None).unwrap();
+    let s = vadf_runtime::train::train(&comp, &run, None).unwrap();
     assert_eq!(s.steps, 30);
     assert_eq!(s.losses.len(), 30);
     assert_eq!(s.trajectory_weights.len(), s.train_episodes.len());
@@ -200,7 +200,8 @@ kind = "aln-reweight"
     let ck = s.last_checkpoint.unwrap();
     // The checkpoint stores the resolved config: the same tables, plus the
     // source file so relative paths keep resolving against its folder.
-    let stored: toml::Table = toml::from_str(&vadf::checkpoint::read_config(&ck).unwrap()).unwrap();
+    let stored: toml::Table =
+        toml::from_str(&vadf_runtime::checkpoint::read_config(&ck).unwrap()).unwrap();
     let mut original: toml::Table = toml::from_str(cfg).unwrap();
     original.insert(
         "source_file".into(),
@@ -228,6 +229,8 @@ kind = "aln-reweight"
     let bad = cfg.replace("steps = 30", "stepz = 30");
     std::fs::write(&file, bad).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
-    let e = vadf::run::train(&comp, &run, None).unwrap_err().to_string();
+    let e = vadf_runtime::train::train(&comp, &run, None)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("run.toml") && e.contains("stepz"), "{e}");
 }

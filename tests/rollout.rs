@@ -1,9 +1,9 @@
 //! The receding-horizon loop: chunk indexing, budgets, safe stop on every exit path.
-use vadf::rollout::{run_episode, ChunkPolicy};
 use vadf_api::{
     ActionChunk, Budget, ChunkPlan, Observation, Result, RgbFrame, RobotIo, RobotSpec, Scheduler,
     StepOutcome, VadfError,
 };
+use vadf_runtime::rollout::{run_episode, ChunkPolicy};
 
 /// Test double of a robot: a 1-D integrator that records every action.
 struct LineRobot {

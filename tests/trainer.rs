@@ -3,11 +3,11 @@
 mod train_support;
 
 use train_support::*;
-use vadf::checkpoint::{self, Weights};
-use vadf::trainer::{train, RunSpec, TrainOptions, TrainParts, Trainer};
 use vadf_aln::{
     AlnParams, AlnReweight, AlnReweightParams, AlnSampler, UniformEpisodes, UniformTimesteps,
 };
+use vadf_runtime::checkpoint::{self, Weights};
+use vadf_runtime::trainer::{train, RunSpec, TrainOptions, TrainParts, Trainer};
 
 const K: usize = 20;
 

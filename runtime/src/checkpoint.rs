@@ -19,7 +19,10 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Tensor};
-use vadf_api::{rng::Rng, LinearNormalizer, PolicyDims, Result, VadfError};
+use vadf_api::{rng::Rng, PolicyDims};
+
+use crate::data::LinearNormalizer;
+use crate::error::{Result, RuntimeError};
 
 /// File names inside a checkpoint directory.
 pub mod files {
@@ -98,8 +101,8 @@ pub struct CheckpointData<'a> {
     pub trainer: Option<(TrainerState, Vec<(String, Tensor)>)>,
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> VadfError + '_ {
-    move |e| VadfError::io(path, e)
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RuntimeError + '_ {
+    move |e| RuntimeError::io(path, e)
 }
 
 fn fsync(path: &Path) -> Result<()> {
@@ -119,7 +122,7 @@ fn write_tensors(path: &Path, tensors: &[(String, Tensor)]) -> Result<()> {
         })
         .collect();
     Tensor::write_safetensors(&cpu, path).map_err(|e| {
-        VadfError::invalid(path.display().to_string(), format!("cannot write: {e}"))
+        RuntimeError::invalid(path.display().to_string(), format!("cannot write: {e}"))
     })?;
     fsync(path)
 }
@@ -145,7 +148,7 @@ pub fn write_checkpoint(dir: &Path, data: &CheckpointData) -> Result<()> {
     let name = dir
         .file_name()
         .ok_or_else(|| {
-            VadfError::invalid("checkpoint path", format!("{} has no name", dir.display()))
+            RuntimeError::invalid("checkpoint path", format!("{} has no name", dir.display()))
         })?
         .to_string_lossy()
         .to_string();
@@ -160,12 +163,12 @@ pub fn write_checkpoint(dir: &Path, data: &CheckpointData) -> Result<()> {
             write_tensors(&tmp.join(files::EMA), ema)?;
         }
         let norm = serde_json::to_string_pretty(data.normalizers)
-            .map_err(|e| VadfError::invalid("normalizer.json", e.to_string()))?;
+            .map_err(|e| RuntimeError::invalid("normalizer.json", e.to_string()))?;
         write_text(&tmp.join(files::NORMALIZER), &norm)?;
         write_text(&tmp.join(files::CONFIG), data.config)?;
         if let Some((state, tensors)) = &data.trainer {
             let js = serde_json::to_string_pretty(state)
-                .map_err(|e| VadfError::invalid("trainer_state.json", e.to_string()))?;
+                .map_err(|e| RuntimeError::invalid("trainer_state.json", e.to_string()))?;
             write_text(&tmp.join(files::TRAINER_JSON), &js)?;
             write_tensors(&tmp.join(files::TRAINER_TENSORS), tensors)?;
         }
@@ -195,7 +198,7 @@ pub fn write_checkpoint(dir: &Path, data: &CheckpointData) -> Result<()> {
 fn need(dir: &Path, file: &str) -> Result<PathBuf> {
     let p = dir.join(file);
     if !p.is_file() {
-        return Err(VadfError::invalid(
+        return Err(RuntimeError::invalid(
             "checkpoint",
             format!(
                 "{} is missing; {} is not a complete vadf checkpoint directory",
@@ -210,7 +213,7 @@ fn need(dir: &Path, file: &str) -> Result<PathBuf> {
 /// Reads a safetensors file as named tensors.
 pub fn read_tensors(path: &Path) -> Result<Vec<(String, Tensor)>> {
     Tensor::read_safetensors(path).map_err(|e| {
-        VadfError::invalid(
+        RuntimeError::invalid(
             path.display().to_string(),
             format!("not a readable safetensors file (corrupt or truncated?): {e}"),
         )
@@ -224,7 +227,7 @@ pub fn load_strict(vs: &mut VarStore, tensors: &[(String, Tensor)], file: &str) 
     let vars = sorted_vars(vs);
     for (name, var) in &vars {
         let t = src.get(name.as_str()).ok_or_else(|| {
-            VadfError::invalid(
+            RuntimeError::invalid(
                 file,
                 format!(
                     "tensor `{name}` (shape {:?}) of the model is missing; \
@@ -234,7 +237,7 @@ pub fn load_strict(vs: &mut VarStore, tensors: &[(String, Tensor)], file: &str) 
             )
         })?;
         if t.size() != var.size() {
-            return Err(VadfError::shape(
+            return Err(RuntimeError::shape(
                 format!("{file}: `{name}`"),
                 format!("{:?} (the model's)", var.size()),
                 format!("{:?} (the checkpoint's)", t.size()),
@@ -249,7 +252,7 @@ pub fn load_strict(vs: &mut VarStore, tensors: &[(String, Tensor)], file: &str) 
         .collect();
     if !extra.is_empty() {
         extra.sort_unstable();
-        return Err(VadfError::invalid(
+        return Err(RuntimeError::invalid(
             file,
             format!(
                 "tensor `{}` is not a variable of the model ({} unexpected in all); \
@@ -275,7 +278,7 @@ pub fn load_weights(dir: &Path, vs: &mut VarStore, which: Weights) -> Result<()>
         Weights::Ema => {
             let p = dir.join(files::EMA);
             if !p.is_file() {
-                return Err(VadfError::invalid(
+                return Err(RuntimeError::invalid(
                     "checkpoint",
                     format!(
                         "{} is missing (trained without EMA?); load the model weights instead",
@@ -296,13 +299,13 @@ pub fn read_normalizers(dir: &Path) -> Result<Normalizers> {
     let p = need(dir, files::NORMALIZER)?;
     let s = fs::read_to_string(&p).map_err(io(&p))?;
     let n: Normalizers = serde_json::from_str(&s)
-        .map_err(|e| VadfError::invalid(p.display().to_string(), e.to_string()))?;
+        .map_err(|e| RuntimeError::invalid(p.display().to_string(), e.to_string()))?;
     for (what, norm, dim) in [
         ("obs", &n.obs, n.dims.state_dim),
         ("action", &n.action, n.dims.action_dim),
     ] {
         if norm.dim() != dim || norm.offset.len() != dim {
-            return Err(VadfError::shape(
+            return Err(RuntimeError::shape(
                 format!("{}: {what} normaliser", p.display()),
                 format!("{dim} dimensions (dims)"),
                 format!(
@@ -327,7 +330,7 @@ pub fn read_trainer_state(dir: &Path) -> Result<(TrainerState, Vec<(String, Tens
     let p = need(dir, files::TRAINER_JSON)?;
     let s = fs::read_to_string(&p).map_err(io(&p))?;
     let st: TrainerState = serde_json::from_str(&s)
-        .map_err(|e| VadfError::invalid(p.display().to_string(), e.to_string()))?;
+        .map_err(|e| RuntimeError::invalid(p.display().to_string(), e.to_string()))?;
     let t = read_tensors(&need(dir, files::TRAINER_TENSORS)?)?;
     Ok((st, t))
 }

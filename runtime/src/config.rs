@@ -4,7 +4,9 @@
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
-use vadf_api::{BuildContext, PluginKind, PolicyDims, Registry, Result, VadfError};
+use vadf_api::{BuildContext, PluginKind, PolicyDims, Registry};
+
+use crate::error::{Result, RuntimeError};
 
 /// The top level of a run config. Component tables stay raw TOML until the
 /// registry resolves their `kind`.
@@ -91,13 +93,13 @@ pub struct Composition {
 impl Composition {
     /// Reads, parses and loads the plugin libraries of a config file.
     pub fn load(file: &Path) -> Result<Self> {
-        let source = std::fs::read_to_string(file).map_err(|e| VadfError::io(file, e))?;
+        let source = std::fs::read_to_string(file).map_err(|e| RuntimeError::io(file, e))?;
         Self::from_str(file, &source)
     }
 
     /// Parses a config given as text (`file` is used for messages and relative paths).
     pub fn from_str(file: &Path, source: &str) -> Result<Self> {
-        let cfg_err = |key: String, message: String| VadfError::Config {
+        let cfg_err = |key: String, message: String| RuntimeError::Config {
             file: file.to_path_buf(),
             key,
             message,
@@ -162,7 +164,7 @@ impl Composition {
 
     /// The torch device the config names.
     pub fn device(&self) -> Result<tch::Device> {
-        parse_device(&self.config.device).ok_or_else(|| VadfError::Config {
+        parse_device(&self.config.device).ok_or_else(|| RuntimeError::Config {
             file: self.file.clone(),
             key: "device".into(),
             message: format!(
@@ -194,56 +196,33 @@ impl Composition {
 
     /// The component table at `key`, or an error saying it is required.
     pub fn require(&self, key: &str, what: &str) -> Result<&toml::Table> {
-        self.table(key).ok_or_else(|| VadfError::Config {
+        self.table(key).ok_or_else(|| RuntimeError::Config {
             file: self.file.clone(),
             key: key.into(),
             message: format!("missing; {what} needs a `[{key}]` table with `kind = \"...\"`"),
         })
     }
 
-    /// Checks every component table present (kinds resolve, parameters parse,
-    /// ranges hold) without building anything heavy.
-    pub fn validate(&self) -> Result<Vec<String>> {
-        let mut checked = Vec::new();
-        if let Some(train) = &self.config.train {
-            for (k, v) in train {
-                if matches!(k.as_str(), "timestep_sampler" | "episode_sampler") && !v.is_table() {
-                    return Err(VadfError::Config {
+    /// The options table at `key` parsed as `T` (its defaults when absent);
+    /// errors name the file and the key path.
+    pub fn section<T: serde::de::DeserializeOwned + Default>(&self, key: &str) -> Result<T> {
+        match self.table(key) {
+            None => Ok(T::default()),
+            Some(t) => {
+                serde_path_to_error::deserialize(toml::Value::Table(t.clone())).map_err(|e| {
+                    RuntimeError::Config {
                         file: self.file.clone(),
-                        key: format!("train.{k}"),
-                        message: format!(
-                            "expected a table with `kind = \"...\"`, found {}",
-                            v.type_str()
-                        ),
-                    });
-                }
+                        key: format!("{key}.{}", e.path()),
+                        message: e.into_inner().to_string(),
+                    }
+                })
             }
         }
-        for (key, kind) in COMPONENTS {
-            if let Some(table) = self.table(key) {
-                let ctx = self.context(key)?;
-                if kind == PluginKind::Scheduler {
-                    check_action_steps(&ctx, table, "")?;
-                }
-                self.registry.validate(&ctx, kind, table)?;
-                checked.push(format!("{key}: {} `{}`", kind, ctx.kind_of(table)?));
-            }
-        }
-        if self.config.train.is_some() {
-            crate::run::train_options(self)?;
-            checked.push("train: options".into());
-        }
-        if self.config.eval.is_some() {
-            crate::run::eval_options(self)?;
-            checked.push("eval: options and variants".into());
-        }
-        self.device()?;
-        Ok(checked)
     }
 
     fn check_policy(&self) -> Result<()> {
         let p = &self.config.policy;
-        let err = |key: &str, message: String| VadfError::Config {
+        let err = |key: &str, message: String| RuntimeError::Config {
             file: self.file.clone(),
             key: format!("policy.{key}"),
             message,
@@ -311,7 +290,8 @@ pub fn check_action_steps(ctx: &BuildContext, table: &toml::Table, prefix: &str)
                             "{bad} is out of range; valid: 1 ..= horizon - n_obs_steps + 1 = {max} (policy.horizon {}, policy.n_obs_steps {})",
                             ctx.policy.horizon, ctx.policy.n_obs_steps
                         ),
-                    ));
+                    )
+                    .into());
                 }
             }
             _ => {}

@@ -1,7 +1,8 @@
 //! Exponential moving average of the weights, as Diffusion Policy's `EMAModel`.
 use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Tensor};
-use vadf_api::{Result, VadfError};
+
+use crate::error::{Result, RuntimeError};
 
 /// EMA settings (`[train.ema]`); defaults are Diffusion Policy's.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -90,7 +91,7 @@ impl Ema {
         tch::no_grad(|| -> Result<()> {
             for ((name, ema), &tr) in self.names.iter().zip(&mut self.shadow).zip(&self.trainable) {
                 let p = vars.get(name).ok_or_else(|| {
-                    VadfError::invalid("EMA", format!("the model lost variable `{name}`"))
+                    RuntimeError::invalid("EMA", format!("the model lost variable `{name}`"))
                 })?;
                 if tr {
                     let _ = ema.f_mul_scalar_(decay)?;
@@ -122,13 +123,13 @@ impl Ema {
                 .find(|(n, _)| n == name)
                 .map(|(_, t)| t)
                 .ok_or_else(|| {
-                    VadfError::invalid(
+                    RuntimeError::invalid(
                         "ema.safetensors",
                         format!("tensor `{name}` is missing; the checkpoint is of another model"),
                     )
                 })?;
             if t.size() != ema.size() {
-                return Err(VadfError::shape(
+                return Err(RuntimeError::shape(
                     format!("ema.safetensors: `{name}`"),
                     format!("{:?} (the model's)", ema.size()),
                     format!("{:?}", t.size()),

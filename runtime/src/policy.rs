@@ -4,14 +4,13 @@ use std::path::Path;
 
 use tch::{Device, Kind, Tensor};
 use vadf_api::rng::{seeded, Rng};
-use vadf_api::{
-    ActionChunk, Budget, Denoiser, NoiseScheduler, ObsBatch, Observation, PolicyDims, Result,
-    VadfError,
-};
+use vadf_api::{ActionChunk, Budget, Denoiser, NoiseScheduler, ObsBatch, Observation, PolicyDims};
 
 use crate::checkpoint::{self, Normalizers, Weights};
+use crate::error::{Result, RuntimeError};
+use crate::observation::{ObsBatchBuilder, ObsStep};
+use crate::rng::randn;
 use crate::rollout::ChunkPolicy;
-use crate::trainer::randn;
 
 /// A diffusion policy ready for inference.
 pub struct Policy {
@@ -61,7 +60,7 @@ impl Policy {
         let normalizers = checkpoint::read_normalizers(dir)?;
         if let Some(d) = dims {
             if *d != normalizers.dims {
-                return Err(VadfError::invalid(
+                return Err(RuntimeError::invalid(
                     "policy",
                     format!(
                         "{}: the checkpoint was trained with dims {:?}, the config has {:?}",
@@ -112,98 +111,26 @@ impl Policy {
         let d = self.dims();
         let no = d.n_obs_steps;
         if history.is_empty() {
-            return Err(VadfError::invalid(
+            return Err(RuntimeError::invalid(
                 "observation history",
                 "empty; give at least one observation",
             ));
         }
-        let mut window: Vec<&Observation> = history.iter().rev().take(no).collect();
-        window.reverse();
-        while window.len() < no {
-            window.insert(0, window[0]);
+        let recent = &history[history.len().saturating_sub(no)..];
+        let pad = no - recent.len();
+        let mut obs = ObsBatchBuilder::new(d, 1);
+        for (i, o) in std::iter::repeat_n(&recent[0], pad)
+            .chain(recent)
+            .enumerate()
+        {
+            let step = ObsStep {
+                state: &o.state,
+                image: o.image.as_ref(),
+                points: o.points.as_ref(),
+            };
+            obs.push(&|| format!("observation {i}"), step)?;
         }
-        let mut state = Vec::with_capacity(no * d.state_dim);
-        for (i, o) in window.iter().enumerate() {
-            if o.state.len() != d.state_dim {
-                return Err(VadfError::shape(
-                    format!("observation {i} state"),
-                    format!("[{}]", d.state_dim),
-                    format!("[{}]", o.state.len()),
-                ));
-            }
-            if let Some(j) = o.state.iter().position(|v| !v.is_finite()) {
-                return Err(VadfError::invalid(
-                    "observation",
-                    format!("state[{j}] of observation {i} is {}", o.state[j]),
-                ));
-            }
-            state.extend_from_slice(&o.state);
-        }
-        self.normalizers.obs.normalize(&mut state);
-        let state = Tensor::from_slice(&state)
-            .view([1, no as i64, d.state_dim as i64])
-            .to_device(self.device);
-        let image = match d.image_size {
-            Some([h, w]) => {
-                let mut px = Vec::with_capacity(no * 3 * (h * w) as usize);
-                for (i, o) in window.iter().enumerate() {
-                    let f = o.image.as_ref().ok_or_else(|| {
-                        VadfError::invalid(
-                            "observation",
-                            format!("observation {i} has no image; the policy uses images"),
-                        )
-                    })?;
-                    if f.height != h || f.width != w {
-                        return Err(VadfError::shape(
-                            format!("observation {i} image"),
-                            format!("{h}x{w}"),
-                            format!("{}x{}", f.height, f.width),
-                        ));
-                    }
-                    for c in 0..3 {
-                        px.extend(f.data.iter().skip(c).step_by(3).map(|&v| v as f32 / 255.0));
-                    }
-                }
-                Some(
-                    Tensor::from_slice(&px)
-                        .view([1, no as i64, 3, h as i64, w as i64])
-                        .to_device(self.device),
-                )
-            }
-            None => None,
-        };
-        let points = match d.n_points {
-            Some(n) => {
-                let mut v: Vec<f32> = Vec::with_capacity(no * n * 3);
-                for (i, o) in window.iter().enumerate() {
-                    let c = o.points.as_ref().ok_or_else(|| {
-                        VadfError::invalid(
-                            "observation",
-                            format!("observation {i} has no point cloud; the policy uses points"),
-                        )
-                    })?;
-                    if c.points.len() != n {
-                        return Err(VadfError::shape(
-                            format!("observation {i} point cloud"),
-                            format!("{n} points"),
-                            format!("{} points", c.points.len()),
-                        ));
-                    }
-                    v.extend(c.points.iter().flatten());
-                }
-                Some(
-                    Tensor::from_slice(&v)
-                        .view([1, no as i64, n as i64, 3])
-                        .to_device(self.device),
-                )
-            }
-            None => None,
-        };
-        Ok(ObsBatch {
-            state,
-            image,
-            points,
-        })
+        obs.finish(&self.normalizers.obs, self.device)
     }
 
     /// One action chunk (`horizon` rows, robot units): normalise the
@@ -218,7 +145,7 @@ impl Policy {
     ) -> Result<ActionChunk> {
         let d = self.dims().clone();
         if budget.n_action_steps == 0 || budget.n_action_steps > d.max_action_steps() {
-            return Err(VadfError::invalid(
+            return Err(RuntimeError::invalid(
                 "budget",
                 format!(
                     "n_action_steps {} is out of range; valid: 1 ..= horizon - n_obs_steps + 1 = {}",
@@ -250,7 +177,7 @@ impl Policy {
         let mut v: Vec<f32> =
             Vec::<f32>::try_from(&out.to_device(Device::Cpu).to_kind(Kind::Float).view([-1]))?;
         if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-            return Err(VadfError::invalid(
+            return Err(RuntimeError::invalid(
                 "action chunk",
                 format!("the reverse process produced {} at element {i}", v[i]),
             ));

@@ -10,7 +10,9 @@ use std::collections::VecDeque;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
-use vadf_api::{ActionChunk, Budget, Observation, Result, RobotIo, Scheduler, VadfError};
+use vadf_api::{ActionChunk, Budget, Observation, RobotIo, Scheduler};
+
+use crate::error::{Result, RuntimeError};
 
 /// Anything that turns an observation window into an action chunk.
 pub trait ChunkPolicy {
@@ -87,7 +89,7 @@ pub fn run_episode(
     let stopped = robot.safe_stop();
     match (result, stopped) {
         (Ok(r), Ok(())) => Ok(r),
-        (Ok(_), Err(e)) => Err(e),
+        (Ok(_), Err(e)) => Err(e.into()),
         (Err(e), Ok(())) => Err(e),
         (Err(e), Err(stop)) => {
             tracing::error!(error = %stop, "safe stop failed after an episode error");
@@ -131,7 +133,7 @@ fn episode_inner(
         let latency_ms = t0.elapsed().as_secs_f64() * 1e3;
         let start = n_obs - 1;
         if budget.n_action_steps == 0 || start + budget.n_action_steps > chunk.actions.len() {
-            return Err(VadfError::invalid(
+            return Err(RuntimeError::invalid(
                 "budget",
                 format!(
                     "n_action_steps {} does not fit a chunk of {} actions from index {start}",

@@ -11,7 +11,7 @@
 //! Every seed trains both arms with that seed as the run seed (model init,
 //! train/validation split, batches, noise); the dataset is the config's
 //! (give the dataset a fixed `seed` so every run sees the same demos). The
-//! validation loss is the trainer's [`crate::trainer::Trainer::validate`]:
+//! validation loss is the trainer's [`vadf_runtime::trainer::Trainer::validate`]:
 //! the unweighted ε/x₀ MSE on the held-out episodes with uniform timesteps
 //! and noise drawn from a stream seeded by the run seed alone, so both arms
 //! of a seed are scored on the same windows, timesteps and noise; no ALN
@@ -37,8 +37,10 @@ use serde::{Deserialize, Serialize};
 use vadf_api::rng::Rng;
 use vadf_api::{ComponentState, EpisodeSampler, Result, TimestepSampler, TrainProgress, VadfError};
 
-use crate::trainer::{self, RunSpec, TrainSummary};
-use crate::Composition;
+use vadf_runtime::trainer::{self, RunSpec, TrainSummary};
+use vadf_runtime::Composition;
+
+use super::stats::{median, MeanStd};
 
 /// The overhead `vadf bench aln` is held to (issue #5): ALN's step time at
 /// most 3 % above uniform's.
@@ -67,41 +69,9 @@ pub struct AlnBenchOptions {
     pub verbose: bool,
 }
 
-/// Mean, sample standard deviation (n − 1; 0 for a single value) and count.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Stat {
-    /// Mean.
-    pub mean: f64,
-    /// Sample standard deviation (0 when n = 1).
-    pub std: f64,
-    /// How many values.
-    pub n: usize,
-}
-
-impl Stat {
-    /// Of `xs`; `None` when empty.
-    pub fn of(xs: &[f64]) -> Option<Stat> {
-        let n = xs.len();
-        if n == 0 {
-            return None;
-        }
-        let mean = xs.iter().sum::<f64>() / n as f64;
-        let std = if n < 2 {
-            0.0
-        } else {
-            (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt()
-        };
-        Some(Stat { mean, std, n })
-    }
-
-    /// `mean ± std` with `digits` decimals.
-    pub fn show(&self, digits: usize) -> String {
-        format!("{:.d$} ± {:.d$}", self.mean, self.std, d = digits)
-    }
-}
-
-fn show_opt(s: &Option<Stat>, digits: usize) -> String {
-    s.map(|s| s.show(digits)).unwrap_or_else(|| "–".into())
+fn show_opt(s: &Option<MeanStd>, digits: usize) -> String {
+    s.map(|s| format!("{s:.digits$}"))
+        .unwrap_or_else(|| "–".into())
 }
 
 /// The first validation step whose loss is at or below `target`.
@@ -110,16 +80,6 @@ pub fn steps_to_target(val_losses: &[(usize, f64)], target: f64) -> Option<usize
         .iter()
         .find(|(_, l)| *l <= target)
         .map(|&(s, _)| s)
-}
-
-/// Median of `xs` (upper median for an even count); `NaN` when empty.
-pub fn median(xs: &[f64]) -> f64 {
-    if xs.is_empty() {
-        return f64::NAN;
-    }
-    let mut v = xs.to_vec();
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
 }
 
 /// Per-step times recorded by [`TimedTimesteps`] / [`TimedEpisodes`].
@@ -256,27 +216,27 @@ pub struct ArmResult {
     /// One per seed, in seed order.
     pub runs: Vec<RunResult>,
     /// Final validation loss over seeds.
-    pub final_val: Option<Stat>,
+    pub final_val: Option<MeanStd>,
     /// Steps to the target over the seeds that reached it.
-    pub steps_to_target: Option<Stat>,
+    pub steps_to_target: Option<MeanStd>,
     /// Seeds that reached the target.
     pub reached: usize,
     /// Median step time over seeds, ms.
-    pub step_ms: Option<Stat>,
+    pub step_ms: Option<MeanStd>,
     /// Median sampler time over seeds, ms.
-    pub sampler_ms: Option<Stat>,
+    pub sampler_ms: Option<MeanStd>,
 }
 
 /// ALN's per-step cost relative to uniform.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Overhead {
     /// Per seed pair: median step(aln) / median step(uniform) − 1.
-    pub step_ratio: Option<Stat>,
+    pub step_ratio: Option<MeanStd>,
     /// (mean sampler time(aln) − mean sampler time(uniform)) / median step(uniform),
     /// per seed pair.
-    pub sampler_direct: Option<Stat>,
+    pub sampler_direct: Option<MeanStd>,
     /// Share of ALN's step spent in its samplers (mean sampler / median step), per seed.
-    pub aln_sampler_share: Option<Stat>,
+    pub aln_sampler_share: Option<MeanStd>,
     /// The target ([`OVERHEAD_TARGET`]).
     pub target: f64,
 }
@@ -303,9 +263,9 @@ pub struct AlnBenchReport {
     /// `uniform` then `aln`.
     pub arms: Vec<ArmResult>,
     /// Per seed: final val(aln) − final val(uniform).
-    pub paired_final_val_diff: Option<Stat>,
+    pub paired_final_val_diff: Option<MeanStd>,
     /// Per seed (both reached): steps(aln) − steps(uniform).
-    pub paired_steps_diff: Option<Stat>,
+    pub paired_steps_diff: Option<MeanStd>,
     /// ALN's per-step overhead.
     pub overhead: Overhead,
     /// Mean validation curve per arm: `(step, mean, std)`.
@@ -389,7 +349,7 @@ fn train_run(
     comp: &Composition,
     dir: &Path,
 ) -> Result<(TrainSummary, StepProbe, f64, std::time::Duration)> {
-    let (mut parts, opts) = crate::run::train_parts(comp)?;
+    let (mut parts, opts) = vadf_runtime::train::train_parts(comp)?;
     let probe: Probe = Arc::default();
     parts.timestep_sampler = Box::new(TimedTimesteps {
         inner: parts.timestep_sampler,
@@ -402,7 +362,7 @@ fn train_run(
     let _ = std::fs::remove_dir_all(dir);
     let run = RunSpec {
         run_dir: dir.to_path_buf(),
-        config_toml: crate::run::resolved_config(comp)?,
+        config_toml: vadf_runtime::train::resolved_config(comp)?,
         resume: None,
     };
     let t0 = Instant::now();
@@ -446,7 +406,7 @@ pub fn bench_aln(opts: &AlnBenchOptions) -> Result<AlnBenchReport> {
         let (text, _) = arm_source(&base.source, arm, first_seed, opts.steps)?;
         let c = Composition::from_str(&base.file, &text)?;
         c.validate()?;
-        train_opts = Some(crate::run::train_options(&c)?);
+        train_opts = Some(vadf_runtime::train::train_options(&c)?);
     }
     let train_opts = train_opts.ok_or_else(|| VadfError::invalid("train", "no options"))?;
     if train_opts.val_ratio <= 0.0 {
@@ -527,7 +487,7 @@ pub fn bench_aln(opts: &AlnBenchOptions) -> Result<AlnBenchReport> {
 /// steps to it, final losses, paired differences, overhead, mean curves.
 pub fn summarise(
     config: &Path,
-    train: &crate::trainer::TrainOptions,
+    train: &vadf_runtime::trainer::TrainOptions,
     seeds: Vec<u64>,
     threads: i32,
     target: Option<f64>,
@@ -543,7 +503,7 @@ pub fn summarise(
     let (target_loss, target_rule) = match target {
         Some(t) => (t, "given (--target-loss)".to_string()),
         None => {
-            let m = Stat::of(&finals(&runs[0]))
+            let m = MeanStd::nonempty(&finals(&runs[0]))
                 .map(|s| s.mean)
                 .unwrap_or(f64::NAN);
             (
@@ -570,11 +530,15 @@ pub fn summarise(
             ArmResult {
                 name: name.into(),
                 samplers: k,
-                final_val: Stat::of(&finals(rs)),
-                steps_to_target: Stat::of(&reached),
+                final_val: MeanStd::nonempty(&finals(rs)),
+                steps_to_target: MeanStd::nonempty(&reached),
                 reached: reached.len(),
-                step_ms: Stat::of(&rs.iter().map(|r| r.median_step_ms).collect::<Vec<_>>()),
-                sampler_ms: Stat::of(&rs.iter().map(|r| r.mean_sampler_ms).collect::<Vec<_>>()),
+                step_ms: MeanStd::nonempty(
+                    &rs.iter().map(|r| r.median_step_ms).collect::<Vec<_>>(),
+                ),
+                sampler_ms: MeanStd::nonempty(
+                    &rs.iter().map(|r| r.mean_sampler_ms).collect::<Vec<_>>(),
+                ),
                 runs: rs.clone(),
             }
         })
@@ -589,7 +553,7 @@ pub fn summarise(
             .filter_map(|(u, a)| f(u, a))
             .filter(|x| x.is_finite())
             .collect();
-        Stat::of(&v)
+        MeanStd::nonempty(&v)
     };
     let paired_final_val_diff = diff(&|u, a| Some(a.final_val_loss - u.final_val_loss));
     let paired_steps_diff = diff(&|u, a| match (u.steps_to_target, a.steps_to_target) {
@@ -601,7 +565,7 @@ pub fn summarise(
         sampler_direct: diff(&|u, a| {
             Some((a.mean_sampler_ms - u.mean_sampler_ms) / u.median_step_ms)
         }),
-        aln_sampler_share: Stat::of(
+        aln_sampler_share: MeanStd::nonempty(
             &runs[1]
                 .iter()
                 .map(|a| a.mean_sampler_ms / a.median_step_ms)
@@ -647,7 +611,7 @@ pub fn mean_curve(runs: &[RunResult]) -> Vec<(usize, f64, f64)> {
                 .filter_map(|r| r.val_losses.iter().find(|p| p.0 == step).map(|p| p.1))
                 .collect();
             (v.len() == runs.len())
-                .then(|| Stat::of(&v))
+                .then(|| MeanStd::nonempty(&v))
                 .flatten()
                 .map(|s| (step, s.mean, s.std))
         })
@@ -684,7 +648,7 @@ impl AlnBenchReport {
 
     /// The lines under the table: target, paired differences, overhead.
     pub fn notes(&self) -> String {
-        let pct = |s: &Option<Stat>| {
+        let pct = |s: &Option<MeanStd>| {
             s.map(|s| format!("{:+.2} % ± {:.2} %", 100.0 * s.mean, 100.0 * s.std))
                 .unwrap_or_else(|| "–".into())
         };
@@ -861,19 +825,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn stat_is_mean_and_sample_std() {
-        let s = Stat::of(&[1.0, 2.0, 3.0, 4.0]).unwrap();
-        assert!((s.mean - 2.5).abs() < 1e-12);
-        // sample variance: (2.25 + 0.25 + 0.25 + 2.25) / 3 = 5/3
-        assert!((s.std - (5.0f64 / 3.0).sqrt()).abs() < 1e-12);
-        assert_eq!(s.n, 4);
-        let one = Stat::of(&[7.0]).unwrap();
-        assert_eq!((one.mean, one.std, one.n), (7.0, 0.0, 1));
-        assert!(Stat::of(&[]).is_none());
-        assert_eq!(s.show(2), "2.50 ± 1.29");
-    }
-
-    #[test]
     fn steps_to_target_is_the_first_crossing() {
         let v = [(50, 0.9), (100, 0.5), (150, 0.6), (200, 0.4)];
         assert_eq!(steps_to_target(&v, 0.55), Some(100));
@@ -882,13 +833,6 @@ mod tests {
         assert_eq!(steps_to_target(&v, 0.1), None);
         assert_eq!(steps_to_target(&v, 1.0), Some(50));
         assert_eq!(steps_to_target(&[], 1.0), None);
-    }
-
-    #[test]
-    fn median_takes_the_middle() {
-        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
-        assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 3.0);
-        assert!(median(&[]).is_nan());
     }
 
     fn run(seed: u64, vals: &[(usize, f64)], step_ms: f64, sampler_ms: f64) -> RunResult {
@@ -927,7 +871,7 @@ mod tests {
             run(0, &[(10, 0.6), (20, 0.4)], 102.0, 1.1),
             run(1, &[(10, 0.9), (20, 0.8)], 110.0, 2.1),
         ];
-        let opts = crate::trainer::TrainOptions {
+        let opts = vadf_runtime::trainer::TrainOptions {
             steps: 20,
             val_every: 10,
             ..Default::default()

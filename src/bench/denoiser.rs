@@ -1,26 +1,13 @@
-//! `vadf bench`: timings measured side by side in one run, reported as ratios.
-use std::time::Instant;
+//! `vadf bench denoiser`: forward and chunk latency of a backbone, against
+//! PyTorch eager on the same weights, measured side by side in one run.
 
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 use vadf_api::{Denoiser, NoiseScheduler, ObsBatch, Result};
 
-use crate::Composition;
+use vadf_runtime::Composition;
 
-/// Median wall time of `f` over `iters` runs after `warmup` runs, milliseconds.
-pub fn median_ms(warmup: usize, iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
-    for _ in 0..warmup {
-        f()?;
-    }
-    let mut times = Vec::with_capacity(iters);
-    for _ in 0..iters.max(1) {
-        let t0 = Instant::now();
-        f()?;
-        times.push(t0.elapsed().as_secs_f64() * 1e3);
-    }
-    times.sort_by(|a, b| a.total_cmp(b));
-    Ok(times[times.len() / 2])
-}
+use super::stats::median_ms;
 
 /// One timed case of the denoiser benchmark.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -173,14 +160,15 @@ pub const FORWARD_BATCHES: [i64; 2] = [1, 56];
 
 /// Times the config's backbone (forward at batch 1 and 56, a DDPM-100 and a
 /// DDIM-10 chunk at batch 1) and, for `dp-unet`, PyTorch eager on the same
-/// weights through `python3 script` (see `tools/bench_torch_denoiser.py`).
+/// weights through `python3 script` (default: the built-in copy of
+/// `tools/bench_torch_denoiser.py`).
 /// A missing python, torch or script only skips the comparison (the reason
 /// is in [`DenoiserBench::torch`]).
 pub fn bench_denoiser(
     comp: &Composition,
     iters: BenchIters,
     python: &std::path::Path,
-    script: &std::path::Path,
+    script: Option<&std::path::Path>,
 ) -> Result<DenoiserBench> {
     let table = comp.require("backbone", "`vadf bench denoiser`")?;
     let ctx = comp.context("backbone")?;
@@ -247,10 +235,10 @@ fn torch_side_times(
     iters: BenchIters,
     threads: i32,
     python: &std::path::Path,
-    script: &std::path::Path,
+    script: Option<&std::path::Path>,
 ) -> std::result::Result<TorchTimes, String> {
-    if !script.is_file() {
-        return Err(format!("{} not found", script.display()));
+    if let Some(s) = script.filter(|s| !s.is_file()) {
+        return Err(format!("{} not found", s.display()));
     }
     let p = &comp.config.policy;
     let bb = comp.config.backbone.clone().unwrap_or_default();
@@ -261,6 +249,11 @@ fn torch_side_times(
     let bbc: vadf_dp_unet::DpUnetConfig =
         serde_json::from_value(bbj).map_err(|e| format!("[backbone]: {e}"))?;
     let dir = tempfile_dir().map_err(|e| format!("temp dir: {e}"))?;
+    let script = match script {
+        Some(s) => s.to_path_buf(),
+        None => write_torch_scripts(&dir).map_err(|e| format!("writing the PyTorch side: {e}"))?,
+    };
+    let script = script.as_path();
     let weights = dir.join("weights.safetensors");
     let mut vars: Vec<(String, Tensor)> = denoiser.var_store().variables().into_iter().collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
@@ -325,6 +318,19 @@ fn torch_side_times(
         v["schedulers"].as_str().unwrap_or("?")
     );
     Ok((about, ms))
+}
+
+/// The PyTorch side, built in so an installed `vadf` needs no source tree.
+const TORCH_SCRIPT: &str = include_str!("../../tools/bench_torch_denoiser.py");
+/// The transcription of DP's `ConditionalUnet1D` the PyTorch side imports.
+const DP_REFERENCE: &str = include_str!("../../tools/dp_reference.py");
+
+/// Writes the built-in PyTorch side into `dir`; returns the script to run.
+fn write_torch_scripts(dir: &std::path::Path) -> std::io::Result<std::path::PathBuf> {
+    std::fs::write(dir.join("dp_reference.py"), DP_REFERENCE)?;
+    let script = dir.join("bench_torch_denoiser.py");
+    std::fs::write(&script, TORCH_SCRIPT)?;
+    Ok(script)
 }
 
 fn tempfile_dir() -> std::io::Result<std::path::PathBuf> {

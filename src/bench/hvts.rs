@@ -1,14 +1,14 @@
 //! `vadf bench hvts`: fixed vs HVTS schedules with DDPM and DDIM on the same
-//! seeds, against the paper's latency table (REFERENCE.md: DDPM+VADF 1.35×,
-//! DDIM+VADF 2.46×, both vs fixed DDPM), at a success rate no lower than the
-//! fixed schedule's with the same noise scheduler.
+//! seeds, against the paper's latency table (benches/README.md, "Reference
+//! figures": DDPM+VADF 1.35×, DDIM+VADF 2.46×, both vs fixed DDPM), at a
+//! success rate no lower than the fixed schedule's with the same noise scheduler.
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use vadf_api::{Result, VadfError};
 
 use crate::report::{self, ReportRow};
-use crate::Composition;
+use vadf_runtime::Composition;
 
 /// The paper's speedup of DDPM + VADF over fixed DDPM (Push-T latency table).
 pub const PAPER_DDPM_SPEEDUP: f64 = 1.35;
@@ -81,9 +81,8 @@ impl HvtsBench {
     }
 }
 
-fn kind_of(t: Option<&toml::Table>, fallback: Option<&toml::Table>) -> String {
-    t.or(fallback)
-        .and_then(|t| t.get("kind"))
+fn kind_of(t: &toml::Table) -> String {
+    t.get("kind")
         .and_then(|k| k.as_str())
         .unwrap_or("?")
         .to_string()
@@ -93,18 +92,15 @@ fn kind_of(t: Option<&toml::Table>, fallback: Option<&toml::Table>) -> String {
 /// fixed DDPM, and every HVTS variant has a fixed one with the same noise
 /// scheduler. Returns `(label, noise kind, scheduler kind)` per variant.
 pub fn variant_kinds(comp: &Composition) -> Result<Vec<(String, String, String)>> {
-    let opts = crate::run::eval_options(comp)?;
-    let kinds: Vec<(String, String, String)> = opts
-        .variants
-        .iter()
-        .map(|v| {
-            (
-                v.label.clone(),
-                kind_of(v.noise.as_ref(), comp.table("noise")),
-                kind_of(v.scheduler.as_ref(), comp.table("scheduler")),
-            )
-        })
-        .collect();
+    let opts = vadf_runtime::eval::eval_options(comp)?;
+    let kinds: Vec<(String, String, String)> = if opts.variants.is_empty() {
+        Vec::new()
+    } else {
+        vadf_runtime::eval::resolve(comp, &opts)?
+            .into_iter()
+            .map(|v| (v.label, kind_of(&v.noise), kind_of(&v.scheduler)))
+            .collect()
+    };
     let bad = |message: String| VadfError::Config {
         file: comp.file.clone(),
         key: "eval.variants".into(),
@@ -200,7 +196,7 @@ pub fn bench_hvts(
     comp.validate()?;
     let kinds = variant_kinds(&comp)?;
     let eval = report::evaluate_checkpoints(&comp, &[checkpoint.to_path_buf()], out)?;
-    let opts = crate::run::eval_options(&comp)?;
+    let opts = vadf_runtime::eval::eval_options(&comp)?;
     let bench = HvtsBench {
         checkpoint: checkpoint.to_path_buf(),
         episodes,
@@ -220,7 +216,7 @@ pub fn bench_hvts(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::MeanStd;
+    use vadf_runtime::eval::MeanStd;
 
     fn row(label: &str, success: f64, speedup: f64) -> ReportRow {
         let m = |x: f64| MeanStd::of(&[x]);

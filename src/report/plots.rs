@@ -1,15 +1,15 @@
-//! Training plots (SVG, no system fonts needed): loss curves, π(k) over
-//! training as a heat map, loss per timestep bucket, trajectory weights.
+//! Plots (SVG, no system fonts needed): of training (loss curves, π(k) over
+//! training as a heat map, loss per timestep bucket, trajectory weights) and
+//! of evaluation (success vs latency, a stage timeline).
 use std::path::{Path, PathBuf};
 
 use plotters::prelude::*;
 use vadf_api::{Result, VadfError};
+use vadf_runtime::rollout::EpisodeRecord;
+use vadf_runtime::trainer::TrainSummary;
 
-use crate::trainer::TrainSummary;
-
-fn perr<E: std::fmt::Display>(path: &Path) -> impl Fn(E) -> VadfError + '_ {
-    move |e| VadfError::invalid(format!("plot {}", path.display()), e.to_string())
-}
+use super::tables::ReportRow;
+use super::write::perr;
 
 /// Writes `loss.svg`, `pi_heatmap.svg`, `loss_per_timestep.svg` and
 /// `trajectory_weights.svg` into `dir` (each only when it has data); returns
@@ -247,6 +247,129 @@ fn bar_plot(
                 RGBColor(70, 110, 180).filled(),
             )
         }))
+        .map_err(&e)?;
+    root.present().map_err(&e)?;
+    Ok(())
+}
+
+/// Success rate against policy time per episode, one point per variant.
+pub(crate) fn success_vs_latency(path: &Path, rows: &[ReportRow]) -> Result<()> {
+    let e = perr(path);
+    let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
+    root.fill(&WHITE).map_err(&e)?;
+    let xmax = rows
+        .iter()
+        .map(|r| r.episode_latency_ms.mean)
+        .fold(1.0, f64::max)
+        * 1.15;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("success vs policy time per episode", ("sans-serif", 20))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..xmax, 0.0..105.0)
+        .map_err(&e)?;
+    chart
+        .configure_mesh()
+        .x_desc("policy time per episode (ms)")
+        .y_desc("success (%)")
+        .draw()
+        .map_err(&e)?;
+    for (i, r) in rows.iter().enumerate() {
+        let c = Palette99::pick(i).to_rgba();
+        let pt = (r.episode_latency_ms.mean, 100.0 * r.success.mean);
+        chart
+            .draw_series(std::iter::once(Circle::new(pt, 6, c.filled())))
+            .map_err(&e)?
+            .label(r.label.clone())
+            .legend(move |(x, y)| Circle::new((x, y), 5, c.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(&e)?;
+    root.present().map_err(&e)?;
+    Ok(())
+}
+
+/// One episode's chunks over time: the stage believed, and N_a / N_d per chunk.
+/// The stages an episode went through, with N_d and N_a per chunk.
+pub(crate) fn stage_timeline(path: &Path, label: &str, ep: &EpisodeRecord) -> Result<()> {
+    let e = perr(path);
+    let root = SVGBackend::new(path, (900, 420)).into_drawing_area();
+    root.fill(&WHITE).map_err(&e)?;
+    let steps = ep.steps.max(1) as f64;
+    let nd_max = ep
+        .chunks
+        .iter()
+        .map(|c| c.n_denoise_steps)
+        .max()
+        .unwrap_or(1) as f64
+        * 1.1;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!(
+                "{label}: episode seed {} ({})",
+                ep.seed,
+                if ep.success { "success" } else { "failure" }
+            ),
+            ("sans-serif", 18),
+        )
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..steps, 0.0..nd_max)
+        .map_err(&e)?;
+    chart
+        .configure_mesh()
+        .x_desc("control step")
+        .y_desc("N_d (bars) / N_a (line)")
+        .draw()
+        .map_err(&e)?;
+    let mut stages: Vec<String> = Vec::new();
+    for c in &ep.chunks {
+        let s = c.stage.clone().unwrap_or_else(|| "-".into());
+        if !stages.contains(&s) {
+            stages.push(s);
+        }
+    }
+    for (i, c) in ep.chunks.iter().enumerate() {
+        let end = ep.chunks.get(i + 1).map(|n| n.step).unwrap_or(ep.steps) as f64;
+        let s = c.stage.clone().unwrap_or_else(|| "-".into());
+        let color = Palette99::pick(stages.iter().position(|x| *x == s).unwrap_or(0)).to_rgba();
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(c.step as f64, 0.0), (end, c.n_denoise_steps as f64)],
+                color.mix(0.6).filled(),
+            )))
+            .map_err(&e)?;
+    }
+    for (i, s) in stages.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        chart
+            .draw_series(std::iter::empty::<Circle<(f64, f64), i32>>())
+            .map_err(&e)?
+            .label(s.clone())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], color.filled()));
+    }
+    let na: Vec<(f64, f64)> = ep
+        .chunks
+        .iter()
+        .flat_map(|c| [(c.step as f64, c.n_action_steps as f64)])
+        .collect();
+    chart
+        .draw_series(LineSeries::new(na, BLACK.stroke_width(2)))
+        .map_err(&e)?
+        .label("N_a")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 12, y)], BLACK));
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()
         .map_err(&e)?;
     root.present().map_err(&e)?;
     Ok(())

@@ -123,7 +123,7 @@ pub fn dataset(n: usize, len: usize, noisy: &[usize]) -> EpisodeBuffer {
 }
 
 // ------------------------------------------------------------ test plugins
-// Registered in the test binaries only, so `vadf::run::train` and
+// Registered in the test binaries only, so `vadf_runtime::train::train` and
 // `Policy::load` can be exercised through the registry.
 mod plugins {
     use super::*;

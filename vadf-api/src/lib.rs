@@ -17,7 +17,7 @@ mod traits;
 mod types;
 
 pub use async_trait::async_trait;
-pub use data::{EpisodeBuffer, LinearNormalizer, Window};
+pub use data::EpisodeBuffer;
 pub use error::{Result, VadfError};
 pub use inventory;
 pub use registry::{

@@ -5,7 +5,7 @@ use vadf_nn::*;
 
 #[test]
 fn push_t_dp_c_has_the_reference_parameter_count() {
-    // REFERENCE.md: Push-T low-dim DP-C (input 2, global cond 20 x 2) has 65,783,298.
+    // Diffusion Policy's Push-T low-dim DP-C (input 2, global cond 20 x 2) has 65,783,298.
     let vs = VarStore::new(Device::Cpu);
     let _net = ConditionalUnet1D::new(&vs.root(), &UnetConfig::dp_c(2, 40)).unwrap();
     assert_eq!(count_parameters(&vs), 65_783_298);

@@ -65,7 +65,7 @@ fn reset_homes_and_a_joint_trajectory_reaches_its_target() {
     );
     let spec = r.spec().clone();
     assert_eq!((spec.state_dim, spec.action_dim), (7, 7));
-    // SDK limits (REFERENCE.md, X5).
+    // SDK limits (the X5 limits in arx5-interface; plugins/arx5/README.md).
     assert!((spec.action_high[0] - 2.618).abs() < 1e-6 && (spec.action_low[1] + 0.05).abs() < 1e-6);
     assert!((spec.action_high[6] - 0.088).abs() < 1e-6);
 

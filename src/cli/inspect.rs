@@ -1,9 +1,65 @@
 //! `vadf inspect`: look inside a configured model.
 use std::collections::BTreeMap;
 
-use vadf_api::Result;
+use std::path::PathBuf;
 
-use crate::Composition;
+use vadf_api::Result;
+use vadf_runtime::checkpoint::Weights;
+use vadf_runtime::Composition;
+
+/// `vadf inspect` subcommands.
+#[derive(clap::Subcommand)]
+pub enum Command {
+    /// Parameter count of the config's backbone, total and per module.
+    Params {
+        /// The TOML config.
+        config: PathBuf,
+    },
+    /// Run a checkpoint's network on inputs from a safetensors file
+    /// (`sample`, `timestep`, and `obs` or `cond`); writes `output`.
+    Forward {
+        /// Checkpoint directory.
+        checkpoint: PathBuf,
+        /// safetensors file of inputs.
+        #[arg(long)]
+        inputs: PathBuf,
+        /// safetensors file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Use the raw model weights instead of the EMA weights.
+        #[arg(long)]
+        model_weights: bool,
+    },
+}
+
+/// Runs the subcommand.
+pub fn run(c: Command) -> Result<()> {
+    match c {
+        Command::Params { config } => {
+            let comp = Composition::load(&config)?;
+            let count = param_count(&comp)?;
+            for (module, n) in &count.by_module {
+                println!("{module:<32} {:>14}", thousands(*n));
+            }
+            println!("{} parameters: {}", count.backbone, thousands(count.total));
+        }
+        Command::Forward {
+            checkpoint,
+            inputs,
+            out,
+            model_weights,
+        } => {
+            let w = if model_weights {
+                Weights::Model
+            } else {
+                Weights::Ema
+            };
+            forward(&checkpoint, &inputs, &out, w)?;
+            println!("wrote {}", out.display());
+        }
+    }
+    Ok(())
+}
 
 /// Parameter count of the configured backbone: total and per top-level module.
 #[derive(Debug, Clone, PartialEq)]
@@ -78,18 +134,21 @@ pub fn forward(
     checkpoint: &std::path::Path,
     inputs: &std::path::Path,
     out: &std::path::Path,
-    weights: crate::checkpoint::Weights,
+    weights: Weights,
 ) -> Result<()> {
     use tch::{Kind, Tensor};
     use vadf_api::{ObsBatch, VadfError};
 
-    let text = crate::checkpoint::read_config(checkpoint)?;
-    let comp = Composition::from_str(&checkpoint.join(crate::checkpoint::files::CONFIG), &text)?;
+    let text = vadf_runtime::checkpoint::read_config(checkpoint)?;
+    let comp = Composition::from_str(
+        &checkpoint.join(vadf_runtime::checkpoint::files::CONFIG),
+        &text,
+    )?;
     let table = comp.require("backbone", "`vadf inspect forward`")?;
     let ctx = comp.context("backbone")?;
     let mut denoiser = comp.registry.build_denoiser(&ctx, table)?;
-    crate::checkpoint::load_weights(checkpoint, denoiser.var_store_mut(), weights)?;
-    let tensors = crate::checkpoint::read_tensors(inputs)?;
+    vadf_runtime::checkpoint::load_weights(checkpoint, denoiser.var_store_mut(), weights)?;
+    let tensors = vadf_runtime::checkpoint::read_tensors(inputs)?;
     let get = |name: &str| {
         tensors
             .iter()

@@ -8,14 +8,46 @@
 //!    seeds; `report.md` / `report.json` hold the tables and plots.
 use std::path::{Path, PathBuf};
 
-use vadf_api::{DemoTrace, PluginKind, Result, VadfError};
+use vadf_api::{Result, VadfError};
+use vadf_runtime::trainer::TrainSummary;
+use vadf_runtime::Composition;
 
+use super::hvts::plan_all;
+use super::train::train_and_plot;
 use crate::report::{self, EvalReport};
-use crate::trainer::TrainSummary;
-use crate::Composition;
 
 /// The demo's config, as shipped in `examples/configs/demo.toml`.
-pub const DEMO_CONFIG: &str = include_str!("../examples/configs/demo.toml");
+pub const DEMO_CONFIG: &str = include_str!("../../examples/configs/demo.toml");
+
+/// Arguments of `vadf demo`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Output folder.
+    #[arg(long, default_value = "runs/demo")]
+    out: PathBuf,
+    /// Evaluation episodes per variant (default: the demo config's 20).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Training steps (default: the demo config's).
+    #[arg(long)]
+    train_steps: Option<usize>,
+    /// Also train with uniform samplers for the learning-curve comparison.
+    #[arg(long)]
+    compare_uniform: bool,
+}
+
+/// Runs `vadf demo` and prints where the report is.
+pub fn run(a: Args) -> Result<()> {
+    let dir = run_demo(&DemoOptions {
+        out: a.out,
+        episodes: a.episodes,
+        train_steps: a.train_steps,
+        compare_uniform: a.compare_uniform,
+        plan_demos: 10,
+    })?;
+    println!("report: {}", dir.join("report.md").display());
+    Ok(())
+}
 
 /// Options of `vadf demo`.
 #[derive(Debug, Clone)]
@@ -32,75 +64,8 @@ pub struct DemoOptions {
     pub plan_demos: usize,
 }
 
-/// Every `hvts` scheduler table of a config (top level and eval variants):
-/// `(key path, table)`.
-pub fn hvts_tables(comp: &Composition) -> Result<Vec<(String, toml::Table)>> {
-    let mut out = Vec::new();
-    let is_hvts = |t: &toml::Table| t.get("kind").and_then(|k| k.as_str()) == Some("hvts");
-    if let Some(t) = comp.table("scheduler") {
-        if is_hvts(t) {
-            out.push(("scheduler".to_string(), t.clone()));
-        }
-    }
-    for (i, v) in crate::run::eval_options(comp)?.variants.iter().enumerate() {
-        if let Some(t) = &v.scheduler {
-            if is_hvts(t) {
-                out.push((format!("eval.variants.{i}.scheduler"), t.clone()));
-            }
-        }
-    }
-    Ok(out)
-}
-
-/// The first `n` demonstrations of the config's dataset, as oracles see them.
-pub fn planning_demos(comp: &Composition, n: usize) -> Result<Vec<DemoTrace>> {
-    let dataset = comp.registry.build_dataset(
-        &comp.context("dataset")?,
-        comp.require("dataset", "planning")?,
-    )?;
-    let buffer = dataset.load()?;
-    Ok((0..n.min(buffer.n_episodes()))
-        .map(|i| dataset.demo(&buffer, i))
-        .collect())
-}
-
-/// `vadf hvts plan`: plans (or, without `force`, reuses) every HVTS schedule
-/// table the config names; returns `(table file, rendered table)`.
-pub fn plan_all(comp: &Composition, n_demos: usize, force: bool) -> Result<Vec<(PathBuf, String)>> {
-    let tables = hvts_tables(comp)?;
-    if tables.is_empty() {
-        return Err(VadfError::Config {
-            file: comp.file.clone(),
-            key: "scheduler".into(),
-            message:
-                "no scheduler of kind `hvts` (at [scheduler] or in [[eval.variants]]) to plan for"
-                    .into(),
-        });
-    }
-    let demos = planning_demos(comp, n_demos)?;
-    let mut out: Vec<(PathBuf, String)> = Vec::new();
-    for (key, table) in tables {
-        let ctx = comp.context(&key)?;
-        let file = table
-            .get("table")
-            .and_then(|t| t.as_str())
-            .map(|t| ctx.resolve_path(t));
-        if file
-            .as_ref()
-            .is_some_and(|f| out.iter().any(|(g, _)| g == f))
-        {
-            continue;
-        }
-        comp.registry
-            .validate(&ctx, PluginKind::Scheduler, &table)?;
-        let t = vadf_hvts::table::plan_for_config(&ctx, &table, demos.clone(), force)?;
-        out.push((file.unwrap_or_default(), vadf_hvts::table::show(&t)));
-    }
-    Ok(out)
-}
-
 /// Runs the demo; returns the folder holding `report.md`.
-pub fn run(opts: &DemoOptions) -> Result<PathBuf> {
+pub fn run_demo(opts: &DemoOptions) -> Result<PathBuf> {
     let out = &opts.out;
     std::fs::create_dir_all(out).map_err(|e| VadfError::io(out, e))?;
     let mut config: toml::Table = toml::from_str(DEMO_CONFIG)
@@ -122,7 +87,7 @@ pub fn run(opts: &DemoOptions) -> Result<PathBuf> {
         "[1/4] training DP-C with ALN on {} expert demos",
         dataset_episodes(&comp)
     );
-    let aln = crate::run::train(&comp, &out.join("train"), None)?;
+    let aln = train_and_plot(&comp, &out.join("train"), None)?;
     let uniform = if opts.compare_uniform {
         eprintln!("      ... and with uniform samplers, for comparison");
         let mut c = config.clone();
@@ -135,7 +100,7 @@ pub fn run(opts: &DemoOptions) -> Result<PathBuf> {
             toml::to_string(&c).map_err(|e| VadfError::invalid("demo config", e.to_string()))?,
         )
         .map_err(|e| VadfError::io(&f, e))?;
-        Some(crate::run::train(
+        Some(train_and_plot(
             &Composition::load(&f)?,
             &out.join("train-uniform"),
             None,

@@ -1,5 +1,5 @@
 //! `vadf import`: Diffusion Policy and LeRobot diffusion checkpoints into vadf
-//! checkpoint directories (see [`crate::checkpoint`]).
+//! checkpoint directories (see [`vadf_runtime::checkpoint`]).
 //!
 //! - [`import_dp`]: a DP policy `state_dict` exported to safetensors (by
 //!   `tools/export_dp_ckpt.py`): `model.*` is the `ConditionalUnet1D` (DP's
@@ -21,11 +21,78 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use tch::Tensor;
-use vadf_api::{LinearNormalizer, Result, VadfError};
+use std::path::PathBuf;
 
-use crate::checkpoint::{self, CheckpointData, Normalizers};
-use crate::Composition;
+use tch::Tensor;
+use vadf_api::{Result, VadfError};
+use vadf_runtime::checkpoint::{self, CheckpointData, Normalizers};
+use vadf_runtime::data::LinearNormalizer;
+use vadf_runtime::Composition;
+
+/// `vadf import` sources.
+#[derive(clap::Subcommand)]
+pub enum Command {
+    /// A Diffusion Policy policy state_dict in safetensors (tools/export_dp_ckpt.py writes one).
+    Dp {
+        /// safetensors with `model.*` and `normalizer.params_dict.*`.
+        #[arg(long)]
+        state_dict: PathBuf,
+        /// The vadf config the policy matches ([policy], [backbone] dp-unet, [noise]).
+        #[arg(long)]
+        config: PathBuf,
+        /// Checkpoint directory to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Normaliser key of the low-dim observation.
+        #[arg(long, default_value = "obs")]
+        obs_key: String,
+    },
+    /// A LeRobot diffusion checkpoint directory (config.json + model.safetensors).
+    Lerobot {
+        /// The LeRobot checkpoint directory.
+        #[arg(long)]
+        dir: PathBuf,
+        /// The vadf config the policy matches.
+        #[arg(long)]
+        config: PathBuf,
+        /// Checkpoint directory to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Write identity normalisers when the checkpoint has no normaliser buffers.
+        #[arg(long)]
+        identity_normalizer: bool,
+    },
+}
+
+/// Runs the import and prints what it wrote.
+pub fn run(c: Command) -> Result<()> {
+    let (r, out) = match c {
+        Command::Dp {
+            state_dict,
+            config,
+            out,
+            obs_key,
+        } => (import_dp(&state_dict, &config, &out, &obs_key)?, out),
+        Command::Lerobot {
+            dir,
+            config,
+            out,
+            identity_normalizer,
+        } => (
+            import_lerobot(&dir, &config, &out, identity_normalizer)?,
+            out,
+        ),
+    };
+    println!(
+        "{}: {} tensors, {} parameters; normalisers from {}; {} source tensors unused",
+        out.display(),
+        r.tensors,
+        super::inspect::thousands(r.parameters),
+        r.normalizer_source,
+        r.unused.len()
+    );
+    Ok(())
+}
 
 /// What an import did.
 #[derive(Debug, Clone, PartialEq)]

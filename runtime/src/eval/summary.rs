@@ -4,21 +4,30 @@ use serde::{Deserialize, Serialize};
 
 use crate::rollout::EpisodeRecord;
 
-/// Mean and sample standard deviation.
+/// Mean, sample standard deviation (n − 1) and count: the one such summary
+/// of reports and benchmarks.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 pub struct MeanStd {
     /// Mean.
     pub mean: f64,
     /// Sample standard deviation (0 for fewer than two values).
     pub std: f64,
+    /// How many values.
+    #[serde(default)]
+    pub n: usize,
 }
 
 impl MeanStd {
     /// Of a list of values (0 ± 0 when empty).
     pub fn of(values: &[f64]) -> Self {
+        Self::nonempty(values).unwrap_or_default()
+    }
+
+    /// Of a list of values; `None` when empty.
+    pub fn nonempty(values: &[f64]) -> Option<Self> {
         let n = values.len();
         if n == 0 {
-            return MeanStd::default();
+            return None;
         }
         let mean = values.iter().sum::<f64>() / n as f64;
         let std = if n > 1 {
@@ -26,7 +35,7 @@ impl MeanStd {
         } else {
             0.0
         };
-        MeanStd { mean, std }
+        Some(MeanStd { mean, std, n })
     }
 }
 
@@ -120,32 +129,6 @@ impl EvalSummary {
     }
 }
 
-/// The paper-style Markdown table of several summaries.
-pub fn markdown_table(rows: &[EvalSummary]) -> String {
-    let mut s = String::from(
-        "| schedule | episodes | success | early success | mean N_d | mean N_a | latency / chunk (ms) | policy time / episode (ms) | chunk Hz | action Hz | speedup | episode speedup |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
-    );
-    for r in rows {
-        let x = |v: Option<f64>| v.map(|v| format!("{v:.2}×")).unwrap_or_else(|| "–".into());
-        s.push_str(&format!(
-            "| {} | {} | {:.1}% | {:.1}% | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} | {:.1} | {} | {} |\n",
-            r.label,
-            r.episodes,
-            100.0 * r.success_rate,
-            100.0 * r.early_success_rate,
-            r.mean_denoise_steps,
-            r.mean_action_steps,
-            r.chunk_latency_ms,
-            r.episode_latency_ms,
-            r.chunk_hz,
-            r.action_hz,
-            x(r.speedup),
-            x(r.episode_speedup),
-        ));
-    }
-    s
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -189,15 +172,22 @@ mod tests {
             EvalSummary::from_episodes("hvts", &[ep(true, true, &[(25, 2.5), (40, 4.0)])]);
         fast.compare_to(&base);
         assert!((fast.speedup.unwrap() - 10.0 / 3.25).abs() < 1e-9);
-        let table = markdown_table(&[base, fast]);
-        assert!(table.contains("| hvts | 1 | 100.0% |"), "{table}");
+        assert_eq!(fast.success_rate, 1.0);
     }
 
     #[test]
     fn mean_std() {
         let m = MeanStd::of(&[1.0, 2.0, 3.0]);
-        assert_eq!(m.mean, 2.0);
+        assert_eq!((m.mean, m.n), (2.0, 3));
         assert!((m.std - 1.0).abs() < 1e-12);
         assert_eq!(format!("{m:.1}"), "2.0 ± 1.0");
+        let s = MeanStd::nonempty(&[1.0, 2.0, 3.0, 4.0]).unwrap();
+        // sample variance: (2.25 + 0.25 + 0.25 + 2.25) / 3 = 5/3
+        assert!((s.std - (5.0f64 / 3.0).sqrt()).abs() < 1e-12);
+        assert_eq!(format!("{s:.2}"), "2.50 ± 1.29");
+        let one = MeanStd::nonempty(&[7.0]).unwrap();
+        assert_eq!((one.mean, one.std, one.n), (7.0, 0.0, 1));
+        assert!(MeanStd::nonempty(&[]).is_none());
+        assert_eq!(MeanStd::of(&[]), MeanStd::default());
     }
 }

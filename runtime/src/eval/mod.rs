@@ -1,0 +1,384 @@
+//! Evaluating checkpoints: the `[eval]` options and their variants, and
+//! episodes run on the config's robot, in parallel workers when it allows.
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use vadf_api::{rng::seeded, PluginKind};
+
+use crate::checkpoint::{self, Weights};
+use crate::config::Composition;
+use crate::error::{Result, RuntimeError};
+use crate::policy::Policy;
+use crate::rollout::{run_episode, EpisodeRecord};
+
+mod summary;
+
+pub use summary::{EvalSummary, MeanStd};
+
+/// `[eval]`: how a checkpoint is evaluated.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalOptions {
+    /// Episodes per variant.
+    pub episodes: usize,
+    /// Reset seed of the first episode (then +1 each); keep it outside the
+    /// demonstrations' seeds (Push-T uses 100000).
+    pub first_seed: u64,
+    /// Step limit per episode (default: the robot's).
+    pub max_steps: Option<usize>,
+    /// Which weights to evaluate.
+    pub weights: Weights,
+    /// Episodes run in parallel, each worker with its own robot, scheduler
+    /// and policy (results do not depend on it: every episode is seeded by its
+    /// reset seed). With more than one, libtorch runs one thread per worker,
+    /// so latencies stay single-thread figures. Only for robots that can be
+    /// built several times (simulators); a physical arm needs 1.
+    pub workers: usize,
+    /// The configurations compared; the first is the speedup baseline.
+    /// Empty: one variant from the top-level `[noise]` and `[scheduler]`.
+    pub variants: Vec<EvalVariant>,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        EvalOptions {
+            episodes: 50,
+            first_seed: 100_000,
+            max_steps: None,
+            weights: Weights::Ema,
+            workers: 1,
+            variants: Vec::new(),
+        }
+    }
+}
+
+/// One evaluated configuration: a noise scheduler and a budget scheduler.
+/// Each table inherits the top-level one (`[noise]`, `[scheduler]`) and
+/// overrides only the keys it sets; a table naming another `kind` replaces
+/// it (see [`inherit`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalVariant {
+    /// Row label in the report.
+    pub label: String,
+    /// `NoiseScheduler` overrides (default: the top-level `[noise]`).
+    #[serde(default)]
+    pub noise: Option<toml::Table>,
+    /// `Scheduler` overrides (default: the top-level `[scheduler]`).
+    #[serde(default)]
+    pub scheduler: Option<toml::Table>,
+}
+
+/// A variant's tables after inheritance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResolvedVariant {
+    /// Row label (`default` for the single variant of a config without any).
+    pub label: String,
+    /// Key prefix of its tables in messages (`eval.variants.2.`, or empty).
+    pub key: String,
+    /// The `NoiseScheduler` table.
+    pub noise: toml::Table,
+    /// The `Scheduler` table.
+    pub scheduler: toml::Table,
+}
+
+/// A variant's results.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct VariantResult {
+    /// Aggregates.
+    pub summary: EvalSummary,
+    /// Every episode.
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+/// `over` applied on top of `base`: keys of `over` win, nested tables merge
+/// the same way; when `over` names a different `kind`, it replaces `base`
+/// whole (the other plugin's keys would not parse).
+pub fn inherit(base: &toml::Table, over: &toml::Table) -> toml::Table {
+    let kind = |t: &toml::Table| t.get("kind").and_then(|k| k.as_str()).map(str::to_owned);
+    if kind(over).is_some() && kind(over) != kind(base) {
+        return over.clone();
+    }
+    let mut out = base.clone();
+    for (k, v) in over {
+        let merged = match (out.get(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => {
+                toml::Value::Table(inherit(b, o))
+            }
+            _ => v.clone(),
+        };
+        out.insert(k.clone(), merged);
+    }
+    out
+}
+
+/// Every variant of `opts` (or the one default variant) with its tables
+/// inherited from the top level.
+pub fn resolve(comp: &Composition, opts: &EvalOptions) -> Result<Vec<ResolvedVariant>> {
+    let table = |key: &str, own: &Option<toml::Table>, at: &str| -> Result<toml::Table> {
+        match (comp.table(key), own) {
+            (Some(base), Some(o)) => Ok(inherit(base, o)),
+            (None, Some(o)) => Ok(o.clone()),
+            (Some(base), None) => Ok(base.clone()),
+            (None, None) => Err(RuntimeError::Config {
+                file: comp.file.clone(),
+                key: format!("{at}{key}"),
+                message: format!(
+                    "missing; evaluation needs a top-level `[{key}]` or the variant's own, with `kind = \"...\"`"
+                ),
+            }),
+        }
+    };
+    let default = [EvalVariant {
+        label: "default".into(),
+        noise: None,
+        scheduler: None,
+    }];
+    let variants: &[EvalVariant] = if opts.variants.is_empty() {
+        &default
+    } else {
+        &opts.variants
+    };
+    variants
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let key = if opts.variants.is_empty() {
+                String::new()
+            } else {
+                format!("eval.variants.{i}.")
+            };
+            Ok(ResolvedVariant {
+                label: v.label.clone(),
+                noise: table("noise", &v.noise, &key)?,
+                scheduler: table("scheduler", &v.scheduler, &key)?,
+                key,
+            })
+        })
+        .collect()
+}
+
+/// The `[eval]` options, each variant's tables (after inheritance) checked.
+pub fn eval_options(comp: &Composition) -> Result<EvalOptions> {
+    let opts: EvalOptions = comp.section("eval")?;
+    if opts.episodes == 0 {
+        return Err(RuntimeError::Config {
+            file: comp.file.clone(),
+            key: "eval.episodes".into(),
+            message: "0 is out of range; valid: 1 ..".into(),
+        });
+    }
+    if opts.workers == 0 || opts.workers > 64 {
+        return Err(RuntimeError::Config {
+            file: comp.file.clone(),
+            key: "eval.workers".into(),
+            message: format!("{} is out of range; valid: 1 ..= 64", opts.workers),
+        });
+    }
+    if !opts.variants.is_empty() {
+        for v in resolve(comp, &opts)? {
+            let ctx = comp.context(&format!("{}noise", v.key))?;
+            comp.registry
+                .validate(&ctx, PluginKind::NoiseScheduler, &v.noise)?;
+            let ctx = comp.context(&format!("{}scheduler", v.key))?;
+            crate::config::check_action_steps(&ctx, &v.scheduler, "")?;
+            comp.registry
+                .validate(&ctx, PluginKind::Scheduler, &v.scheduler)?;
+        }
+    }
+    Ok(opts)
+}
+
+/// What every evaluation worker shares.
+struct EvalRun<'a> {
+    comp: &'a Composition,
+    ckpt_comp: Composition,
+    checkpoint: &'a Path,
+    opts: EvalOptions,
+    workers: usize,
+}
+
+impl EvalRun<'_> {
+    /// Worker `w` runs episodes w, w + workers, ...; it builds its own
+    /// scheduler and policy.
+    fn run_worker(
+        &self,
+        w: usize,
+        v: &ResolvedVariant,
+        robot: &mut dyn vadf_api::RobotIo,
+        on_episode: &(dyn Fn(&EpisodeRecord) + Sync),
+    ) -> Result<Vec<EpisodeRecord>> {
+        let (comp, ck) = (self.comp, &self.ckpt_comp);
+        let noise = comp
+            .registry
+            .build_noise_scheduler(&comp.context(&format!("{}noise", v.key))?, &v.noise)?;
+        let mut scheduler = comp
+            .registry
+            .build_scheduler(&comp.context(&format!("{}scheduler", v.key))?, &v.scheduler)?;
+        let denoiser = ck.registry.build_denoiser(
+            &ck.context("backbone")?,
+            ck.require("backbone", "the checkpoint")?,
+        )?;
+        let mut policy = Policy::from_checkpoint(
+            self.checkpoint,
+            denoiser,
+            noise,
+            self.opts.weights,
+            Some(&comp.config.policy),
+            comp.device()?,
+            comp.config.seed,
+        )?;
+        let mut out = Vec::new();
+        for e in (w..self.opts.episodes).step_by(self.workers) {
+            let seed = self.opts.first_seed + e as u64;
+            policy.rng = seeded(comp.config.seed ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let rec = run_episode(
+                robot,
+                &mut policy,
+                scheduler.as_mut(),
+                seed,
+                self.opts.max_steps,
+            )?;
+            on_episode(&rec);
+            out.push(rec);
+        }
+        Ok(out)
+    }
+
+    /// Every episode of one variant, in seed order.
+    fn run_variant(
+        &self,
+        v: &ResolvedVariant,
+        robots: &mut [Box<dyn vadf_api::RobotIo>],
+        on_episode: &(dyn Fn(&EpisodeRecord) + Sync),
+    ) -> Result<Vec<EpisodeRecord>> {
+        let per_worker: Vec<Result<Vec<EpisodeRecord>>> = if self.workers == 1 {
+            vec![self.run_worker(0, v, robots[0].as_mut(), on_episode)]
+        } else {
+            std::thread::scope(|s| {
+                let handles: Vec<_> = robots
+                    .iter_mut()
+                    .enumerate()
+                    .map(|(w, robot)| {
+                        s.spawn(move || self.run_worker(w, v, robot.as_mut(), on_episode))
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| {
+                        h.join().unwrap_or_else(|_| {
+                            Err(RuntimeError::invalid(
+                                "evaluation",
+                                "an evaluation worker panicked",
+                            ))
+                        })
+                    })
+                    .collect()
+            })
+        };
+        let mut by_worker = Vec::with_capacity(self.workers);
+        for r in per_worker {
+            by_worker.push(r?.into_iter());
+        }
+        // Back into seed order: episode e came from worker e % workers.
+        Ok((0..self.opts.episodes)
+            .filter_map(|e| by_worker[e % self.workers].next())
+            .collect())
+    }
+}
+
+/// Restores libtorch's thread count when dropped (workers run one thread each).
+struct ThreadCount(Option<i32>);
+
+impl Drop for ThreadCount {
+    fn drop(&mut self) {
+        if let Some(n) = self.0 {
+            tch::set_num_threads(n);
+        }
+    }
+}
+
+/// Evaluates a checkpoint with every variant of the config's `[eval]`,
+/// the robot of the config. Progress goes to `on_episode` (variant label, episode).
+pub fn evaluate(
+    comp: &Composition,
+    checkpoint: &Path,
+    on_episode: impl FnMut(&str, &EpisodeRecord) + Send,
+) -> Result<Vec<VariantResult>> {
+    let opts = eval_options(comp)?;
+    let variants = resolve(comp, &opts)?;
+    let ckpt_text = checkpoint::read_config(checkpoint)?;
+    let ckpt_comp = Composition::from_str(&checkpoint.join(checkpoint::files::CONFIG), &ckpt_text)?;
+    let workers = opts.workers.min(opts.episodes);
+    let mut robots = (0..workers)
+        .map(|_| {
+            comp.registry.build_robot(
+                &comp.context("robot")?,
+                comp.require("robot", "evaluation")?,
+            )
+        })
+        .collect::<vadf_api::Result<Vec<_>>>()?;
+    let _threads = ThreadCount((workers > 1).then(|| {
+        let before = tch::get_num_threads();
+        tch::set_num_threads(1);
+        before
+    }));
+    let run = EvalRun {
+        comp,
+        ckpt_comp,
+        checkpoint,
+        opts,
+        workers,
+    };
+    let on_episode = std::sync::Mutex::new(on_episode);
+    let mut results: Vec<VariantResult> = Vec::new();
+    for v in &variants {
+        let label = &v.label;
+        let report = |rec: &EpisodeRecord| {
+            (on_episode.lock().unwrap_or_else(|p| p.into_inner()))(label, rec)
+        };
+        let episodes = run.run_variant(v, &mut robots, &report)?;
+        let mut summary = EvalSummary::from_episodes(label.clone(), &episodes);
+        if let Some(base) = results.first() {
+            summary.compare_to(&base.summary);
+        }
+        results.push(VariantResult { summary, episodes });
+    }
+    if let Some(first) = results.first_mut() {
+        let base = first.summary.clone();
+        first.summary.compare_to(&base);
+    }
+    Ok(results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::inherit;
+
+    fn table(s: &str) -> toml::Table {
+        toml::from_str(s).unwrap()
+    }
+
+    #[test]
+    fn a_variant_overrides_only_what_it_sets() {
+        let base = table(
+            "kind = \"hvts\"\ntable = \"t.toml\"\n[oracle]\nkind = \"trajectory\"\nn_stages = 5\n",
+        );
+        let got = inherit(
+            &base,
+            &table("fallback_after = 3\n[oracle]\nn_stages = 3\n"),
+        );
+        assert_eq!(got["kind"].as_str(), Some("hvts"));
+        assert_eq!(got["table"].as_str(), Some("t.toml"));
+        assert_eq!(got["fallback_after"].as_integer(), Some(3));
+        assert_eq!(got["oracle"]["kind"].as_str(), Some("trajectory"));
+        assert_eq!(got["oracle"]["n_stages"].as_integer(), Some(3));
+    }
+
+    #[test]
+    fn another_kind_replaces_the_table() {
+        let base = table("kind = \"hvts\"\ntable = \"t.toml\"\n");
+        let got = inherit(&base, &table("kind = \"fixed\"\nn_denoise_steps = 10\n"));
+        assert_eq!(got, table("kind = \"fixed\"\nn_denoise_steps = 10\n"));
+    }
+}

@@ -1,0 +1,6 @@
+//! The benchmarks behind `vadf bench`: each compares against its baseline
+//! measured side by side in the same run and reports ratios.
+pub mod aln;
+pub mod denoiser;
+pub mod hvts;
+pub mod stats;

@@ -1,0 +1,178 @@
+//! `vadf bench`: the benchmarks, each measured side by side in one run.
+//! Default configs are built into the binary, so an installed `vadf` runs
+//! them from any folder.
+use std::path::{Path, PathBuf};
+
+use vadf_api::{Result, VadfError};
+use vadf_runtime::Composition;
+
+use crate::bench;
+
+/// The Push-T DP-C config `vadf bench denoiser` times by default.
+const BENCH_DPC_PUSHT: &str = include_str!("../../examples/configs/bench-dpc-pusht.toml");
+/// The ALN arm `vadf bench aln` trains by default.
+const BENCH_ALN: &str = include_str!("../../examples/configs/bench-aln.toml");
+
+/// `vadf bench` subcommands.
+#[derive(clap::Subcommand)]
+pub enum Command {
+    /// Forward latency (batch 1, 56) and chunk latency (DDPM-100, DDIM-10) of
+    /// the config's backbone, each as a ratio to PyTorch eager on the same weights.
+    Denoiser {
+        /// The TOML config (default: the built-in examples/configs/bench-dpc-pusht.toml, Push-T DP-C).
+        config: Option<PathBuf>,
+        /// Timed forward passes per batch size.
+        #[arg(long, default_value_t = bench::denoiser::BenchIters::default().forward)]
+        iters: usize,
+        /// Timed chunks per scheduler.
+        #[arg(long, default_value_t = bench::denoiser::BenchIters::default().chunk)]
+        chunk_iters: usize,
+        /// Python with torch (default: $VADF_VENV/bin/python3, else python3).
+        #[arg(long)]
+        python: Option<PathBuf>,
+        /// The PyTorch side (default: the built-in copy of tools/bench_torch_denoiser.py).
+        #[arg(long)]
+        torch_script: Option<PathBuf>,
+        /// Also write the results as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Uniform vs ALN(+reweight) from the same seeds: steps to a target
+    /// validation loss, validation loss at the step budget, ALN's step-time overhead.
+    Aln {
+        /// The TOML config; its sampler tables are the ALN arm (default: the built-in examples/configs/bench-aln.toml).
+        config: Option<PathBuf>,
+        /// Seeds per arm (the config's seed, +1, ...).
+        #[arg(long, default_value_t = 3)]
+        seeds: usize,
+        /// Steps per run (default: the config's train.steps).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Target validation loss (default: the uniform arm's final mean val loss x 1.1).
+        #[arg(long)]
+        target_loss: Option<f64>,
+        /// torch intra-op threads (default: tch's count).
+        #[arg(long)]
+        threads: Option<i32>,
+        /// Output folder: report.json, report.md, val_loss.svg, runs/.
+        #[arg(long, default_value = "runs/bench-aln")]
+        out: PathBuf,
+    },
+    /// Fixed vs HVTS with DDPM and DDIM on the same seeds: success, mean N_d,
+    /// latency, speedup vs fixed DDPM, against the paper's 1.35× / 2.46×.
+    Hvts {
+        /// The TOML config with the variants (default: runs/demo/config.toml, what `vadf demo` ran).
+        config: Option<PathBuf>,
+        /// Checkpoint directory (default: runs/demo/train/checkpoints/last, what `vadf demo` trains).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// Episodes per variant (50 or more).
+        #[arg(long, default_value_t = bench::hvts::MIN_EPISODES)]
+        episodes: usize,
+        /// Output folder.
+        #[arg(long, default_value = "runs/bench-hvts")]
+        out: PathBuf,
+    },
+}
+
+/// Writes a built-in config into `out` (so the run records what it ran) and returns its path.
+fn built_in_config(out: &Path, name: &str, text: &str) -> Result<PathBuf> {
+    std::fs::create_dir_all(out).map_err(|e| VadfError::io(out, e))?;
+    let path = out.join(name);
+    std::fs::write(&path, text).map_err(|e| VadfError::io(&path, e))?;
+    Ok(path)
+}
+
+/// Runs the benchmark and prints its table.
+pub fn run(c: Command) -> Result<()> {
+    match c {
+        Command::Denoiser {
+            config,
+            iters,
+            chunk_iters,
+            python,
+            torch_script,
+            json,
+        } => {
+            let (shown, comp) = match &config {
+                Some(c) => (c.display().to_string(), Composition::load(c)?),
+                None => {
+                    let name = Path::new("<built-in bench-dpc-pusht.toml>");
+                    (
+                        "bench-dpc-pusht.toml (built in)".into(),
+                        Composition::from_str(name, BENCH_DPC_PUSHT)?,
+                    )
+                }
+            };
+            let python = python.unwrap_or_else(|| match std::env::var_os("VADF_VENV") {
+                Some(v) => PathBuf::from(v).join("bin/python3"),
+                None => PathBuf::from("python3"),
+            });
+            let iters = bench::denoiser::BenchIters {
+                forward: iters,
+                chunk: chunk_iters,
+            };
+            let b =
+                bench::denoiser::bench_denoiser(&comp, iters, &python, torch_script.as_deref())?;
+            println!(
+                "{shown} ({}), {} threads, iters {} forward / {} chunk",
+                b.backbone, b.threads, iters.forward, iters.chunk
+            );
+            print!("{}", b.table());
+            match &b.torch {
+                Ok(about) => println!("ratio = rust / torch; {about}"),
+                Err(why) => println!("PyTorch comparison skipped: {why}"),
+            }
+            if let Some(p) = json {
+                crate::report::write_json(&p, &b)?;
+            }
+        }
+        Command::Aln {
+            config,
+            seeds,
+            steps,
+            target_loss,
+            threads,
+            out,
+        } => {
+            let config = match config {
+                Some(c) => c,
+                None => built_in_config(&out, "bench-aln.toml", BENCH_ALN)?,
+            };
+            let r = bench::aln::bench_aln(&bench::aln::AlnBenchOptions {
+                config,
+                seeds,
+                steps,
+                target_loss,
+                out: out.clone(),
+                threads,
+                verbose: true,
+            })?;
+            print!("{}\n{}", r.table(), r.notes());
+            println!("report: {}", out.join("report.md").display());
+        }
+        Command::Hvts {
+            config,
+            checkpoint,
+            episodes,
+            out,
+        } => {
+            let config = config.unwrap_or_else(|| PathBuf::from("runs/demo/config.toml"));
+            let checkpoint =
+                checkpoint.unwrap_or_else(|| PathBuf::from("runs/demo/train/checkpoints/last"));
+            if !checkpoint.is_dir() {
+                return Err(VadfError::invalid(
+                    "--checkpoint",
+                    format!(
+                        "{} is not a checkpoint directory; run `vadf demo` first or pass --checkpoint",
+                        checkpoint.display()
+                    ),
+                ));
+            }
+            let b = bench::hvts::bench_hvts(&config, &checkpoint, episodes, &out)?;
+            print!("{}", b.markdown());
+            println!("written: {}", out.join("bench-hvts.md").display());
+        }
+    }
+    Ok(())
+}
