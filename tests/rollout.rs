@@ -80,11 +80,15 @@ impl ChunkPolicy for IndexPolicy {
     fn n_obs_steps(&self) -> usize {
         2
     }
-    fn predict(&mut self, history: &[Observation], budget: Budget) -> Result<ActionChunk> {
+    fn predict(
+        &mut self,
+        history: &[Observation],
+        budget: Budget,
+    ) -> vadf_runtime::Result<ActionChunk> {
         assert_eq!(history.len(), 2);
         self.calls += 1;
         if Some(self.calls) == self.fail_at {
-            return Err(VadfError::invalid("policy", "scripted failure"));
+            return Err(vadf_runtime::RuntimeError::invalid("policy", "scripted failure"));
         }
         Ok(ActionChunk {
             actions: (0..self.horizon).map(|i| vec![i as f32]).collect(),
