@@ -233,12 +233,9 @@ pub fn normalise_name(raw: &str) -> String {
 /// A short preview of text for messages.
 pub fn preview(s: &str) -> String {
     let one_line = s.replace('\n', "\\n");
-    let mut end = one_line.len().min(160);
-    while !one_line.is_char_boundary(end) {
-        end -= 1;
-    }
-    if end < one_line.len() {
-        format!("`{}…`", &one_line[..end])
+    let head = vadf_vlm_common::excerpt::prefix(&one_line, 160);
+    if head.len() < one_line.len() {
+        format!("`{head}…`")
     } else {
         format!("`{one_line}`")
     }

@@ -11,6 +11,8 @@ use vadf_api::{
     StageBudget, StageOracle, StageQuery, StageTemplate, TaskContext, TokenUsage, Vlm, VlmRequest,
 };
 
+use vadf_vlm_common::{add_usage, uniform_subset};
+
 use crate::repair::{self, normalise_name, preview, Repairs};
 use crate::{budgets, prompts, HvtsError};
 
@@ -122,9 +124,7 @@ impl VlmOracle {
         };
         let reply = self.vlm.chat(&req).await?;
         if let Some(u) = reply.usage {
-            let mut t = self.usage.lock().unwrap();
-            t.prompt_tokens += u.prompt_tokens;
-            t.completion_tokens += u.completion_tokens;
+            add_usage(&mut self.usage.lock().unwrap(), u);
         }
         tracing::debug!(target: "vadf::hvts", "{step}: {} replied {}", self.vlm.describe(), preview(&reply.text));
         Ok(reply.text)
@@ -515,7 +515,7 @@ impl StageOracle for VlmOracle {
             .first()
             .map(|d| d.frames.as_slice())
             .unwrap_or(&[]);
-        let idx = vadf_openai_free_subset(frames.len(), self.n_keyframes);
+        let idx = uniform_subset(frames.len(), self.n_keyframes);
         if frames.is_empty() {
             tracing::warn!(target: "vadf::hvts", "decompose: the demo has no frames; asking the VLM from the task text only");
         }
@@ -625,22 +625,43 @@ impl StageOracle for VlmOracle {
     }
 }
 
-/// Uniform keyframe indices (first and last included).
-fn vadf_openai_free_subset(n: usize, max: usize) -> Vec<usize> {
-    if n <= max {
-        return (0..n).collect();
-    }
-    if max == 1 {
-        return vec![n - 1];
-    }
-    (0..max)
-        .map(|i| (i as f64 * (n - 1) as f64 / (max - 1) as f64).round() as usize)
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A VLM that reports absurd token counts.
+    struct Greedy;
+
+    #[async_trait]
+    impl Vlm for Greedy {
+        fn describe(&self) -> String {
+            "greedy".into()
+        }
+
+        async fn chat(&self, _: &VlmRequest) -> Result<vadf_api::VlmReply> {
+            Ok(vadf_api::VlmReply {
+                text: "ok".into(),
+                usage: Some(TokenUsage {
+                    prompt_tokens: u64::MAX - 1,
+                    completion_tokens: 3,
+                }),
+            })
+        }
+    }
+
+    #[test]
+    fn token_usage_sums_saturate() {
+        let o = VlmOracle::new(Arc::new(Greedy), Decoding::default(), 8, 1);
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .build()
+            .unwrap();
+        for _ in 0..2 {
+            rt.block_on(o.ask("test", vec![ContentPart::Text("hi".into())]))
+                .unwrap();
+        }
+        let u = o.usage();
+        assert_eq!((u.prompt_tokens, u.completion_tokens), (u64::MAX, 6));
+    }
 
     fn stages() -> Vec<StageTemplate> {
         ["reach", "grasp", "transport", "place", "retract"]

@@ -12,10 +12,11 @@ use vadf_api::{
     Vlm,
 };
 use vadf_hvts::{table, HvtsScheduler, TrackerConfig, VlmOracle};
-use vadf_openai::{ImageOptions, OpenAiParams, OpenAiVlm};
+use vadf_openai::{OpenAiParams, OpenAiVlm};
 use vadf_test_double::{
     openai_images, openai_text, png_size, refused_url, Scripted, VlmTestDouble, Wire,
 };
+use vadf_vlm_common::ImageOptions;
 
 #[derive(Clone)]
 struct Buf(Arc<Mutex<Vec<u8>>>);

@@ -2,9 +2,11 @@
 //!
 //! A [`Vlm`] over Ollama's native `/api/chat` (plugin `ollama`): images as
 //! raw base64 on the user message (preprocessed the paper's way by
-//! [`vadf_openai::preprocess`]), sampling under `options` (`temperature`,
+//! [`vadf_vlm_common::preprocess`]), sampling under `options` (`temperature`,
 //! `top_p`, `num_predict`, `seed`), `"stream": false`; the reply is
-//! `message.content`, usage from `prompt_eval_count` / `eval_count`.
+//! `message.content`, usage from `prompt_eval_count` / `eval_count`. HTTP,
+//! retries, the response-size cap and usage accounting are
+//! [`vadf_vlm_common`]'s.
 #![warn(missing_docs)]
 
 use std::sync::Arc;
@@ -15,25 +17,24 @@ use vadf_api::{
     async_trait, BuildContext, ContentPart, Result, TokenUsage, VadfError, Vlm, VlmReply,
     VlmRequest,
 };
-use vadf_openai::{
-    http, preprocess, HttpError, ImageOptions, RetryPolicy, UsageCounter, UsageTotals,
+use vadf_vlm_common::config::{default_backoff_ms, default_max_backoff_ms, default_max_retries};
+use vadf_vlm_common::{
+    excerpt, preprocess, thin_images, HttpKeys, ImageOptions, JsonEndpoint, RetryPolicy,
+    UsageCounter, UsageTotals, VlmCommonError,
 };
 
 /// Errors of the `ollama` provider.
 #[derive(Debug, thiserror::Error)]
 pub enum OllamaError {
-    /// Transport or status failure.
+    /// Transport, status, body or image failure.
     #[error(transparent)]
-    Http(#[from] HttpError),
-    /// Image preprocessing or other shared-provider failure.
-    #[error(transparent)]
-    Shared(#[from] vadf_openai::OpenAiError),
+    Common(#[from] VlmCommonError),
     /// The reply JSON lacks `message.content`.
     #[error("reply from {url} has no message.content: {body}")]
     ReplyShape {
         /// The URL.
         url: String,
-        /// The reply (truncated).
+        /// The reply (an excerpt).
         body: String,
     },
 }
@@ -50,15 +51,6 @@ fn default_base_url() -> String {
 fn default_timeout() -> f64 {
     300.0
 }
-fn default_retries() -> u32 {
-    3
-}
-fn default_backoff() -> u64 {
-    500
-}
-fn default_max_backoff() -> u64 {
-    8000
-}
 
 /// Config of the `ollama` plugin.
 #[derive(Debug, Clone, Deserialize)]
@@ -73,13 +65,13 @@ pub struct OllamaParams {
     #[serde(default = "default_timeout")]
     pub timeout_s: f64,
     /// Retries after the first attempt (connect errors, timeouts, 429, 5xx).
-    #[serde(default = "default_retries")]
+    #[serde(default = "default_max_retries")]
     pub max_retries: u32,
     /// First back-off wait; doubles per retry.
-    #[serde(default = "default_backoff")]
+    #[serde(default = "default_backoff_ms")]
     pub backoff_ms: u64,
     /// Upper bound of one back-off wait.
-    #[serde(default = "default_max_backoff")]
+    #[serde(default = "default_max_backoff_ms")]
     pub max_backoff_ms: u64,
     /// Most images per request; more are thinned uniformly, with a warning.
     #[serde(default)]
@@ -92,19 +84,26 @@ pub struct OllamaParams {
     pub image: ImageOptions,
 }
 
-fn check(ctx: &BuildContext, p: &OllamaParams) -> Result<()> {
-    vadf_openai::check_common(
-        ctx,
-        &p.base_url,
-        p.timeout_s,
-        p.max_retries,
-        p.max_images,
-        &p.image,
-    )?;
-    if p.model.trim().is_empty() {
-        return Err(ctx.config_error("model", "must name the model tag, e.g. `qwen2.5vl:7b`"));
+impl OllamaParams {
+    /// The keys shared with the other HTTP providers.
+    pub fn keys(&self) -> HttpKeys<'_> {
+        HttpKeys {
+            base_url: &self.base_url,
+            model: &self.model,
+            timeout_s: self.timeout_s,
+            retry: RetryPolicy {
+                max_retries: self.max_retries,
+                backoff_ms: self.backoff_ms,
+                max_backoff_ms: self.max_backoff_ms,
+            },
+            max_images: self.max_images,
+            image: &self.image,
+        }
     }
-    Ok(())
+}
+
+fn check(ctx: &BuildContext, p: &OllamaParams) -> Result<()> {
+    p.keys().check(ctx, "the model tag, e.g. `qwen2.5vl:7b`")
 }
 
 fn validate(ctx: &BuildContext, table: &toml::Table) -> Result<()> {
@@ -130,20 +129,20 @@ vadf_api::inventory::submit! {
 /// The `ollama` provider.
 pub struct OllamaVlm {
     params: OllamaParams,
-    url: String,
-    client: reqwest::Client,
+    endpoint: JsonEndpoint,
     usage: Arc<UsageCounter>,
 }
 
 impl OllamaVlm {
     /// Builds the provider.
     pub fn new(params: OllamaParams) -> Result<Self> {
-        let client = http::client(params.timeout_s).map_err(OllamaError::from)?;
-        let url = format!("{}/api/chat", params.base_url.trim_end_matches('/'));
+        let endpoint = params
+            .keys()
+            .endpoint("/api/chat", None)
+            .map_err(OllamaError::from)?;
         Ok(OllamaVlm {
             params,
-            url,
-            client,
+            endpoint,
             usage: Arc::new(UsageCounter::default()),
         })
     }
@@ -160,8 +159,7 @@ impl OllamaVlm {
 
     /// The JSON body this provider sends for `request`.
     pub fn request_body(&self, request: &VlmRequest) -> Result<Value> {
-        let parts =
-            vadf_openai::thin_images(&request.parts, self.params.max_images, &self.describe());
+        let parts = thin_images(&request.parts, self.params.max_images, &self.describe());
         let mut text = Vec::new();
         let mut images = Vec::new();
         for p in parts {
@@ -212,29 +210,16 @@ impl Vlm for OllamaVlm {
 
     async fn chat(&self, request: &VlmRequest) -> Result<VlmReply> {
         let body = self.request_body(request)?;
-        let policy = RetryPolicy {
-            max_retries: self.params.max_retries,
-            backoff_ms: self.params.backoff_ms,
-            max_backoff_ms: self.params.max_backoff_ms,
-        };
-        let v = http::post_json(
-            &self.client,
-            &self.url,
-            None,
-            &body,
-            policy,
-            self.params.timeout_s,
-            &self.usage,
-        )
-        .await
-        .map_err(OllamaError::from)?;
+        let v = self
+            .endpoint
+            .post_json(&body, &self.usage)
+            .await
+            .map_err(OllamaError::from)?;
         let Some(text) = v["message"]["content"].as_str().map(str::to_string) else {
             self.usage.failure();
-            let mut s = v.to_string();
-            s.truncate(500);
             return Err(OllamaError::ReplyShape {
-                url: self.url.clone(),
-                body: s,
+                url: self.endpoint.url().to_string(),
+                body: excerpt(&v.to_string()),
             }
             .into());
         };

@@ -1,8 +1,8 @@
 //! The `ollama` provider against the loopback VLM test double.
 use vadf_api::{ContentPart, Decoding, RgbFrame, Vlm, VlmRequest};
 use vadf_ollama::{OllamaParams, OllamaVlm};
-use vadf_openai::ImageOptions;
 use vadf_test_double::{png_size, refused_url, Scripted, VlmTestDouble, Wire};
+use vadf_vlm_common::ImageOptions;
 
 fn params(base_url: String) -> OllamaParams {
     OllamaParams {
@@ -120,4 +120,38 @@ fn reply_without_message_is_an_error() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("message.content"), "{e}");
+}
+
+#[test]
+fn reply_shape_error_cuts_multi_byte_text_on_a_character() {
+    let d = VlmTestDouble::start(Wire::Ollama);
+    let body = serde_json::json!({"error": format!("xy{}", "模型未加载".repeat(60))}).to_string();
+    assert!(
+        !body.is_char_boundary(500),
+        "the cut must fall inside a character"
+    );
+    d.push([Scripted::RawBody(body.clone())]);
+    let vlm = OllamaVlm::new(params(d.base_url())).unwrap();
+    let e = rt()
+        .block_on(vlm.chat(&request(0)))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("message.content") && e.contains(&format!("({} bytes)", body.len())),
+        "{e}"
+    );
+}
+
+#[test]
+fn oversized_reply_is_refused() {
+    let d = VlmTestDouble::start(Wire::Ollama);
+    let text = "a".repeat(vadf_vlm_common::http::MAX_RESPONSE_BYTES);
+    d.push([Scripted::text(text)]);
+    let vlm = OllamaVlm::new(params(d.base_url())).unwrap();
+    let e = rt()
+        .block_on(vlm.chat(&request(0)))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("more than 8388608 bytes"), "{e}");
+    assert_eq!(d.requests().len(), 1, "not retried");
 }

@@ -3,10 +3,9 @@
 //! A [`Vlm`] over the OpenAI-compatible `/v1/chat/completions` API as vLLM,
 //! SGLang, llama.cpp server, LM Studio and DashScope's compatible mode serve
 //! it (plugin `openai`). Images are preprocessed the paper's way
-//! ([`preprocess`]) and sent as `data:image/png;base64,...` URLs.
-//!
-//! The [`preprocess`] and [`http`] modules are shared with the other HTTP
-//! providers (`vadf-ollama`).
+//! ([`vadf_vlm_common::preprocess`]) and sent as `data:image/png;base64,...`
+//! URLs; HTTP, retries, the response-size cap and usage accounting are
+//! [`vadf_vlm_common`]'s too.
 #![warn(missing_docs)]
 
 use std::sync::Arc;
@@ -17,22 +16,18 @@ use vadf_api::{
     async_trait, BuildContext, ContentPart, Result, TokenUsage, VadfError, Vlm, VlmReply,
     VlmRequest,
 };
+use vadf_vlm_common::config::{default_backoff_ms, default_max_backoff_ms, default_max_retries};
+use vadf_vlm_common::{
+    api_key_from_env, excerpt, preprocess, thin_images, HttpKeys, ImageOptions, JsonEndpoint,
+    RetryPolicy, UsageCounter, UsageTotals, VlmCommonError,
+};
 
-pub mod http;
-pub mod preprocess;
-
-pub use http::{HttpError, RetryPolicy, UsageCounter, UsageTotals};
-pub use preprocess::ImageOptions;
-
-/// Errors of the HTTP VLM providers.
+/// Errors of the `openai` provider.
 #[derive(Debug, thiserror::Error)]
 pub enum OpenAiError {
-    /// Transport or status failure.
+    /// Transport, status, body or image failure.
     #[error(transparent)]
-    Http(#[from] HttpError),
-    /// An image could not be prepared.
-    #[error("image preprocessing: {0}")]
-    Image(String),
+    Common(#[from] VlmCommonError),
     /// The reply JSON lacks what the wire format promises.
     #[error("reply from {url} has no {what}: {body}")]
     ReplyShape {
@@ -40,12 +35,9 @@ pub enum OpenAiError {
         url: String,
         /// The missing field, e.g. `choices[0].message.content`.
         what: String,
-        /// The reply (truncated).
+        /// The reply (an excerpt).
         body: String,
     },
-    /// The request cannot be sent as it is.
-    #[error("request: {0}")]
-    Request(String),
 }
 
 impl From<OpenAiError> for VadfError {
@@ -59,15 +51,6 @@ fn default_base_url() -> String {
 }
 fn default_timeout() -> f64 {
     120.0
-}
-fn default_retries() -> u32 {
-    3
-}
-fn default_backoff() -> u64 {
-    500
-}
-fn default_max_backoff() -> u64 {
-    8000
 }
 
 /// Config of the `openai` plugin.
@@ -86,13 +69,13 @@ pub struct OpenAiParams {
     #[serde(default = "default_timeout")]
     pub timeout_s: f64,
     /// Retries after the first attempt (connect errors, timeouts, 429, 5xx).
-    #[serde(default = "default_retries")]
+    #[serde(default = "default_max_retries")]
     pub max_retries: u32,
     /// First back-off wait; doubles per retry.
-    #[serde(default = "default_backoff")]
+    #[serde(default = "default_backoff_ms")]
     pub backoff_ms: u64,
     /// Upper bound of one back-off wait.
-    #[serde(default = "default_max_backoff")]
+    #[serde(default = "default_max_backoff_ms")]
     pub max_backoff_ms: u64,
     /// Most images per request (vLLM's `--limit-mm-per-prompt`); more are
     /// thinned uniformly (first and last kept), with a warning.
@@ -103,37 +86,22 @@ pub struct OpenAiParams {
     pub image: ImageOptions,
 }
 
-/// Checks what is shared by the HTTP providers; messages name the key.
-pub fn check_common(
-    ctx: &BuildContext,
-    base_url: &str,
-    timeout_s: f64,
-    max_retries: u32,
-    max_images: Option<usize>,
-    image: &ImageOptions,
-) -> Result<()> {
-    let url = reqwest::Url::parse(base_url)
-        .map_err(|e| ctx.config_error("base_url", format!("`{base_url}` is not a URL: {e}")))?;
-    if !matches!(url.scheme(), "http" | "https") {
-        return Err(ctx.config_error(
-            "base_url",
-            format!(
-                "scheme `{}` is not supported; use http or https",
-                url.scheme()
-            ),
-        ));
+impl OpenAiParams {
+    /// The keys shared with the other HTTP providers.
+    pub fn keys(&self) -> HttpKeys<'_> {
+        HttpKeys {
+            base_url: &self.base_url,
+            model: &self.model,
+            timeout_s: self.timeout_s,
+            retry: RetryPolicy {
+                max_retries: self.max_retries,
+                backoff_ms: self.backoff_ms,
+                max_backoff_ms: self.max_backoff_ms,
+            },
+            max_images: self.max_images,
+            image: &self.image,
+        }
     }
-    if !(timeout_s.is_finite() && timeout_s > 0.0 && timeout_s <= 3600.0) {
-        return Err(ctx.config_error(
-            "timeout_s",
-            format!("{timeout_s} is out of range; valid: > 0 ..= 3600"),
-        ));
-    }
-    ctx.check_range("max_retries", max_retries, 0, 20)?;
-    if let Some(m) = max_images {
-        ctx.check_range("max_images", m, 1, 1024)?;
-    }
-    image.check().map_err(|m| ctx.config_error("image", m))
 }
 
 fn validate(ctx: &BuildContext, table: &toml::Table) -> Result<()> {
@@ -142,19 +110,9 @@ fn validate(ctx: &BuildContext, table: &toml::Table) -> Result<()> {
 }
 
 fn check_params(ctx: &BuildContext, p: &OpenAiParams) -> Result<()> {
-    check_common(
-        ctx,
-        &p.base_url,
-        p.timeout_s,
-        p.max_retries,
-        p.max_images,
-        &p.image,
-    )?;
-    if p.model.trim().is_empty() {
-        return Err(ctx.config_error("model", "must name the served model"));
-    }
+    p.keys().check(ctx, "the served model")?;
     if let Some(var) = &p.api_key_env {
-        http::api_key_from_env(var).map_err(|m| ctx.config_error("api_key_env", m))?;
+        api_key_from_env(var).map_err(|m| ctx.config_error("api_key_env", m))?;
     }
     Ok(())
 }
@@ -177,9 +135,7 @@ vadf_api::inventory::submit! {
 /// The `openai` provider.
 pub struct OpenAiVlm {
     params: OpenAiParams,
-    url: String,
-    api_key: Option<String>,
-    client: reqwest::Client,
+    endpoint: JsonEndpoint,
     usage: Arc<UsageCounter>,
 }
 
@@ -188,18 +144,17 @@ impl OpenAiVlm {
     pub fn new(params: OpenAiParams) -> Result<Self> {
         let api_key = match &params.api_key_env {
             Some(var) => Some(
-                http::api_key_from_env(var)
-                    .map_err(|m| VadfError::invalid("openai.api_key_env", m))?,
+                api_key_from_env(var).map_err(|m| VadfError::invalid("openai.api_key_env", m))?,
             ),
             None => None,
         };
-        let client = http::client(params.timeout_s).map_err(OpenAiError::from)?;
-        let url = format!("{}/chat/completions", params.base_url.trim_end_matches('/'));
+        let endpoint = params
+            .keys()
+            .endpoint("/chat/completions", api_key)
+            .map_err(OpenAiError::from)?;
         Ok(OpenAiVlm {
             params,
-            url,
-            api_key,
-            client,
+            endpoint,
             usage: Arc::new(UsageCounter::default()),
         })
     }
@@ -222,7 +177,8 @@ impl OpenAiVlm {
             match p {
                 ContentPart::Text(t) => content.push(json!({"type": "text", "text": t})),
                 ContentPart::Image(f) => {
-                    let b64 = preprocess::frame_png_base64(f, &self.params.image)?;
+                    let b64 = preprocess::frame_png_base64(f, &self.params.image)
+                        .map_err(OpenAiError::from)?;
                     content.push(json!({
                         "type": "image_url",
                         "image_url": {"url": format!("data:image/png;base64,{b64}")}
@@ -251,38 +207,6 @@ impl OpenAiVlm {
     }
 }
 
-/// Drops images beyond `max` uniformly (first and last kept), logging a warning.
-pub fn thin_images<'a>(
-    parts: &'a [ContentPart],
-    max: Option<usize>,
-    who: &str,
-) -> Vec<&'a ContentPart> {
-    let n_img = parts
-        .iter()
-        .filter(|p| matches!(p, ContentPart::Image(_)))
-        .count();
-    let Some(max) = max.filter(|&m| n_img > m) else {
-        return parts.iter().collect();
-    };
-    let keep = preprocess::uniform_subset(n_img, max);
-    tracing::warn!(
-        target: "vadf::vlm",
-        "{who}: request has {n_img} images but max_images = {max}; sending images {keep:?} (oldest first)"
-    );
-    let mut i = 0;
-    parts
-        .iter()
-        .filter(|p| match p {
-            ContentPart::Image(_) => {
-                let k = keep.contains(&i);
-                i += 1;
-                k
-            }
-            ContentPart::Text(_) => true,
-        })
-        .collect()
-}
-
 fn reply_text(v: &Value) -> Option<String> {
     let c = &v["choices"][0]["message"]["content"];
     match c {
@@ -307,30 +231,17 @@ impl Vlm for OpenAiVlm {
 
     async fn chat(&self, request: &VlmRequest) -> Result<VlmReply> {
         let body = self.request_body(request)?;
-        let policy = RetryPolicy {
-            max_retries: self.params.max_retries,
-            backoff_ms: self.params.backoff_ms,
-            max_backoff_ms: self.params.max_backoff_ms,
-        };
-        let v = http::post_json(
-            &self.client,
-            &self.url,
-            self.api_key.as_deref(),
-            &body,
-            policy,
-            self.params.timeout_s,
-            &self.usage,
-        )
-        .await
-        .map_err(OpenAiError::from)?;
+        let v = self
+            .endpoint
+            .post_json(&body, &self.usage)
+            .await
+            .map_err(OpenAiError::from)?;
         let Some(text) = reply_text(&v) else {
             self.usage.failure();
-            let mut s = v.to_string();
-            s.truncate(500);
             return Err(OpenAiError::ReplyShape {
-                url: self.url.clone(),
+                url: self.endpoint.url().to_string(),
                 what: "choices[0].message.content".into(),
-                body: s,
+                body: excerpt(&v.to_string()),
             }
             .into());
         };

@@ -1,9 +1,10 @@
 //! The `openai` provider against the loopback VLM test double.
 use vadf_api::{ContentPart, Decoding, Registry, RgbFrame, Vlm, VlmRequest};
-use vadf_openai::{ImageOptions, OpenAiParams, OpenAiVlm};
+use vadf_openai::{OpenAiParams, OpenAiVlm};
 use vadf_test_double::{
     openai_images, openai_text, png_size, refused_url, Scripted, VlmTestDouble, Wire,
 };
+use vadf_vlm_common::ImageOptions;
 
 fn params(base_url: String) -> OpenAiParams {
     OpenAiParams {
@@ -258,4 +259,43 @@ fn registry_builds_and_validates() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("oracle.vlm.base_url"), "{e}");
+}
+
+#[test]
+fn reply_shape_error_cuts_multi_byte_text_on_a_character() {
+    let d = VlmTestDouble::start(Wire::OpenAi);
+    let v = serde_json::json!({
+        "choices": [{"message": {"content": 5}}],
+        "note": format!("x{}", "阶段".repeat(200)),
+    });
+    let body = v.to_string();
+    assert!(
+        !body.is_char_boundary(500),
+        "the cut must fall inside a character"
+    );
+    d.push([Scripted::RawBody(body.clone())]);
+    let vlm = OpenAiVlm::new(params(d.base_url())).unwrap();
+    let e = rt()
+        .block_on(vlm.chat(&request(0)))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("choices[0].message.content") && e.contains(&format!("({} bytes)", body.len())),
+        "{e}"
+    );
+}
+
+#[test]
+fn oversized_reply_is_refused() {
+    let d = VlmTestDouble::start(Wire::OpenAi);
+    let text = "a".repeat(vadf_vlm_common::http::MAX_RESPONSE_BYTES);
+    d.push([Scripted::text(text)]);
+    let vlm = OpenAiVlm::new(params(d.base_url())).unwrap();
+    let e = rt()
+        .block_on(vlm.chat(&request(0)))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("more than 8388608 bytes"), "{e}");
+    assert_eq!(d.requests().len(), 1, "not retried");
+    assert_eq!(vlm.usage().failures, 1);
 }

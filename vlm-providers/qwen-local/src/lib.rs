@@ -18,7 +18,7 @@
 //!
 //! Defaults are the paper's: images fitted and centre-padded to 448×448 and
 //! held to Qwen2-VL's pixel bounds (the same preprocessing as the HTTP
-//! providers, [`vadf_openai::preprocess`]); decoding comes with each request
+//! providers, [`vadf_vlm_common::preprocess`]); decoding comes with each request
 //! (temperature 0.1, top-p 0.7, 1024 tokens unless the oracle's config says
 //! otherwise). The model is loaded once per process: every `qwen-local`
 //! built with the same directory and options shares one engine, so
@@ -29,7 +29,7 @@ use std::path::PathBuf;
 
 use serde::Deserialize;
 use vadf_api::{BuildContext, Result, VadfError};
-use vadf_openai::ImageOptions;
+use vadf_vlm_common::ImageOptions;
 
 pub mod model_dir;
 pub mod prompt;
@@ -227,10 +227,7 @@ pub fn check(ctx: &BuildContext, table: &toml::Table) -> Result<(QwenLocalParams
             "`cuda` needs a build with the `cuda` feature (scripts/qwen-engine.sh build --release --features qwen-local,vadf-qwen-local/cuda); use `auto` or `cpu`",
         ));
     }
-    if let Some(m) = p.max_images {
-        ctx.check_range("max_images", m, 1, 64)?;
-    }
-    p.image.check().map_err(|m| ctx.config_error("image", m))?;
+    vadf_vlm_common::check_images(ctx, p.max_images, 64, &p.image)?;
     let dir = model_dir::inspect(&p.model_dir, arch)
         .map_err(|e| ctx.config_error("model_dir", e.to_string()))?;
     Ok((p, dir))

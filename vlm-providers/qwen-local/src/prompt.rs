@@ -4,7 +4,7 @@
 //! for an `{"type": "image"}` part), preprocessed the paper's way.
 use image::RgbImage;
 use vadf_api::{ContentPart, VlmRequest};
-use vadf_openai::{preprocess, thin_images, ImageOptions};
+use vadf_vlm_common::{preprocess, thin_images, ImageOptions};
 
 use crate::QwenLocalError;
 

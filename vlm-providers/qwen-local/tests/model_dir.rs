@@ -8,10 +8,10 @@ use common::ctx;
 
 use serde_json::json;
 use vadf_api::{ContentPart, Decoding, RgbFrame, VlmRequest};
-use vadf_openai::ImageOptions;
 use vadf_qwen_local::model_dir::{self, inspect, parse_meminfo};
 use vadf_qwen_local::prompt::{self, IMAGE_PLACEHOLDER};
 use vadf_qwen_local::{check, Arch, DTypeChoice, QwenLocalError};
+use vadf_vlm_common::ImageOptions;
 
 fn qwen2vl_config() -> serde_json::Value {
     json!({

@@ -304,7 +304,7 @@ fn matches_transformers(dir: &Path, arch: &str) {
         .arg(format!("{}{text}", placeholder.repeat(frames.len())));
     // The images as qwen-local sends them (fitted and padded to 448x448).
     for (i, f) in frames.iter().enumerate() {
-        let img = vadf_openai::preprocess::preprocess(f, &Default::default()).unwrap();
+        let img = vadf_vlm_common::preprocess::preprocess(f, &Default::default()).unwrap();
         let path = work.path().join(format!("image{i}.png"));
         img.save(&path).unwrap();
         reference.arg("--image").arg(path);

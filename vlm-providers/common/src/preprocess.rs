@@ -1,4 +1,4 @@
-//! The paper's image preprocessing for the VLM, shared by every HTTP provider:
+//! The paper's image preprocessing for the VLM, shared by every provider:
 //! RGB, aspect-preserving resize to fit `size`×`size`, centre pad to
 //! `size`×`size`, then Qwen2-VL's pixel bounds (`smart_resize`: sides rounded
 //! to multiples of 28, total pixels within `[min_pixels, max_pixels]`), and
@@ -8,7 +8,7 @@ use image::{imageops::FilterType, Rgb, RgbImage};
 use serde::{Deserialize, Serialize};
 use vadf_api::RgbFrame;
 
-use crate::OpenAiError;
+use crate::VlmCommonError;
 
 /// Qwen2-VL's patch merge size: one token per 28×28 pixels.
 pub const PATCH_FACTOR: u32 = 28;
@@ -65,15 +65,15 @@ pub fn smart_resize(
     factor: u32,
     min_pixels: u64,
     max_pixels: u64,
-) -> Result<(u32, u32), OpenAiError> {
+) -> Result<(u32, u32), VlmCommonError> {
     if height == 0 || width == 0 {
-        return Err(OpenAiError::Image(format!(
+        return Err(VlmCommonError::Image(format!(
             "image is {width}x{height}; both sides must be positive"
         )));
     }
     let (h, w, f) = (height as f64, width as f64, factor as f64);
     if h.max(w) / h.min(w) > 200.0 {
-        return Err(OpenAiError::Image(format!(
+        return Err(VlmCommonError::Image(format!(
             "image is {width}x{height}; aspect ratio must be below 200"
         )));
     }
@@ -94,10 +94,10 @@ pub fn smart_resize(
 /// Applies the paper's preprocessing to a frame: fit inside
 /// `size`×`size` keeping the aspect ratio (bicubic), centre pad with black to
 /// `size`×`size`, then the pixel bounds.
-pub fn preprocess(frame: &RgbFrame, opts: &ImageOptions) -> Result<RgbImage, OpenAiError> {
+pub fn preprocess(frame: &RgbFrame, opts: &ImageOptions) -> Result<RgbImage, VlmCommonError> {
     let img =
         RgbImage::from_raw(frame.width, frame.height, frame.data.clone()).ok_or_else(|| {
-            OpenAiError::Image(format!(
+            VlmCommonError::Image(format!(
                 "frame buffer has {} bytes, expected {}x{}x3 = {}",
                 frame.data.len(),
                 frame.width,
@@ -106,7 +106,7 @@ pub fn preprocess(frame: &RgbFrame, opts: &ImageOptions) -> Result<RgbImage, Ope
             ))
         })?;
     if frame.width == 0 || frame.height == 0 {
-        return Err(OpenAiError::Image(format!(
+        return Err(VlmCommonError::Image(format!(
             "frame is {}x{}; both sides must be positive",
             frame.width, frame.height
         )));
@@ -135,36 +135,19 @@ pub fn preprocess(frame: &RgbFrame, opts: &ImageOptions) -> Result<RgbImage, Ope
 }
 
 /// PNG-encodes an image and returns the standard base64 text (no prefix).
-pub fn png_base64(img: &RgbImage) -> Result<String, OpenAiError> {
+pub fn png_base64(img: &RgbImage) -> Result<String, VlmCommonError> {
     let mut bytes = Vec::new();
     img.write_to(
         &mut std::io::Cursor::new(&mut bytes),
         image::ImageFormat::Png,
     )
-    .map_err(|e| OpenAiError::Image(format!("PNG encoding failed: {e}")))?;
+    .map_err(|e| VlmCommonError::Image(format!("PNG encoding failed: {e}")))?;
     Ok(base64::engine::general_purpose::STANDARD.encode(bytes))
 }
 
 /// [`preprocess`] then [`png_base64`]: what providers put on the wire.
-pub fn frame_png_base64(frame: &RgbFrame, opts: &ImageOptions) -> Result<String, OpenAiError> {
+pub fn frame_png_base64(frame: &RgbFrame, opts: &ImageOptions) -> Result<String, VlmCommonError> {
     png_base64(&preprocess(frame, opts)?)
-}
-
-/// Keeps at most `max` of `n` items, spread uniformly and always including
-/// the first and the last; returns the kept indices in order.
-pub fn uniform_subset(n: usize, max: usize) -> Vec<usize> {
-    if n <= max {
-        return (0..n).collect();
-    }
-    if max == 0 {
-        return Vec::new();
-    }
-    if max == 1 {
-        return vec![n - 1];
-    }
-    (0..max)
-        .map(|i| (i as f64 * (n - 1) as f64 / (max - 1) as f64).round() as usize)
-        .collect()
 }
 
 #[cfg(test)]
@@ -240,12 +223,5 @@ mod tests {
         let bytes = base64::engine::general_purpose::STANDARD.decode(b).unwrap();
         let img = image::load_from_memory(&bytes).unwrap();
         assert_eq!((img.width(), img.height()), (448, 448));
-    }
-
-    #[test]
-    fn uniform_subset_keeps_ends() {
-        assert_eq!(uniform_subset(3, 8), vec![0, 1, 2]);
-        assert_eq!(uniform_subset(10, 3), vec![0, 5, 9]);
-        assert_eq!(uniform_subset(10, 1), vec![9]);
     }
 }
