@@ -107,3 +107,52 @@ fn long_multi_byte_error_bodies_are_cut_on_a_character() {
         "{not_json}"
     );
 }
+
+/// A one-shot server on loopback answering 200 with `body` in chunked
+/// transfer encoding (no `Content-Length`), `chunk` bytes at a time.
+fn chunked_server(body: String, chunk: usize) -> String {
+    use std::io::{Read, Write};
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = l.local_addr().unwrap();
+    std::thread::spawn(move || {
+        let (mut s, _) = l.accept().unwrap();
+        let mut req = Vec::new();
+        let mut buf = [0u8; 4096];
+        // The request is small: headers and body arrive before we answer.
+        while !String::from_utf8_lossy(&req).contains("\"m\"}") {
+            let n = s.read(&mut buf).unwrap();
+            if n == 0 {
+                break;
+            }
+            req.extend_from_slice(&buf[..n]);
+        }
+        let mut out = b"HTTP/1.1 200 OK\r\ncontent-type: application/json\r\ntransfer-encoding: chunked\r\n\r\n".to_vec();
+        for c in body.as_bytes().chunks(chunk) {
+            out.extend_from_slice(format!("{:x}\r\n", c.len()).as_bytes());
+            out.extend_from_slice(c);
+            out.extend_from_slice(b"\r\n");
+        }
+        out.extend_from_slice(b"0\r\n\r\n");
+        // The client may hang up once it has read enough.
+        let _ = s.write_all(&out);
+    });
+    format!("http://{addr}/api/chat")
+}
+
+#[test]
+fn oversized_chunked_reply_without_length_is_refused() {
+    let body = format!("{{\"message\": {{\"content\": \"{}\"}}}}", "x".repeat(4096));
+    let usage = UsageCounter::default();
+    let e = JsonEndpoint::new(chunked_server(body.clone(), 512), None, 10.0, FAST)
+        .unwrap()
+        .with_max_response_bytes(1024);
+    let err = post(&e, &usage).unwrap_err();
+    assert!(
+        matches!(err, VlmCommonError::TooLarge { limit: 1024, .. }),
+        "{err}"
+    );
+    // Under the cap, the same chunked body is read whole.
+    let e = JsonEndpoint::new(chunked_server(body, 512), None, 10.0, FAST).unwrap();
+    let v = post(&e, &usage).unwrap();
+    assert_eq!(v["message"]["content"].as_str().unwrap().len(), 4096);
+}
