@@ -1,7 +1,7 @@
 //! Budget rules shared by the oracles: spreading budgets from difficulty
 //! scores with exactly one hardest stage, the paper's keyword heuristic
-//! fallback, and validation/repair of an assignment (a VLM's or a
-//! hand-edited table's).
+//! fallback, checks of budget ranges, and validation/repair of an assignment
+//! (a VLM's or a hand-edited table's).
 use vadf_api::{BudgetRanges, StageBudget, StageTemplate};
 
 use crate::repair::Repairs;
@@ -128,6 +128,23 @@ pub fn heuristic(stages: &[StageTemplate], ranges: &BudgetRanges) -> Vec<StageBu
 /// Whether `b` is the hardest budget of `ranges`.
 pub fn is_hardest(b: &StageBudget, ranges: &BudgetRanges) -> bool {
     b.n_action_steps == ranges.n_action_steps[0] && b.n_denoise_steps == ranges.n_denoise_steps[1]
+}
+
+/// Checks that ranges are ordered and positive.
+pub fn check_ranges(r: &BudgetRanges) -> std::result::Result<(), String> {
+    let [a0, a1] = r.n_action_steps;
+    let [d0, d1] = r.n_denoise_steps;
+    if a0 == 0 || a0 > a1 {
+        return Err(format!(
+            "ranges.n_action_steps = [{a0}, {a1}]: need 1 <= min <= max"
+        ));
+    }
+    if d0 == 0 || d0 > d1 {
+        return Err(format!(
+            "ranges.n_denoise_steps = [{d0}, {d1}]: need 1 <= min <= max"
+        ));
+    }
+    Ok(())
 }
 
 /// Checks an assignment strictly (for tables read from disk): one budget per

@@ -15,6 +15,8 @@
 #![warn(missing_docs)]
 
 pub mod budgets;
+mod error;
+pub mod hvts_params;
 pub mod prompts;
 pub mod repair;
 pub mod scheduler;
@@ -23,39 +25,13 @@ pub mod tracker;
 pub mod trajectory;
 pub mod vlm_oracle;
 
-pub use scheduler::{FixedScheduler, HvtsParams, HvtsScheduler};
+pub use error::HvtsError;
+pub use hvts_params::HvtsParams;
+pub use scheduler::{FixedScheduler, HvtsScheduler};
 pub use table::{plan, plan_for_config, show};
 pub use tracker::{StageTracker, TrackerConfig};
 pub use trajectory::{TrajectoryOracle, TrajectoryParams};
 pub use vlm_oracle::VlmOracle;
-
-/// Errors of the HVTS crate.
-#[derive(Debug, thiserror::Error)]
-pub enum HvtsError {
-    /// The input given to an oracle or the tracker is unusable.
-    #[error("{0}")]
-    Input(String),
-    /// A VLM reply could not be used, even after repair.
-    #[error("unusable VLM reply: {0}")]
-    Reply(String),
-    /// A schedule table file is wrong.
-    #[error("schedule table {path}: {message}")]
-    Table {
-        /// The file.
-        path: std::path::PathBuf,
-        /// What is wrong and how to fix it.
-        message: String,
-    },
-    /// The background oracle runtime could not start.
-    #[error("cannot start the oracle runtime: {0}")]
-    Runtime(String),
-}
-
-impl From<HvtsError> for vadf_api::VadfError {
-    fn from(e: HvtsError) -> Self {
-        vadf_api::VadfError::plugin("vadf-hvts", e)
-    }
-}
 
 vadf_api::inventory::submit! {
     vadf_api::PluginEntry {

@@ -7,8 +7,9 @@ use vadf_api::{
     VadfError,
 };
 
+use crate::budgets;
+use crate::error::HvtsError;
 use crate::repair::Repairs;
-use crate::{budgets, HvtsError};
 
 const HEADER: &str = "# HVTS schedule table (written by `vadf hvts plan`; edit freely).
 # One [[stages]] entry per stage in task order and one [[budgets]] entry per
@@ -30,7 +31,7 @@ fn table_err(path: &Path, message: impl Into<String>) -> VadfError {
 pub fn load(path: &Path) -> Result<ScheduleTable> {
     let text = std::fs::read_to_string(path).map_err(|e| VadfError::io(path, e))?;
     let table: ScheduleTable = toml::from_str(&text).map_err(|e| table_err(path, e.to_string()))?;
-    check_ranges(&table.ranges).map_err(|m| table_err(path, m))?;
+    budgets::check_ranges(&table.ranges).map_err(|m| table_err(path, m))?;
     let mut names = std::collections::HashSet::new();
     for s in &table.stages {
         if s.name.is_empty() || !names.insert(s.name.as_str()) {
@@ -45,23 +46,6 @@ pub fn load(path: &Path) -> Result<ScheduleTable> {
     }
     budgets::check(&table.stages, &table.budgets, &table.ranges).map_err(|m| table_err(path, m))?;
     Ok(table)
-}
-
-/// Checks that ranges are ordered and positive.
-pub fn check_ranges(r: &BudgetRanges) -> std::result::Result<(), String> {
-    let [a0, a1] = r.n_action_steps;
-    let [d0, d1] = r.n_denoise_steps;
-    if a0 == 0 || a0 > a1 {
-        return Err(format!(
-            "ranges.n_action_steps = [{a0}, {a1}]: need 1 <= min <= max"
-        ));
-    }
-    if d0 == 0 || d0 > d1 {
-        return Err(format!(
-            "ranges.n_denoise_steps = [{d0}, {d1}]: need 1 <= min <= max"
-        ));
-    }
-    Ok(())
 }
 
 /// Writes a table atomically (temp file, fsync, rename) with an explanatory header.
@@ -93,7 +77,7 @@ pub async fn plan_async(
     path: &Path,
     force: bool,
 ) -> Result<ScheduleTable> {
-    check_ranges(ranges).map_err(|m| VadfError::invalid("budget ranges", m))?;
+    budgets::check_ranges(ranges).map_err(|m| VadfError::invalid("budget ranges", m))?;
     if path.exists() && !force {
         let t = load(path)?;
         if t.task != task.task {
@@ -194,7 +178,7 @@ pub fn plan_for_config(
     demos: Vec<DemoTrace>,
     force: bool,
 ) -> Result<ScheduleTable> {
-    let p = crate::scheduler::parse_hvts(ctx, scheduler_table)?;
+    let p = crate::hvts_params::parse_hvts(ctx, scheduler_table)?;
     let oracle = ctx
         .registry
         .build_stage_oracle(&ctx.nested("oracle"), &p.oracle)?;
@@ -203,7 +187,7 @@ pub fn plan_for_config(
         n_stages: p.n_stages,
         demos,
     };
-    let ranges = crate::scheduler::resolve_ranges(ctx, &p)?;
+    let ranges = crate::hvts_params::resolve_ranges(ctx, &p)?;
     plan(
         oracle.as_ref(),
         &task,

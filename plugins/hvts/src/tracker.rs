@@ -19,7 +19,7 @@ use vadf_api::{
     Observation, Result, RgbFrame, StageBelief, StageOracle, StageQuery, StageTemplate,
 };
 
-use crate::HvtsError;
+use crate::error::HvtsError;
 
 /// Tracker settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -27,7 +27,8 @@ use vadf_api::{
     StageOracle, StageQuery, StageTemplate, TaskContext,
 };
 
-use crate::{budgets, HvtsError};
+use crate::budgets;
+use crate::error::HvtsError;
 
 /// A per-step demonstration signal, as written in `features`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]

@@ -11,8 +11,9 @@ use vadf_api::{
     StageBudget, StageOracle, StageQuery, StageTemplate, TaskContext, TokenUsage, Vlm, VlmRequest,
 };
 
+use crate::error::HvtsError;
 use crate::repair::{self, normalise_name, preview, Repairs};
-use crate::{budgets, prompts, HvtsError};
+use crate::{budgets, prompts};
 
 fn default_keyframes() -> usize {
     8
