@@ -5,7 +5,8 @@ use serde::de::{self, Deserializer, Visitor};
 use serde::Deserialize;
 use vadf_api::{Observation, Result, RgbFrame, RobotIo, RobotSpec, StepOutcome};
 
-use crate::task::{Task, TaskKind, CONTROL_HZ};
+use crate::task::TaskKind;
+use crate::world::{Task, CONTROL_HZ};
 use crate::SimError;
 
 /// What to do with an out-of-range action.

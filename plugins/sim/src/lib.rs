@@ -27,6 +27,7 @@ mod plugin;
 pub mod push;
 pub mod render;
 mod task;
+mod world;
 
 pub use bench::{benchmark, BenchReport};
 pub use demos::{
@@ -36,4 +37,5 @@ pub use demos::{
 pub use env::{ImageSize, OnBadAction, SimConfig, SimEnv};
 pub use error::SimError;
 pub use plugin::SimExpertDataset;
-pub use task::{Expert, TaskKind, CONTROL_DT, CONTROL_HZ, SUBSTEPS};
+pub use task::TaskKind;
+pub use world::{Expert, CONTROL_DT, CONTROL_HZ, SUBSTEPS};

@@ -6,7 +6,7 @@ use vadf_api::RgbFrame;
 
 use crate::geom::{track, Aabb, V2};
 use crate::render::Canvas;
-use crate::task::{Expert, Task, CONTROL_DT, SUBSTEPS};
+use crate::world::{Expert, Task, CONTROL_DT, SUBSTEPS};
 
 /// State size: gripper xy, aperture, held, object xy, zone xy.
 pub const STATE_DIM: usize = 8;

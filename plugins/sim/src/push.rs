@@ -6,7 +6,7 @@ use vadf_api::RgbFrame;
 
 use crate::geom::{track, V2};
 use crate::render::Canvas;
-use crate::task::{Expert, Task, CONTROL_DT, SUBSTEPS};
+use crate::world::{Expert, Task, CONTROL_DT, SUBSTEPS};
 
 /// State size: pusher xy, puck xy, goal xy.
 pub const STATE_DIM: usize = 6;

@@ -1,4 +1,4 @@
-//! The task list and the interface every task and expert implements.
+//! The task list: names, layouts and the constructors of each task and its expert.
 use std::fmt;
 use std::str::FromStr;
 
@@ -6,31 +6,8 @@ use serde::Deserialize;
 use vadf_api::rng::Rng;
 use vadf_api::RgbFrame;
 
+use crate::world::{Expert, Task};
 use crate::{pick_place, push, SimError};
-
-/// Control rate (as Push-T).
-pub const CONTROL_HZ: f64 = 10.0;
-/// Control period, seconds.
-pub const CONTROL_DT: f32 = 0.1;
-/// Physics substeps per control period (100 Hz).
-pub const SUBSTEPS: usize = 10;
-
-/// A simulated world. Actions given to `step` are already validated.
-pub(crate) trait Task: Send {
-    fn reset(&mut self, seed: u64);
-    fn state(&self) -> Vec<f32>;
-    fn step(&mut self, action: &[f32]);
-    fn reward(&self) -> f32;
-    fn success(&self) -> bool;
-    fn stage(&self) -> usize;
-    fn render(&self, w: u32, h: u32) -> RgbFrame;
-}
-
-/// A scripted policy that sees only the state vector.
-pub trait Expert: Send {
-    /// The action for the current state.
-    fn act(&mut self, state: &[f32]) -> Vec<f32>;
-}
 
 /// The built-in tasks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize)]
