@@ -197,9 +197,29 @@ pub struct StageTemplate {
     pub name: String,
     /// What happens in this stage.
     pub description: String,
-    /// A numeric signature a VLM-free oracle recognises the stage by (empty for VLM oracles).
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub signature: Vec<f32>,
+    /// What the oracle that made the stage recognises it by (the trajectory
+    /// oracle's stage prototype); `None` for VLM oracles.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub signature: Option<OracleData>,
+}
+
+/// Data a stage oracle keeps with a stage for itself: opaque text (e.g. JSON)
+/// that only the oracle that made it decodes; a schedule table stores it as a
+/// string.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct OracleData(String);
+
+impl OracleData {
+    /// Wraps an oracle's encoded data.
+    pub fn new(text: impl Into<String>) -> Self {
+        OracleData(text.into())
+    }
+
+    /// The encoded text, for the oracle that made it.
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
 }
 
 /// A stage with its budget, as stored in a schedule table.

@@ -299,7 +299,7 @@ mod tests {
         StageTemplate {
             name: name.into(),
             description: desc.into(),
-            signature: vec![],
+            signature: None,
         }
     }
 

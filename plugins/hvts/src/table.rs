@@ -2,6 +2,7 @@
 //! human-editable TOML file, reused when present, checked on every load.
 use std::path::Path;
 
+use serde::Deserialize;
 use vadf_api::{
     BudgetRanges, BuildContext, DemoTrace, Result, ScheduleTable, StageOracle, TaskContext,
     VadfError,
@@ -16,8 +17,19 @@ const HEADER: &str = "# HVTS schedule table (written by `vadf hvts plan`; edit f
 # stage in the same order: n_action_steps = N_a (actions executed per chunk),
 # n_denoise_steps = N_d (denoising steps per chunk), both inside [ranges].
 # Exactly one stage must be the hardest (min N_a, max N_d).
-# `signature` is the trajectory oracle's stage prototype; leave it as it is.
+# `format` is the file format; `signature` is the stage oracle's own data
+# (the trajectory oracle's stage prototype); leave both as they are.
 ";
+
+/// The table file format written and read: 2 since a stage's `signature` is
+/// its oracle's opaque text (format 1, without a `format` key, held float lists).
+pub const FORMAT: i64 = 2;
+
+/// The top-level `format` key, read before the rest.
+#[derive(Deserialize)]
+struct Header {
+    format: Option<i64>,
+}
 
 fn table_err(path: &Path, message: impl Into<String>) -> VadfError {
     HvtsError::Table {
@@ -30,7 +42,7 @@ fn table_err(path: &Path, message: impl Into<String>) -> VadfError {
 /// Reads and checks a table file.
 pub fn load(path: &Path) -> Result<ScheduleTable> {
     let text = std::fs::read_to_string(path).map_err(|e| VadfError::io(path, e))?;
-    let table: ScheduleTable = toml::from_str(&text).map_err(|e| table_err(path, e.to_string()))?;
+    let table = parse(&text).map_err(|m| table_err(path, m))?;
     budgets::check_ranges(&table.ranges).map_err(|m| table_err(path, m))?;
     let mut names = std::collections::HashSet::new();
     for s in &table.stages {
@@ -48,9 +60,27 @@ pub fn load(path: &Path) -> Result<ScheduleTable> {
     Ok(table)
 }
 
+/// Parses a table file's text: its `format` first (an older or newer file
+/// is refused with what to do), then the table (errors show the line).
+fn parse(text: &str) -> std::result::Result<ScheduleTable, String> {
+    let header: Header = toml::from_str(text).map_err(|e| e.to_string())?;
+    match header.format {
+        Some(FORMAT) => {}
+        None => return Err(format!("has no `format` key: it was written by an older vadf (table format 1) and this one reads format {FORMAT}; re-plan with `vadf hvts plan CONFIG --force`")),
+        Some(f) => return Err(format!("table format {f} is not the format {FORMAT} this vadf reads; re-plan with `vadf hvts plan CONFIG --force`")),
+    }
+    let mut root = toml::de::DeTable::parse(text).map_err(|e| e.to_string())?;
+    root.get_mut().remove("format");
+    ScheduleTable::deserialize(toml::de::Deserializer::from(root)).map_err(|mut e| {
+        e.set_input(Some(text));
+        e.to_string()
+    })
+}
+
 /// Writes a table atomically (temp file, fsync, rename) with an explanatory header.
 pub fn save(table: &ScheduleTable, path: &Path) -> Result<()> {
     let body = toml::to_string_pretty(table).map_err(|e| table_err(path, e.to_string()))?;
+    let body = format!("format = {FORMAT}\n{body}");
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| VadfError::io(dir, e))?;
     }

@@ -211,7 +211,7 @@ pub fn fallback_stages(task: &str, k: usize) -> Vec<StageTemplate> {
             .map(|(n, d)| StageTemplate {
                 name: n.to_string(),
                 description: format!("{d} (task: {task})"),
-                signature: vec![],
+                signature: None,
             })
             .collect();
     }
@@ -222,7 +222,7 @@ pub fn fallback_stages(task: &str, k: usize) -> Vec<StageTemplate> {
                 "part {} of {k} of the task, in time order (task: {task})",
                 i + 1
             ),
-            signature: vec![],
+            signature: None,
         })
         .collect()
 }
@@ -294,7 +294,7 @@ fn parse_stages(
         out.push(StageTemplate {
             name,
             description,
-            signature: vec![],
+            signature: None,
         });
     }
     if out.len() != k {
@@ -649,7 +649,7 @@ mod tests {
             .map(|n| StageTemplate {
                 name: n.to_string(),
                 description: format!("{n} it"),
-                signature: vec![],
+                signature: None,
             })
             .collect()
     }

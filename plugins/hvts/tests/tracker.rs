@@ -84,7 +84,7 @@ fn stages() -> Vec<StageTemplate> {
         .map(|n| StageTemplate {
             name: n.to_string(),
             description: format!("{n} the object"),
-            signature: vec![],
+            signature: None,
         })
         .collect()
 }

@@ -2,8 +2,9 @@
 //! pick-place demos (≥ 80% frame accuracy), offline and online.
 mod common;
 
-use vadf_api::{BudgetRanges, StageOracle, StageQuery, TaskContext};
-use vadf_hvts::trajectory::{TrajectoryOracle, TrajectoryParams};
+use vadf_api::{BudgetRanges, OracleData, StageOracle, StageQuery, TaskContext};
+use vadf_hvts::table;
+use vadf_hvts::trajectory::{Prototype, TrajectoryOracle, TrajectoryParams};
 
 fn rt() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread()
@@ -159,7 +160,7 @@ fn bad_inputs_are_clear_errors() {
     let no_sig = vec![vadf_api::StageTemplate {
         name: "a".into(),
         description: "x".into(),
-        signature: vec![],
+        signature: None,
     }];
     let q = StageQuery {
         states: vec![vec![0.0; 4]],
@@ -179,17 +180,88 @@ fn signature_round_trip_and_gripper_detection() {
     let (_, protos) = o.segment(&t.demos, 5).unwrap();
     assert_eq!(protos[0].layout.gripper_dim, Some(3));
     for p in &protos {
-        let back = vadf_hvts::trajectory::Prototype::from_signature(&p.to_signature()).unwrap();
+        let back = Prototype::from_signature(&p.to_signature().unwrap()).unwrap();
         assert_eq!(&back, p);
-        // Tables written before relations (signature version 1) still load.
-        let mut v1 = p.to_signature();
-        v1[0] = 1.0;
-        assert_eq!(
-            &vadf_hvts::trajectory::Prototype::from_signature(&v1).unwrap(),
-            p
+    }
+    let sig: serde_json::Value =
+        serde_json::from_str(protos[0].to_signature().unwrap().as_str()).unwrap();
+    let decode = |v: &serde_json::Value| {
+        Prototype::from_signature(&OracleData::new(v.to_string())).unwrap_err()
+    };
+    // Another codec version is named as such.
+    let mut other = sig.clone();
+    other["version"] = 2.into();
+    assert!(decode(&other).contains("signature version 2 is not 3"));
+    // A decoded prototype must fit its layout: one mean per column.
+    let mut short = sig.clone();
+    short["prototype"]["mean"].as_array_mut().unwrap().pop();
+    let e = decode(&short);
+    assert!(e.contains("means but the layout gives"), "{e}");
+    let mut zero = sig.clone();
+    zero["prototype"]["std"][0] = 0.0.into();
+    assert!(decode(&zero).contains("not positive"));
+    assert!(Prototype::from_signature(&OracleData::new("[2.0]")).is_err());
+}
+
+#[test]
+fn tables_round_trip_on_disk_and_old_ones_are_refused() {
+    let o = oracle();
+    let rt = rt();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("t.toml");
+    let r = BudgetRanges {
+        n_action_steps: [8, 15],
+        n_denoise_steps: [20, 40],
+    };
+    let planned = table::plan(&o, &task(0..3), &r, &path, false).unwrap();
+    let text = std::fs::read_to_string(&path).unwrap();
+    assert!(text.contains("format = 2"), "{text}");
+    let loaded = table::load(&path).unwrap();
+    assert_eq!(loaded, planned);
+    // The loaded table classifies on its own.
+    let (d, _) = common::demo(300);
+    let q = StageQuery {
+        states: d.states[..8].to_vec(),
+        current_stage: Some(0),
+        ..StageQuery::default()
+    };
+    rt.block_on(o.classify(&loaded.stages, &q, 2)).unwrap();
+    // A table of format 1 (no `format` key, float-list signatures) or of an
+    // unknown format says how to re-plan it.
+    let v1 = text
+        .replace("format = 2\n", "")
+        .lines()
+        .map(|l| match l.starts_with("signature = ") {
+            true => "signature = [2.0, 3.0, 3.0]",
+            false => l,
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    for (body, want) in [
+        (v1, "older vadf (table format 1)"),
+        (
+            text.replace("format = 2", "format = 3"),
+            "table format 3 is not",
+        ),
+    ] {
+        std::fs::write(&path, body).unwrap();
+        let e = table::load(&path).unwrap_err().to_string();
+        assert!(
+            e.contains(want) && e.contains("re-plan with `vadf hvts plan CONFIG --force`"),
+            "{e}"
         );
     }
-    assert!(vadf_hvts::trajectory::Prototype::from_signature(&[2.0]).is_err());
+    // Errors in the rest of the file still point at the line.
+    std::fs::write(
+        &path,
+        text.replace("n_denoise_steps = ", "n_denoise_step = "),
+    )
+    .unwrap();
+    let e = table::load(&path).unwrap_err().to_string();
+    assert!(
+        e.contains("unknown field `n_denoise_step`") && e.contains("line"),
+        "{e}"
+    );
 }
 
 fn build_ctx(reg: &vadf_api::Registry, state_dim: usize) -> vadf_api::BuildContext<'_> {
@@ -316,10 +388,11 @@ fn relation_layout_checked_against_the_demos_and_round_trips() {
     // gripper 1 + dist 1 + speed(hand) 1 + state 1 + velocity 3 (x, y, z: all but the gripper)
     assert_eq!(protos[0].layout.n_cols(), 7);
     for p in &protos {
-        let sig = p.to_signature();
-        let back = vadf_hvts::trajectory::Prototype::from_signature(&sig).unwrap();
+        let sig = p.to_signature().unwrap();
+        let back = Prototype::from_signature(&sig).unwrap();
         assert_eq!(&back, p);
-        assert!(vadf_hvts::trajectory::Prototype::from_signature(&sig[..sig.len() - 1]).is_err());
+        let cut = OracleData::new(&sig.as_str()[..sig.as_str().len() - 1]);
+        assert!(Prototype::from_signature(&cut).is_err());
     }
     // A table from these prototypes classifies a query; a too-short state is refused.
     let stages = rt.block_on(o.decompose(&task(0..3))).unwrap();

@@ -1,6 +1,7 @@
 //! Feature extraction: which state dims and signals make a feature vector
 //! ([`Layout`]), resolved from the params on the demos, and the per-step
 //! feature rows of a state sequence.
+use serde::{Deserialize, Serialize};
 use vadf_api::DemoTrace;
 
 use super::feature::Feature;
@@ -8,7 +9,8 @@ use super::params::{check_params, TrajectoryParams};
 use crate::error::HvtsError;
 
 /// A resolved signal: [`Feature`] with keypoints turned into state indices.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Signal {
     /// The gripper value (state dim [`Layout::gripper_dim`]).
     Gripper,
@@ -42,7 +44,8 @@ impl Signal {
 }
 
 /// Which state dims and signals make a feature vector.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Layout {
     /// Gripper state index.
     pub gripper_dim: Option<usize>,

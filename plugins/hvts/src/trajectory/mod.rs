@@ -15,8 +15,8 @@
 //! minimises the within-segment squared deviation (piecewise-constant fit),
 //! with a minimum segment length. Segment k of every demo forms stage k's
 //! prototype: per-feature mean and standard deviation in raw units, stored in
-//! the stage template's `signature` (so a table read from disk classifies on
-//! its own; layout in [`Prototype`]).
+//! the stage template's `signature` as JSON text (so a table read from disk
+//! classifies on its own; codec in [`Prototype::to_signature`]).
 //!
 //! One file per concern: `feature.rs` (the `features` DSL), `params.rs` (the
 //! TOML table and its checks), `layout.rs` (feature extraction),

@@ -138,7 +138,11 @@ fn prototypes_of(stages: &[StageTemplate]) -> std::result::Result<Vec<Prototype>
     stages
         .iter()
         .map(|s| {
-            Prototype::from_signature(&s.signature).map_err(|e| {
+            let decoded = match &s.signature {
+                Some(sig) => Prototype::from_signature(sig),
+                None => Err("it has none".to_string()),
+            };
+            decoded.map_err(|e| {
                 HvtsError::Input(format!(
                     "stage `{}` has no usable trajectory signature ({e}); build the table with the trajectory oracle (`vadf hvts plan --force`)",
                     s.name
@@ -169,23 +173,25 @@ impl StageOracle for TrajectoryOracle {
         };
         let (_, protos) = self.segment(&task.demos, k)?;
         let diff = Self::difficulty(&protos);
-        Ok(protos
+        protos
             .iter()
             .zip(names)
             .zip(diff)
-            .map(|((p, name), d)| StageTemplate {
-                description: format!(
-                    "segment {} of the demos: {:.0}% of a demo, mean speed {:.4}, {:.1} gripper events, difficulty {:.2}",
+            .map(|((p, name), d)| {
+                Ok(StageTemplate {
+                    description: format!(
+                        "segment {} of the demos: {:.0}% of a demo, mean speed {:.4}, {:.1} gripper events, difficulty {:.2}",
+                        name,
+                        p.frac * 100.0,
+                        p.mean_speed,
+                        p.gripper_events,
+                        d
+                    ),
                     name,
-                    p.frac * 100.0,
-                    p.mean_speed,
-                    p.gripper_events,
-                    d
-                ),
-                name,
-                signature: p.to_signature(),
+                    signature: Some(p.to_signature().map_err(HvtsError::Input)?),
+                })
             })
-            .collect())
+            .collect()
     }
 
     async fn assign(

@@ -1,17 +1,14 @@
 //! A stage's prototype: its feature statistics and difficulty measures, and
 //! the likelihood of a feature row under it.
+use serde::{Deserialize, Serialize};
+
 use super::layout::Layout;
 
 /// A stage's recognisable signature: the feature layout and per-feature
-/// mean/std in raw units, plus difficulty measures.
-///
-/// Encoded in [`StageTemplate::signature`] as
-/// `[2 (version), gripper_dim or -1, n_pos, pos dims.., n_signals, signals..,
-/// smooth, n_cols, weights.., means.., stds.., mean_speed, gripper_events, frac]`,
-/// a signal being its code (1 gripper, 2 speed, 3 velocity, 4 curvature) or
-/// `5, n, a dims.., n, b dims.., floor` (dist) or `6, dim` (state).
-/// Version 1 (codes 1–4 only, same layout) is read too.
-#[derive(Debug, Clone, PartialEq)]
+/// mean/std in raw units, plus difficulty measures. Kept in the stage
+/// template's `signature` (see [`Prototype::to_signature`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Prototype {
     /// The feature layout.
     pub layout: Layout,
