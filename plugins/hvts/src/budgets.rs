@@ -205,7 +205,7 @@ pub fn enforce(
     ranges: &BudgetRanges,
     repairs: &mut Repairs,
 ) {
-    let [a0, a1] = ranges.n_action_steps;
+    let a0 = ranges.n_action_steps[0];
     let [d0, d1] = ranges.n_denoise_steps;
     if budgets.len() > 1 && budgets.iter().all(|b| b.budget() == budgets[0].budget()) {
         repairs.note(format!(
@@ -215,6 +215,33 @@ pub fn enforce(
         budgets.clone_from_slice(&heuristic(stages, ranges));
         return;
     }
+    clamp_into(budgets, ranges, repairs);
+    if budgets.len() <= 1 {
+        if let Some(b) = budgets.first_mut() {
+            b.n_action_steps = a0;
+            b.n_denoise_steps = d1;
+        }
+        return;
+    }
+    let chosen = choose_hardest(stages, budgets, ranges, repairs);
+    budgets[chosen].n_action_steps = a0;
+    budgets[chosen].n_denoise_steps = d1;
+    let d_top = d1.saturating_sub(1).max(d0);
+    for (i, b) in budgets.iter_mut().enumerate() {
+        if i != chosen && b.n_denoise_steps >= d1 && d1 > d0 {
+            repairs.note(format!(
+                "stage `{}`: lowered N_d {} → {d_top} (only the hardest stage uses the maximum)",
+                b.name, b.n_denoise_steps
+            ));
+            b.n_denoise_steps = d_top;
+        }
+    }
+}
+
+/// Clamps every budget into the ranges, noting each change.
+fn clamp_into(budgets: &mut [StageBudget], ranges: &BudgetRanges, repairs: &mut Repairs) {
+    let [a0, a1] = ranges.n_action_steps;
+    let [d0, d1] = ranges.n_denoise_steps;
     for b in budgets.iter_mut() {
         let (a, d) = (
             b.n_action_steps.clamp(a0, a1),
@@ -229,17 +256,22 @@ pub fn enforce(
             b.n_denoise_steps = d;
         }
     }
-    if budgets.len() <= 1 {
-        if let Some(b) = budgets.first_mut() {
-            b.n_action_steps = a0;
-            b.n_denoise_steps = d1;
-        }
-        return;
-    }
+}
+
+/// The one stage to keep (or make) hardest: the only hardest one, else the
+/// one with the most denoising steps, then the fewest actions, then the
+/// highest keyword score; the choice is noted.
+fn choose_hardest(
+    stages: &[StageTemplate],
+    budgets: &[StageBudget],
+    ranges: &BudgetRanges,
+    repairs: &mut Repairs,
+) -> usize {
+    let (a0, d1) = (ranges.n_action_steps[0], ranges.n_denoise_steps[1]);
     let hard: Vec<usize> = (0..budgets.len())
         .filter(|&i| is_hardest(&budgets[i], ranges))
         .collect();
-    let chosen = if hard.len() == 1 {
+    if hard.len() == 1 {
         hard[0]
     } else {
         let pool: Vec<usize> = if hard.is_empty() {
@@ -276,18 +308,6 @@ pub fn enforce(
             ));
         }
         best
-    };
-    budgets[chosen].n_action_steps = a0;
-    budgets[chosen].n_denoise_steps = d1;
-    let d_top = d1.saturating_sub(1).max(d0);
-    for (i, b) in budgets.iter_mut().enumerate() {
-        if i != chosen && b.n_denoise_steps >= d1 && d1 > d0 {
-            repairs.note(format!(
-                "stage `{}`: lowered N_d {} → {d_top} (only the hardest stage uses the maximum)",
-                b.name, b.n_denoise_steps
-            ));
-            b.n_denoise_steps = d_top;
-        }
     }
 }
 

@@ -303,6 +303,9 @@ fn parse_stages(
     Ok(out)
 }
 
+/// One `(stage index, N_a, N_d)` per entry of the budget reply.
+type Entry = (Option<usize>, Option<i64>, Option<i64>);
+
 fn parse_budgets(
     reply: &str,
     stages: &[StageTemplate],
@@ -310,45 +313,11 @@ fn parse_budgets(
     rep: &mut Repairs,
 ) -> std::result::Result<Vec<StageBudget>, String> {
     let list = repair::parse_json_list(reply, rep)?;
-    let mut got: Vec<(Option<usize>, Option<i64>, Option<i64>)> = Vec::new();
-    for (i, item) in list.iter().enumerate() {
-        let Value::Object(m) = item else {
-            return Err(format!(
-                "entry {} is not an object: {}",
-                i + 1,
-                preview(&item.to_string())
-            ));
-        };
-        let name = m.get("name").and_then(|v| v.as_str()).map(normalise_name);
-        let idx = name
-            .as_ref()
-            .and_then(|n| stages.iter().position(|s| &s.name == n));
-        if idx.is_none() {
-            rep.note(format!(
-                "entry {} names an unknown stage {:?}",
-                i + 1,
-                name.as_deref().unwrap_or("(none)")
-            ));
-        }
-        let a = m
-            .get("n_action_steps")
-            .and_then(|v| repair::as_int(v, "n_action_steps", rep));
-        let d_key = [
-            "num_inference_steps",
-            "n_denoise_steps",
-            "num_denoising_steps",
-            "n_inference_steps",
-        ]
+    let mut got: Vec<Entry> = list
         .iter()
-        .find(|k| m.contains_key(**k));
-        let d = d_key.and_then(|k| {
-            if *k != "num_inference_steps" {
-                rep.note(format!("read num_inference_steps from key `{k}`"));
-            }
-            repair::as_int(&m[*k], "num_inference_steps", rep)
-        });
-        got.push((idx, a, d));
-    }
+        .enumerate()
+        .map(|(i, item)| read_entry(i, item, stages, rep))
+        .collect::<std::result::Result<_, _>>()?;
     // Unknown names but one entry per stage: match by position.
     if got.len() == stages.len() && got.iter().all(|g| g.0.is_none()) {
         rep.note("no entry named a known stage; matched entries to stages by position");
@@ -356,6 +325,63 @@ fn parse_budgets(
             g.0 = Some(i);
         }
     }
+    apply_entries(got, stages, ranges, rep)
+}
+
+/// Entry `i` of the budget reply: the stage it names (if known) and its
+/// values, read leniently (other key names, numbers as strings).
+fn read_entry(
+    i: usize,
+    item: &Value,
+    stages: &[StageTemplate],
+    rep: &mut Repairs,
+) -> std::result::Result<Entry, String> {
+    let Value::Object(m) = item else {
+        return Err(format!(
+            "entry {} is not an object: {}",
+            i + 1,
+            preview(&item.to_string())
+        ));
+    };
+    let name = m.get("name").and_then(|v| v.as_str()).map(normalise_name);
+    let idx = name
+        .as_ref()
+        .and_then(|n| stages.iter().position(|s| &s.name == n));
+    if idx.is_none() {
+        rep.note(format!(
+            "entry {} names an unknown stage {:?}",
+            i + 1,
+            name.as_deref().unwrap_or("(none)")
+        ));
+    }
+    let a = m
+        .get("n_action_steps")
+        .and_then(|v| repair::as_int(v, "n_action_steps", rep));
+    let d_key = [
+        "num_inference_steps",
+        "n_denoise_steps",
+        "num_denoising_steps",
+        "n_inference_steps",
+    ]
+    .iter()
+    .find(|k| m.contains_key(**k));
+    let d = d_key.and_then(|k| {
+        if *k != "num_inference_steps" {
+            rep.note(format!("read num_inference_steps from key `{k}`"));
+        }
+        repair::as_int(&m[*k], "num_inference_steps", rep)
+    });
+    Ok((idx, a, d))
+}
+
+/// The budgets from the read entries: the heuristic's where a stage or value
+/// is missing, then repaired with [`budgets::enforce`].
+fn apply_entries(
+    got: Vec<Entry>,
+    stages: &[StageTemplate],
+    ranges: &BudgetRanges,
+    rep: &mut Repairs,
+) -> std::result::Result<Vec<StageBudget>, String> {
     let fallback = budgets::heuristic(stages, ranges);
     let mut out = fallback.clone();
     let mut seen = vec![false; stages.len()];
@@ -427,36 +453,7 @@ pub fn parse_belief(
             }
         }
     } else {
-        for line in text.lines() {
-            let line = line.trim().trim_start_matches(['-', '*', '•', ' ']).trim();
-            let line = line
-                .trim_start_matches(|c: char| c.is_ascii_digit())
-                .trim_start_matches(['.', ')'])
-                .trim();
-            let Some((name, p)) = line.rsplit_once(':').or_else(|| line.rsplit_once('=')) else {
-                if !line.is_empty() {
-                    rep.note(format!("ignored line {}", preview(line)));
-                }
-                continue;
-            };
-            let p_raw = p.trim().trim_end_matches([',', ';', '.']).trim();
-            let (num, pct) = match p_raw.strip_suffix('%') {
-                Some(n) => (n.trim(), true),
-                None => (p_raw, false),
-            };
-            let Ok(mut v) = num.parse::<f32>() else {
-                rep.note(format!("ignored line {}", preview(line)));
-                continue;
-            };
-            if pct {
-                v /= 100.0;
-                rep.note(format!("read a percentage in {}", preview(line)));
-            }
-            pairs.push((
-                name.trim().trim_matches(['`', '"', '\'', '*']).to_string(),
-                v,
-            ));
-        }
+        pairs.extend(text.lines().filter_map(|line| belief_line(line, rep)));
     }
     let mut ranked: Vec<(String, f32)> = Vec::new();
     for (raw, p) in pairs {
@@ -498,6 +495,39 @@ pub fn parse_belief(
         }
     }
     Ok(StageBelief { ranked })
+}
+
+/// One `name: probability` line (bullets, numbering, `=`, percentages
+/// accepted); other lines are noted and skipped.
+fn belief_line(line: &str, rep: &mut Repairs) -> Option<(String, f32)> {
+    let line = line.trim().trim_start_matches(['-', '*', '•', ' ']).trim();
+    let line = line
+        .trim_start_matches(|c: char| c.is_ascii_digit())
+        .trim_start_matches(['.', ')'])
+        .trim();
+    let Some((name, p)) = line.rsplit_once(':').or_else(|| line.rsplit_once('=')) else {
+        if !line.is_empty() {
+            rep.note(format!("ignored line {}", preview(line)));
+        }
+        return None;
+    };
+    let p_raw = p.trim().trim_end_matches([',', ';', '.']).trim();
+    let (num, pct) = match p_raw.strip_suffix('%') {
+        Some(n) => (n.trim(), true),
+        None => (p_raw, false),
+    };
+    let Ok(mut v) = num.parse::<f32>() else {
+        rep.note(format!("ignored line {}", preview(line)));
+        return None;
+    };
+    if pct {
+        v /= 100.0;
+        rep.note(format!("read a percentage in {}", preview(line)));
+    }
+    Some((
+        name.trim().trim_matches(['`', '"', '\'', '*']).to_string(),
+        v,
+    ))
 }
 
 #[async_trait]
