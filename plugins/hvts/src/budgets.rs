@@ -1,7 +1,7 @@
 //! Budget rules shared by the oracles: spreading budgets from difficulty
 //! scores with exactly one hardest stage, the paper's keyword heuristic
-//! fallback, and validation/repair of an assignment (a VLM's or a
-//! hand-edited table's).
+//! fallback, checks of budget ranges, and validation/repair of an assignment
+//! (a VLM's or a hand-edited table's).
 use vadf_api::{BudgetRanges, StageBudget, StageTemplate};
 
 use crate::repair::Repairs;
@@ -130,6 +130,23 @@ pub fn is_hardest(b: &StageBudget, ranges: &BudgetRanges) -> bool {
     b.n_action_steps == ranges.n_action_steps[0] && b.n_denoise_steps == ranges.n_denoise_steps[1]
 }
 
+/// Checks that ranges are ordered and positive.
+pub fn check_ranges(r: &BudgetRanges) -> std::result::Result<(), String> {
+    let [a0, a1] = r.n_action_steps;
+    let [d0, d1] = r.n_denoise_steps;
+    if a0 == 0 || a0 > a1 {
+        return Err(format!(
+            "ranges.n_action_steps = [{a0}, {a1}]: need 1 <= min <= max"
+        ));
+    }
+    if d0 == 0 || d0 > d1 {
+        return Err(format!(
+            "ranges.n_denoise_steps = [{d0}, {d1}]: need 1 <= min <= max"
+        ));
+    }
+    Ok(())
+}
+
 /// Checks an assignment strictly (for tables read from disk): one budget per
 /// stage in stage order, inside the ranges, exactly one hardest stage, not
 /// all equal. Returns what is wrong.
@@ -188,7 +205,7 @@ pub fn enforce(
     ranges: &BudgetRanges,
     repairs: &mut Repairs,
 ) {
-    let [a0, a1] = ranges.n_action_steps;
+    let a0 = ranges.n_action_steps[0];
     let [d0, d1] = ranges.n_denoise_steps;
     if budgets.len() > 1 && budgets.iter().all(|b| b.budget() == budgets[0].budget()) {
         repairs.note(format!(
@@ -198,6 +215,33 @@ pub fn enforce(
         budgets.clone_from_slice(&heuristic(stages, ranges));
         return;
     }
+    clamp_into(budgets, ranges, repairs);
+    if budgets.len() <= 1 {
+        if let Some(b) = budgets.first_mut() {
+            b.n_action_steps = a0;
+            b.n_denoise_steps = d1;
+        }
+        return;
+    }
+    let chosen = choose_hardest(stages, budgets, ranges, repairs);
+    budgets[chosen].n_action_steps = a0;
+    budgets[chosen].n_denoise_steps = d1;
+    let d_top = d1.saturating_sub(1).max(d0);
+    for (i, b) in budgets.iter_mut().enumerate() {
+        if i != chosen && b.n_denoise_steps >= d1 && d1 > d0 {
+            repairs.note(format!(
+                "stage `{}`: lowered N_d {} → {d_top} (only the hardest stage uses the maximum)",
+                b.name, b.n_denoise_steps
+            ));
+            b.n_denoise_steps = d_top;
+        }
+    }
+}
+
+/// Clamps every budget into the ranges, noting each change.
+fn clamp_into(budgets: &mut [StageBudget], ranges: &BudgetRanges, repairs: &mut Repairs) {
+    let [a0, a1] = ranges.n_action_steps;
+    let [d0, d1] = ranges.n_denoise_steps;
     for b in budgets.iter_mut() {
         let (a, d) = (
             b.n_action_steps.clamp(a0, a1),
@@ -212,17 +256,22 @@ pub fn enforce(
             b.n_denoise_steps = d;
         }
     }
-    if budgets.len() <= 1 {
-        if let Some(b) = budgets.first_mut() {
-            b.n_action_steps = a0;
-            b.n_denoise_steps = d1;
-        }
-        return;
-    }
+}
+
+/// The one stage to keep (or make) hardest: the only hardest one, else the
+/// one with the most denoising steps, then the fewest actions, then the
+/// highest keyword score; the choice is noted.
+fn choose_hardest(
+    stages: &[StageTemplate],
+    budgets: &[StageBudget],
+    ranges: &BudgetRanges,
+    repairs: &mut Repairs,
+) -> usize {
+    let (a0, d1) = (ranges.n_action_steps[0], ranges.n_denoise_steps[1]);
     let hard: Vec<usize> = (0..budgets.len())
         .filter(|&i| is_hardest(&budgets[i], ranges))
         .collect();
-    let chosen = if hard.len() == 1 {
+    if hard.len() == 1 {
         hard[0]
     } else {
         let pool: Vec<usize> = if hard.is_empty() {
@@ -259,18 +308,6 @@ pub fn enforce(
             ));
         }
         best
-    };
-    budgets[chosen].n_action_steps = a0;
-    budgets[chosen].n_denoise_steps = d1;
-    let d_top = d1.saturating_sub(1).max(d0);
-    for (i, b) in budgets.iter_mut().enumerate() {
-        if i != chosen && b.n_denoise_steps >= d1 && d1 > d0 {
-            repairs.note(format!(
-                "stage `{}`: lowered N_d {} → {d_top} (only the hardest stage uses the maximum)",
-                b.name, b.n_denoise_steps
-            ));
-            b.n_denoise_steps = d_top;
-        }
     }
 }
 
@@ -282,7 +319,7 @@ mod tests {
         StageTemplate {
             name: name.into(),
             description: desc.into(),
-            signature: vec![],
+            signature: None,
         }
     }
 
