@@ -13,13 +13,14 @@
 //! every file fsynced, then renamed into place; an existing target is moved
 //! aside first and removed after the rename, so at every instant either the
 //! old or the new complete checkpoint is on disk.
-use std::collections::HashMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Tensor};
 use vadf_api::{rng::Rng, LinearNormalizer, PolicyDims, Result, VadfError};
+/// The tensors under `prefix.`, the prefix removed (the trainer state's parts).
+pub use vadf_nn::strip_prefix;
 
 /// File names inside a checkpoint directory.
 pub mod files {
@@ -217,56 +218,24 @@ pub fn read_tensors(path: &Path) -> Result<Vec<(String, Tensor)>> {
     })
 }
 
-/// Copies `tensors` into `vs`, requiring exactly the same names and shapes;
-/// `file` names the source in errors.
-pub fn load_strict(vs: &mut VarStore, tensors: &[(String, Tensor)], file: &str) -> Result<()> {
-    let src: HashMap<&str, &Tensor> = tensors.iter().map(|(n, t)| (n.as_str(), t)).collect();
-    let vars = sorted_vars(vs);
-    for (name, var) in &vars {
-        let t = src.get(name.as_str()).ok_or_else(|| {
-            VadfError::invalid(
+/// Copies `tensors` into `vs` with vadf-nn's strict loader (exactly the same
+/// names and shapes, convertible dtypes); errors name `file` and every
+/// offending tensor as `source_name` spells it.
+pub fn load_strict(
+    vs: &mut VarStore,
+    tensors: &[(String, Tensor)],
+    file: &str,
+    source_name: &dyn Fn(&str) -> String,
+) -> Result<()> {
+    vadf_nn::load_strict(vs, tensors, |_| false)
+        .map(|_| ())
+        .map_err(|e| match e.map_names(source_name) {
+            vadf_nn::NnError::Weights(r) => VadfError::invalid(
                 file,
-                format!(
-                    "tensor `{name}` (shape {:?}) of the model is missing; \
-                     the checkpoint is of another model or config",
-                    var.size()
-                ),
-            )
-        })?;
-        if t.size() != var.size() {
-            return Err(VadfError::shape(
-                format!("{file}: `{name}`"),
-                format!("{:?} (the model's)", var.size()),
-                format!("{:?} (the checkpoint's)", t.size()),
-            ));
-        }
-    }
-    let names: std::collections::HashSet<&str> = vars.iter().map(|(n, _)| n.as_str()).collect();
-    let mut extra: Vec<&str> = src
-        .keys()
-        .filter(|k| !names.contains(*k))
-        .copied()
-        .collect();
-    if !extra.is_empty() {
-        extra.sort_unstable();
-        return Err(VadfError::invalid(
-            file,
-            format!(
-                "tensor `{}` is not a variable of the model ({} unexpected in all); \
-                 the checkpoint is of another model or config",
-                extra[0],
-                extra.len()
+                format!("{r}; the weights are of another network or config"),
             ),
-        ));
-    }
-    let device = vs.device();
-    tch::no_grad(|| {
-        for (name, var) in &vars {
-            let mut v = var.shallow_clone();
-            v.copy_(&src[name.as_str()].to_device(device));
-        }
-    });
-    Ok(())
+            other => other.into(),
+        })
 }
 
 /// Loads the chosen weights of a checkpoint into `vs` (strict names and shapes).
@@ -288,7 +257,7 @@ pub fn load_weights(dir: &Path, vs: &mut VarStore, which: Weights) -> Result<()>
         Weights::Model => need(dir, files::MODEL)?,
     };
     let t = read_tensors(&file)?;
-    load_strict(vs, &t, &file.display().to_string())
+    load_strict(vs, &t, &file.display().to_string(), &str::to_string)
 }
 
 /// The normalisers and dims of a checkpoint.
@@ -330,18 +299,6 @@ pub fn read_trainer_state(dir: &Path) -> Result<(TrainerState, Vec<(String, Tens
         .map_err(|e| VadfError::invalid(p.display().to_string(), e.to_string()))?;
     let t = read_tensors(&need(dir, files::TRAINER_TENSORS)?)?;
     Ok((st, t))
-}
-
-/// Tensors under `prefix.` with the prefix removed.
-pub fn strip_prefix(tensors: &[(String, Tensor)], prefix: &str) -> Vec<(String, Tensor)> {
-    let p = format!("{prefix}.");
-    tensors
-        .iter()
-        .filter_map(|(n, t)| {
-            n.strip_prefix(&p)
-                .map(|s| (s.to_string(), t.shallow_clone()))
-        })
-        .collect()
 }
 
 #[cfg(test)]

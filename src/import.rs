@@ -8,21 +8,24 @@
 //!   the low-dim policies).
 //! - [`import_lerobot`]: a LeRobot diffusion checkpoint directory
 //!   (`config.json` + `model.safetensors`): `diffusion.unet.*` renamed to DP's
-//!   names by [`vadf_nn::lerobot_to_dp_name`], normalisers from LeRobot's
+//!   names by [`vadf_dp_unet::names::lerobot_to_dp_name`], normalisers from LeRobot's
 //!   `Normalize` buffers (`normalize_inputs.buffer_observation_state.{min,max}`
 //!   or `{mean,std}`, `unnormalize_outputs.buffer_action.*`), and the network
 //!   and scheduler options of `config.json` checked against the given config.
 //!
-//! Both build the config's backbone, require every one of its variables with
-//! the same shape (an error names the tensor, in the source's own naming, and
-//! both shapes), and write `model.safetensors` and `ema.safetensors` (the same
-//! weights: DP's exported EMA policy, LeRobot's only weights), `normalizer.json`
-//! and `config.toml` (the given config's text).
+//! Which tensors are the network's, under which name, is the backbone's
+//! knowledge ([`vadf_dp_unet::names`]). Both build the config's backbone, load
+//! them with the strict loader (an error names every missing, unexpected or
+//! mis-shaped tensor, in the source's own naming, with both shapes), and
+//! write `model.safetensors` and `ema.safetensors` (the same weights: DP's
+//! exported EMA policy, LeRobot's only weights), `normalizer.json` and
+//! `config.toml` (the given config's text).
 use std::collections::HashMap;
 use std::path::Path;
 
 use tch::Tensor;
 use vadf_api::{LinearNormalizer, Result, VadfError};
+use vadf_dp_unet::names::{dp_normalizer_name, lerobot_buffer_name, Format, NameMap};
 
 use crate::checkpoint::{self, CheckpointData, Normalizers};
 use crate::Composition;
@@ -71,54 +74,14 @@ fn write_import(
     let table = comp.require("backbone", "`vadf import`")?;
     let ctx = comp.context("backbone")?;
     let mut denoiser = comp.registry.build_denoiser(&ctx, table)?;
-    let src = tensor_map(model);
-    let mut vars: Vec<(String, Tensor)> = denoiser.var_store().variables().into_iter().collect();
-    vars.sort_by(|a, b| a.0.cmp(&b.0));
-    for (name, var) in &vars {
-        let Some(t) = src.get(name.as_str()) else {
-            return Err(VadfError::invalid(
-                file,
-                format!(
-                    "tensor `{}` (shape {:?} in the configured backbone, DP name `{name}`) is missing; \
-                     the checkpoint is of another network or the config's [backbone]/[policy] differ",
-                    source_name(name),
-                    var.size()
-                ),
-            ));
-        };
-        if t.size() != var.size() {
-            return Err(VadfError::shape(
-                format!("{file}: `{}`", source_name(name)),
-                format!("{:?} (the configured backbone's `{name}`)", var.size()),
-                format!("{:?} (the checkpoint's)", t.size()),
-            ));
-        }
-    }
-    let names: std::collections::HashSet<&str> = vars.iter().map(|(n, _)| n.as_str()).collect();
-    let mut extra: Vec<&str> = src.keys().copied().filter(|k| !names.contains(k)).collect();
-    if !extra.is_empty() {
-        extra.sort_unstable();
-        return Err(VadfError::invalid(
-            file,
-            format!(
-                "tensor `{}` is not a variable of the configured backbone ({} such in all); \
-                 the checkpoint is of another network or the config's [backbone] differs",
-                source_name(extra[0]),
-                extra.len()
-            ),
-        ));
-    }
-    let model: Vec<(String, Tensor)> = model
-        .iter()
-        .map(|(n, t)| (n.clone(), t.to_kind(tch::Kind::Float)))
-        .collect();
-    checkpoint::load_strict(denoiser.var_store_mut(), &model, file)?;
-    let parameters: i64 = vars.iter().map(|(_, t)| t.numel() as i64).sum();
+    checkpoint::load_strict(denoiser.var_store_mut(), model, file, source_name)?;
     let ema: Vec<(String, Tensor)> = {
         let mut v: Vec<(String, Tensor)> = denoiser.var_store().variables().into_iter().collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
     };
+    let parameters: i64 = ema.iter().map(|(_, t)| t.numel() as i64).sum();
+    let tensors = ema.len();
     checkpoint::write_checkpoint(
         out,
         &CheckpointData {
@@ -129,7 +92,24 @@ fn write_import(
             trainer: None,
         },
     )?;
-    Ok((vars.len(), parameters))
+    Ok((tensors, parameters))
+}
+
+/// The network's tensors of `all` under their dp-unet names, and the name map.
+fn network(
+    format: Format,
+    all: &[(String, Tensor)],
+    file: &str,
+) -> Result<(Vec<(String, Tensor)>, NameMap)> {
+    let names = NameMap::new(format, all.iter().map(|(n, _)| n.as_str()))
+        .map_err(|e| VadfError::invalid(file, e.to_string()))?;
+    let map = tensor_map(all);
+    let model = names
+        .weights
+        .iter()
+        .map(|(src, dp)| (dp.clone(), map[src.as_str()].shallow_clone()))
+        .collect();
+    Ok((model, names))
 }
 
 fn load_config(config: &Path) -> Result<(Composition, String)> {
@@ -151,28 +131,12 @@ pub fn import_dp(
     let (comp, text) = load_config(config)?;
     let file = state_dict.display().to_string();
     let all = checkpoint::read_tensors(state_dict)?;
-    let model = checkpoint::strip_prefix(&all, "model");
-    if model.is_empty() {
-        let mut prefixes: Vec<&str> = all
-            .iter()
-            .map(|(n, _)| n.split('.').next().unwrap_or(n))
-            .collect();
-        prefixes.sort_unstable();
-        prefixes.dedup();
-        return Err(VadfError::invalid(
-            &file,
-            format!(
-                "no `model.*` tensors (top-level names: {}); expected a DP policy state_dict \
-                 (tools/export_dp_ckpt.py writes one from a .ckpt)",
-                prefixes.join(", ")
-            ),
-        ));
-    }
+    let (model, names) = network(Format::DpPolicy, &all, &file)?;
     let p = &comp.config.policy;
     let map = tensor_map(&all);
     let norm = |key: &str, dim: usize| -> Result<LinearNormalizer> {
         let get = |what: &str| -> Result<Vec<f32>> {
-            let name = format!("normalizer.params_dict.{key}.{what}");
+            let name = dp_normalizer_name(key, what);
             let t = map.get(name.as_str()).ok_or_else(|| {
                 VadfError::invalid(
                     &file,
@@ -203,8 +167,8 @@ pub fn import_dp(
         .iter()
         .flat_map(|w| {
             [
-                format!("normalizer.params_dict.{obs_key}.{w}"),
-                format!("normalizer.params_dict.action.{w}"),
+                dp_normalizer_name(obs_key, w),
+                dp_normalizer_name("action", w),
             ]
         })
         .collect();
@@ -212,15 +176,15 @@ pub fn import_dp(
         &comp,
         &text,
         &model,
-        &|n| format!("model.{n}"),
+        &|n| names.source_name(n),
         &file,
         normalizers,
         out,
     )?;
-    let mut unused: Vec<String> = all
-        .iter()
-        .map(|(n, _)| n.clone())
-        .filter(|n| !n.starts_with("model.") && !used_norm.contains(n))
+    let mut unused: Vec<String> = names
+        .other
+        .into_iter()
+        .filter(|n| !used_norm.contains(n))
         .collect();
     unused.sort();
     Ok(ImportReport {
@@ -229,11 +193,6 @@ pub fn import_dp(
         unused,
         normalizer_source: format!("normalizer.params_dict.{{{obs_key},action}}.{{scale,offset}}"),
     })
-}
-
-/// LeRobot's buffer name of a feature (`observation.state` → `buffer_observation_state`).
-fn buffer(module: &str, feature: &str) -> String {
-    format!("{module}.buffer_{}", feature.replace('.', "_"))
 }
 
 /// A LeRobot `Normalize` buffer as a [`LinearNormalizer`]: MIN_MAX
@@ -324,38 +283,7 @@ pub fn import_lerobot(
         })?
     };
     let all = checkpoint::read_tensors(&weights)?;
-    if let Some((n, _)) = all
-        .iter()
-        .find(|(n, _)| n.starts_with("diffusion.rgb_encoder."))
-    {
-        return Err(VadfError::invalid(
-            &file,
-            format!(
-                "`{n}`: this LeRobot policy encodes images; the dp-unet backbone conditions on \
-                 low-dim state only"
-            ),
-        ));
-    }
-    let mut model = Vec::new();
-    let mut origin: HashMap<String, String> = HashMap::new();
-    for (n, t) in &all {
-        if let Some(rest) = n.strip_prefix("diffusion.unet.") {
-            let dp = vadf_nn::lerobot_to_dp_name(rest).ok_or_else(|| {
-                VadfError::invalid(
-                    &file,
-                    format!("`{n}` is not a parameter of LeRobot's U-Net"),
-                )
-            })?;
-            origin.insert(dp.clone(), n.clone());
-            model.push((dp, t.shallow_clone()));
-        }
-    }
-    if model.is_empty() {
-        return Err(VadfError::invalid(
-            &file,
-            "no `diffusion.unet.*` tensors: not a LeRobot diffusion policy checkpoint",
-        ));
-    }
+    let (model, names) = network(Format::LeRobot, &all, &file)?;
 
     // config.json against the config
     let p = &comp.config.policy;
@@ -469,11 +397,11 @@ pub fn import_lerobot(
     let env = "observation.environment_state";
     let env_dim = state_dim_of(env)
         .or_else(|| {
-            map.get(format!("{}.min", buffer("normalize_inputs", env)).as_str())
+            map.get(format!("{}.min", lerobot_buffer_name("normalize_inputs", env)).as_str())
                 .map(|t| t.numel())
         })
         .or_else(|| {
-            map.get(format!("{}.mean", buffer("normalize_inputs", env)).as_str())
+            map.get(format!("{}.mean", lerobot_buffer_name("normalize_inputs", env)).as_str())
                 .map(|t| t.numel())
         });
     let state_dim = state_dim_of("observation.state").unwrap_or(p.state_dim - env_dim.unwrap_or(0));
@@ -493,7 +421,7 @@ pub fn import_lerobot(
     let mut obs_parts = Vec::new();
     for (feature, dim) in [("observation.state", Some(state_dim)), (env, env_dim)] {
         let Some(dim) = dim else { continue };
-        let base = buffer("normalize_inputs", feature);
+        let base = lerobot_buffer_name("normalize_inputs", feature);
         match lerobot_norm(&map, &base, dim, &file)? {
             Some(n) => obs_parts.push(n),
             None => {
@@ -504,14 +432,14 @@ pub fn import_lerobot(
     }
     let action = match lerobot_norm(
         &map,
-        &buffer("unnormalize_outputs", "action"),
+        &lerobot_buffer_name("unnormalize_outputs", "action"),
         p.action_dim,
         &file,
     )? {
         Some(n) => n,
         None => match lerobot_norm(
             &map,
-            &buffer("normalize_targets", "action"),
+            &lerobot_buffer_name("normalize_targets", "action"),
             p.action_dim,
             &file,
         )? {
@@ -547,16 +475,12 @@ pub fn import_lerobot(
         &comp,
         &text,
         &model,
-        &|n| origin.get(n).cloned().unwrap_or_else(|| n.to_string()),
+        &|n| names.source_name(n),
         &file,
         normalizers,
         out,
     )?;
-    let mut unused: Vec<String> = all
-        .iter()
-        .map(|(n, _)| n.clone())
-        .filter(|n| !n.starts_with("diffusion.unet."))
-        .collect();
+    let mut unused = names.other;
     unused.sort();
     Ok(ImportReport {
         tensors,

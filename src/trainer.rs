@@ -19,7 +19,6 @@ use rand::Rng as _;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
-use vadf_aln::{Adam, AdamConfig};
 use vadf_api::data::{split_episodes, window_steps, windows};
 use vadf_api::rng::{seeded, Rng};
 use vadf_api::{
@@ -27,6 +26,7 @@ use vadf_api::{
     ObsBatch, PolicyDims, PredictionType, Result, TimestepSampler, TrainProgress, VadfError,
     Window,
 };
+use vadf_nn::optim::{Adam, AdamConfig};
 
 use crate::checkpoint::{
     self, read_normalizers, read_trainer_state, strip_prefix, CheckpointData, Normalizers,

@@ -153,6 +153,31 @@ fn missing_tensor_is_named() {
 }
 
 #[test]
+fn unexpected_tensor_is_named_in_the_source_spelling() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut t = dp_tensors();
+    t.push((
+        "model.down_modules.9.0.residual_conv.weight".into(),
+        Tensor::zeros([2], (tch::Kind::Float, tch::Device::Cpu)),
+    ));
+    let f = tmp.path().join("sd.safetensors");
+    Tensor::write_safetensors(&t, &f).unwrap();
+    let e = vadf::import::import_dp(
+        &f,
+        &fixtures().join("tiny.toml"),
+        &tmp.path().join("ck"),
+        "obs",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("`model.down_modules.9.0.residual_conv.weight` [2] is not a variable"),
+        "{e}"
+    );
+    assert!(!tmp.path().join("ck").exists());
+}
+
+#[test]
 fn shape_mismatch_names_the_tensor_and_both_shapes() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = std::fs::read_to_string(fixtures().join("tiny.toml"))

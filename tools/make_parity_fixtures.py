@@ -331,7 +331,8 @@ IMPORT_DIMS = dict(state_dim=3, action_dim=2, horizon=8, n_obs_steps=2, n_action
 
 
 def dp_to_lerobot_name(name):
-    """Inverse of vadf_nn::lerobot_to_dp_name: DP's names as LeRobot's
+    """Inverse of vadf_dp_unet::names::lerobot_to_dp_name (as its
+    dp_to_lerobot_name): DP's names as LeRobot's
     DiffusionConditionalUnet1d spells them (conv1/conv2 for blocks.0/blocks.1,
     bare sampling convs)."""
     parts = name.split(".")

@@ -30,6 +30,7 @@ use tch::{nn::VarStore, Device, Kind, Tensor};
 use vadf_api::{BuildContext, Denoiser, ObsBatch, PolicyDims, VadfError};
 
 pub use model::{TransformerConfig, TransformerForDiffusion};
+pub use vadf_nn::LoadReport;
 
 /// The plugin name users write as `kind = "dp-transformer"`.
 pub const PLUGIN_NAME: &str = "dp-transformer";
@@ -57,43 +58,18 @@ pub enum DpTransformerError {
         /// Found shape.
         found: String,
     },
-    /// Imported weights do not cover the model or have other shapes.
-    #[error("cannot load DP-T weights: {}", weights_message(.missing, .mismatched))]
-    Weights {
-        /// Model variables absent from the map.
-        missing: Vec<String>,
-        /// `(name, model shape, map shape)` of variables whose shapes differ.
-        mismatched: Vec<(String, Vec<i64>, Vec<i64>)>,
-    },
+    /// Imported weights do not fit the model (the report names each tensor
+    /// missing, unexpected, mis-shaped or of another dtype).
+    #[error(
+        "DP-T: {0}; names are DP policy state_dict keys such as \
+         `model.input_emb.weight` (a bare TransformerForDiffusion state_dict needs the \
+         `model.` prefix), other shapes mean another configuration: check horizon, \
+         n_obs_steps, state/action dims, n_emb, n_layer"
+    )]
+    Weights(#[source] vadf_nn::NnError),
     /// libtorch failed (reading a file, a kernel).
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
-}
-
-fn weights_message(missing: &[String], mismatched: &[(String, Vec<i64>, Vec<i64>)]) -> String {
-    let mut parts = Vec::new();
-    if !missing.is_empty() {
-        parts.push(format!(
-            "{} missing tensor(s): {} (names are DP policy state_dict keys such as \
-             `model.input_emb.weight`; a bare TransformerForDiffusion state_dict needs the \
-             `model.` prefix)",
-            missing.len(),
-            missing.join(", ")
-        ));
-    }
-    if !mismatched.is_empty() {
-        let m: Vec<String> = mismatched
-            .iter()
-            .map(|(n, want, got)| format!("{n}: model {want:?}, weights {got:?}"))
-            .collect();
-        parts.push(format!(
-            "{} tensor(s) with another shape: {} (the weights were made for another \
-             configuration: check horizon, n_obs_steps, state/action dims, n_emb, n_layer)",
-            m.len(),
-            m.join("; ")
-        ));
-    }
-    parts.join("; ")
 }
 
 impl From<DpTransformerError> for VadfError {
@@ -215,14 +191,14 @@ pub fn init_weights(vs: &VarStore, cfg: &TransformerConfig, seed: u64) {
     });
 }
 
-/// What [`DpTransformer::load_state_dict`] did.
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
-pub struct LoadReport {
-    /// Variables loaded (all of the model's).
-    pub loaded: usize,
-    /// Keys of the map the model does not use (DP's `mask`/`memory_mask`
-    /// buffers, `_dummy_variable`, normaliser entries...), sorted.
-    pub unused: Vec<String>,
+/// Whether a DP policy `state_dict` key is one of this model's weights: under
+/// `model.`, except the buffers DP registers there (`mask`, `memory_mask`,
+/// `_dummy_variable`). Everything else (those buffers, `normalizer.*`) is
+/// no weight.
+pub fn is_weight_name(name: &str) -> bool {
+    name.strip_prefix(PREFIX)
+        .and_then(|r| r.strip_prefix('.'))
+        .is_some_and(|r| !matches!(r, "mask" | "memory_mask" | "_dummy_variable"))
 }
 
 /// The DP-T denoiser: a [`TransformerForDiffusion`] in its own [`VarStore`].
@@ -311,48 +287,20 @@ impl DpTransformer {
     }
 
     /// Copies every model variable from `tensors` (keys are DP policy
-    /// state_dict names, `model.*`). Errors, before changing anything, naming
-    /// each missing tensor and each tensor whose shape differs (both shapes).
+    /// state_dict names, `model.*`; the keys that are no weight, see
+    /// [`is_weight_name`], are only listed in [`LoadReport::unused`]).
+    /// Errors, before changing anything, naming each missing, unexpected,
+    /// mis-shaped (both shapes) or wrongly typed tensor.
     pub fn load_state_dict(
         &mut self,
         tensors: &HashMap<String, Tensor>,
     ) -> Result<LoadReport, DpTransformerError> {
-        let vars = self.vs.variables();
-        let mut names: Vec<&String> = vars.keys().collect();
-        names.sort();
-        let (mut missing, mut mismatched) = (Vec::new(), Vec::new());
-        for n in &names {
-            match tensors.get(*n) {
-                None => missing.push((*n).clone()),
-                Some(t) if t.size() != vars[*n].size() => {
-                    mismatched.push(((*n).clone(), vars[*n].size(), t.size()))
-                }
-                Some(_) => {}
-            }
-        }
-        if !missing.is_empty() || !mismatched.is_empty() {
-            return Err(DpTransformerError::Weights {
-                missing,
-                mismatched,
-            });
-        }
-        tch::no_grad(|| -> Result<(), DpTransformerError> {
-            for n in &names {
-                let mut v = vars[*n].shallow_clone();
-                v.f_copy_(&tensors[*n])?;
-            }
-            Ok(())
-        })?;
-        let mut unused: Vec<String> = tensors
-            .keys()
-            .filter(|k| !vars.contains_key(*k))
-            .cloned()
+        let source: Vec<(String, Tensor)> = tensors
+            .iter()
+            .map(|(n, t)| (n.clone(), t.shallow_clone()))
             .collect();
-        unused.sort();
-        Ok(LoadReport {
-            loaded: names.len(),
-            unused,
-        })
+        vadf_nn::load_strict(&self.vs, &source, |n| !is_weight_name(n))
+            .map_err(DpTransformerError::Weights)
     }
 
     /// [`DpTransformer::load_state_dict`] from a safetensors file.

@@ -306,14 +306,11 @@ fn load_state_dict_names_missing_and_misshaped() {
     let before = dst.var_store().variables()["model.ln_f.weight"].copy();
     let err = dst.load_state_dict(&map).unwrap_err();
     match &err {
-        DpTransformerError::Weights {
-            missing,
-            mismatched,
-        } => {
-            assert_eq!(missing, &vec!["model.head.bias".to_string()]);
+        DpTransformerError::Weights(vadf_nn::NnError::Weights(r)) => {
+            assert_eq!(r.missing, vec![("model.head.bias".to_string(), vec![2])]);
             assert_eq!(
-                mismatched,
-                &vec![("model.pos_emb".into(), vec![1, 6, 16], vec![1, 7, 16])]
+                r.mismatched,
+                vec![("model.pos_emb".into(), vec![1, 6, 16], vec![1, 7, 16])]
             );
         }
         other => panic!("unexpected {other}"),

@@ -7,8 +7,11 @@
 //! timestep embedding and fed to every residual block by FiLM.
 //!
 //! Parameter names are DP's `state_dict` names (see `vadf-nn`), so DP
-//! weights load with [`DpUnet::load_dp_state_dict`].
+//! weights load with [`DpUnet::load_dp_state_dict`]; [`names`] says which
+//! tensors of a DP or LeRobot checkpoint are the network's.
 #![warn(missing_docs)]
+
+pub mod names;
 
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
@@ -26,6 +29,22 @@ pub enum DpUnetError {
         key: &'static str,
         /// What was wrong and what is valid.
         message: String,
+    },
+    /// A checkpoint's tensor is not one this backbone can take.
+    #[error("`{name}`: {message}")]
+    Tensor {
+        /// The tensor, in the checkpoint's naming.
+        name: String,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// A checkpoint has none of the network's tensors.
+    #[error("no {expected} (top-level names: {top_level})")]
+    NoNetwork {
+        /// Which tensors were looked for.
+        expected: String,
+        /// The checkpoint's top-level name segments.
+        top_level: String,
     },
     /// The shared layers failed.
     #[error(transparent)]
@@ -157,10 +176,11 @@ impl DpUnet {
         &self.net
     }
 
-    /// Loads weights named as DP's `ConditionalUnet1D.state_dict()` (strip a
-    /// policy checkpoint's `model.` prefix first with `vadf_nn::strip_prefix`).
+    /// Loads weights named as DP's `ConditionalUnet1D.state_dict()`, exactly
+    /// those (strip a policy checkpoint's `model` prefix first with
+    /// `vadf_nn::strip_prefix`).
     pub fn load_dp_state_dict(&mut self, tensors: &[(String, Tensor)]) -> Result<LoadReport> {
-        Ok(vadf_nn::load_dp_state_dict(&self.vs, tensors)?)
+        Ok(vadf_nn::load_strict(&self.vs, tensors, |_| false)?)
     }
 }
 

@@ -181,12 +181,7 @@ fn dp_weights_through_the_denoiser_match_pytorch() {
         obs_as_global_cond: true,
     };
     let mut d = DpUnet::new(&cfg, &dims(3, 2, 16), Device::Cpu, 0).unwrap();
-    let weights = vadf_nn::strip_prefix(
-        t.iter()
-            .map(|(n, x)| (n.clone(), x.shallow_clone()))
-            .collect(),
-        "weights.",
-    );
+    let weights = vadf_nn::strip_prefix(&t, "weights");
     assert!(d.load_dp_state_dict(&weights).unwrap().unused.is_empty());
     let gc = get("input.global_cond");
     let b = gc.size()[0];

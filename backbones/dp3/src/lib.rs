@@ -23,7 +23,7 @@ use vadf_api::VadfError;
 pub use cloud::{crop_cloud, farthest_point_sample, prepare_cloud, Crop};
 pub use denoiser::{Dp3, Dp3Config, Dp3Params, PLUGIN_NAME};
 pub use encoder::{Dp3Encoder, EncoderConfig, PointNetEncoderXyz};
-pub use vadf_nn::{ConditionalUnet1D, UnetConfig};
+pub use vadf_nn::{ConditionalUnet1D, LoadReport, UnetConfig};
 
 /// Errors of this crate.
 #[derive(Debug, thiserror::Error)]
@@ -57,95 +57,39 @@ pub enum Dp3Error {
         /// Found shape.
         found: String,
     },
-    /// Imported weights do not cover the model or have other shapes.
-    #[error("cannot load DP3 weights: {}", weights_message(.missing, .mismatched))]
-    Weights {
-        /// Model variables absent from the map.
-        missing: Vec<String>,
-        /// `(name, model shape, map shape)` of variables whose shapes differ.
-        mismatched: Vec<(String, Vec<i64>, Vec<i64>)>,
-    },
+    /// Imported weights do not fit the model (the report names each tensor
+    /// missing, unexpected, mis-shaped or of another dtype).
+    #[error(
+        "DP3: {0}; names are DP3 policy state_dict keys (`obs_encoder.*`, `model.*`), other \
+         shapes mean another configuration: check state_dim, action_dim, n_obs_steps, \
+         down_dims and encoder sizes"
+    )]
+    Weights(#[source] vadf_nn::NnError),
     /// libtorch failed.
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
 }
 
-fn weights_message(missing: &[String], mismatched: &[(String, Vec<i64>, Vec<i64>)]) -> String {
-    let mut parts = Vec::new();
-    if !missing.is_empty() {
-        parts.push(format!(
-            "{} missing tensor(s): {} (names are DP3 policy state_dict keys: \
-             `obs_encoder.*`, `model.*`)",
-            missing.len(),
-            missing.join(", ")
-        ));
-    }
-    if !mismatched.is_empty() {
-        let m: Vec<String> = mismatched
-            .iter()
-            .map(|(n, want, got)| format!("{n}: model {want:?}, weights {got:?}"))
-            .collect();
-        parts.push(format!(
-            "{} tensor(s) with another shape: {} (check state_dim, action_dim, \
-             n_obs_steps, down_dims and encoder sizes)",
-            m.len(),
-            m.join("; ")
-        ));
-    }
-    parts.join("; ")
+/// Whether a DP3 policy `state_dict` key is one of this model's weights
+/// (`obs_encoder.*`, `model.*`); the rest (`normalizer.*`...) is not.
+pub fn is_weight_name(name: &str) -> bool {
+    name.starts_with("obs_encoder.") || name.starts_with("model.")
 }
 
-/// What [`load_named`] did.
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
-pub struct LoadReport {
-    /// Variables loaded (all of the store's).
-    pub loaded: usize,
-    /// Keys of the map the store does not have, sorted.
-    pub unused: Vec<String>,
-}
-
-/// Copies every variable of `vs` from `tensors` by name. Errors, before
-/// changing anything, naming each missing tensor and each shape mismatch
-/// (both shapes).
+/// Copies every variable of `vs` from `tensors` by name with vadf-nn's
+/// strict loader; keys that are no weight ([`is_weight_name`]) are only
+/// listed in [`LoadReport::unused`]. Errors, before changing anything,
+/// naming each missing, unexpected, mis-shaped (both shapes) or wrongly
+/// typed tensor.
 pub fn load_named(
     vs: &VarStore,
     tensors: &std::collections::HashMap<String, Tensor>,
 ) -> Result<LoadReport, Dp3Error> {
-    let vars = vs.variables();
-    let mut names: Vec<&String> = vars.keys().collect();
-    names.sort();
-    let (mut missing, mut mismatched) = (Vec::new(), Vec::new());
-    for n in &names {
-        match tensors.get(*n) {
-            None => missing.push((*n).clone()),
-            Some(t) if t.size() != vars[*n].size() => {
-                mismatched.push(((*n).clone(), vars[*n].size(), t.size()))
-            }
-            Some(_) => {}
-        }
-    }
-    if !missing.is_empty() || !mismatched.is_empty() {
-        return Err(Dp3Error::Weights {
-            missing,
-            mismatched,
-        });
-    }
-    tch::no_grad(|| -> Result<(), Dp3Error> {
-        for n in &names {
-            vars[*n].shallow_clone().f_copy_(&tensors[*n])?;
-        }
-        Ok(())
-    })?;
-    let mut unused: Vec<String> = tensors
-        .keys()
-        .filter(|k| !vars.contains_key(*k))
-        .cloned()
+    let source: Vec<(String, Tensor)> = tensors
+        .iter()
+        .map(|(n, t)| (n.clone(), t.shallow_clone()))
         .collect();
-    unused.sort();
-    Ok(LoadReport {
-        loaded: names.len(),
-        unused,
-    })
+    vadf_nn::load_strict(vs, &source, |n| !is_weight_name(n)).map_err(Dp3Error::Weights)
 }
 
 impl From<Dp3Error> for VadfError {

@@ -88,11 +88,14 @@ fn loader_names_mis_shaped_tensors() {
     let _ = Dp3Encoder::new(vs.root() / "obs_encoder", &EncoderConfig::dp3(6));
     let e = load_named(&vs, &map).unwrap_err().to_string();
     assert!(
-        e.contains("obs_encoder.state_mlp.0.weight: model [64, 6], weights [64, 5]"),
+        e.contains("`obs_encoder.state_mlp.0.weight`: model [64, 6], weights [64, 5]"),
         "{e}"
     );
     let vs = tch::nn::VarStore::new(Device::Cpu);
     let _ = (vs.root() / "model").var("extra", &[2], tch::nn::Init::Const(0.0));
     let e = load_named(&vs, &map).unwrap_err().to_string();
-    assert!(e.contains("1 missing tensor(s): model.extra"), "{e}");
+    assert!(
+        e.contains("1 missing") && e.contains("`model.extra` [2] is missing"),
+        "{e}"
+    );
 }

@@ -1,4 +1,5 @@
 //! The crate's error enum.
+use crate::LoadReport;
 
 /// What can go wrong building, running or loading the shared layers.
 #[derive(Debug, thiserror::Error)]
@@ -21,34 +22,28 @@ pub enum NnError {
         /// What was found.
         found: String,
     },
-    /// A weight file lacks a tensor the network has.
-    #[error("weights lack `{name}` ({expected:?}); the file has {available} tensors{hint}")]
-    MissingTensor {
-        /// The network's parameter name.
-        name: String,
-        /// Its shape in the network.
-        expected: Vec<i64>,
-        /// How many tensors the file has.
-        available: usize,
-        /// A hint, e.g. a prefix to strip.
-        hint: String,
-    },
-    /// A weight file's tensor has another shape than the network's parameter.
-    #[error(
-        "weight `{name}` has shape {found:?} in the file but {expected:?} in the network; \
-         the checkpoint was made with another config"
-    )]
-    WeightShape {
-        /// The parameter name.
-        name: String,
-        /// The network's shape.
-        expected: Vec<i64>,
-        /// The file's shape.
-        found: Vec<i64>,
-    },
+    /// Named tensors do not fit the network: the report names each one
+    /// missing, unexpected, of another shape or of another dtype.
+    #[error("cannot load weights: {0}")]
+    Weights(Box<LoadReport>),
+    /// Saved optimiser moments do not fit the optimiser's parameters.
+    #[error("cannot restore the optimiser state (saved for another model?): {0}")]
+    OptimizerState(Box<LoadReport>),
     /// libtorch failed.
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
+}
+
+impl NnError {
+    /// The error with the tensor names of a load report passed through `f`
+    /// (e.g. back to the spelling of the file they came from).
+    pub fn map_names(self, f: impl Fn(&str) -> String) -> Self {
+        match self {
+            NnError::Weights(r) => NnError::Weights(Box::new(r.renamed(f))),
+            NnError::OptimizerState(r) => NnError::OptimizerState(Box::new(r.renamed(f))),
+            other => other,
+        }
+    }
 }
 
 impl From<NnError> for vadf_api::VadfError {

@@ -3,9 +3,10 @@
 //! The layers Diffusion Policy's 1-D U-Net is made of, on `tch`, shared by
 //! the `dp-unet` (DP-C) and `dp3` backbones: [`SinusoidalPosEmb`],
 //! [`Conv1dBlock`], [`ConditionalResidualBlock1D`] (FiLM), [`Downsample1d`],
-//! [`Upsample1d`] and the whole [`ConditionalUnet1D`], plus
-//! [`load_dp_state_dict`], which loads weights saved under DP's PyTorch
-//! parameter names.
+//! [`Upsample1d`] and the whole [`ConditionalUnet1D`]; the one strict weight
+//! loader of the workspace ([`load_strict`], [`load_tensors`], reporting in a
+//! [`LoadReport`]), with which weights saved under DP's PyTorch parameter
+//! names load; and [`optim::Adam`], AdamW with checkpointable moments.
 //!
 //! Parameter names equal DP's `state_dict` keys: tch joins `Path` segments
 //! with `.` (a segment may not itself contain `.`), so
@@ -16,6 +17,7 @@
 mod error;
 mod layers;
 mod load;
+pub mod optim;
 mod unet;
 
 pub use error::NnError;
@@ -23,7 +25,5 @@ pub use layers::{
     conv1d, conv_transpose1d, linear, ConditionalResidualBlock1D, Conv1dBlock, Downsample1d,
     SinusoidalPosEmb, Upsample1d,
 };
-pub use load::{
-    count_parameters, lerobot_to_dp_name, load_dp_state_dict, strip_prefix, LoadReport,
-};
+pub use load::{count_parameters, load_strict, load_tensors, strip_prefix, LoadReport};
 pub use unet::{ConditionalUnet1D, UnetConfig};

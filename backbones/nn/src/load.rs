@@ -1,174 +1,233 @@
-//! Loading weights saved under Diffusion Policy's PyTorch `state_dict` names.
-use std::collections::HashMap;
+//! The strict weight loader: named tensors into the variables of the same
+//! name, every name, shape and dtype checked both ways before anything is
+//! written.
+use std::collections::{HashMap, HashSet};
+use std::fmt;
 
 use tch::nn::VarStore;
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 use crate::NnError;
 
-/// What [`load_dp_state_dict`] did.
+/// Items named in a report's message; the rest are counted.
+const SHOWN: usize = 12;
+
+/// What a load did, or (inside [`NnError::Weights`]) why it could not.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct LoadReport {
-    /// Variables of the store that were overwritten (all of them, on success).
+    /// Variables written: all of the target's on success, none on failure.
     pub loaded: usize,
-    /// Names in the input that matched no variable (sorted), e.g. a policy's
-    /// normaliser buffers; the caller decides whether that is an error.
+    /// Source tensors the caller set aside as no weights (buffers,
+    /// normalisers, test inputs), sorted.
     pub unused: Vec<String>,
+    /// Variables the source lacks: `(name, the model's shape)`.
+    pub missing: Vec<(String, Vec<i64>)>,
+    /// Source tensors that are no variable: `(name, shape)`.
+    pub unexpected: Vec<(String, Vec<i64>)>,
+    /// `(name, the model's shape, the source's shape)`.
+    pub mismatched: Vec<(String, Vec<i64>, Vec<i64>)>,
+    /// `(name, the model's kind, the source's kind)` where the source's does
+    /// not convert: floating-point kinds convert into each other, any other
+    /// kind must be the same.
+    pub wrong_kind: Vec<(String, Kind, Kind)>,
+    /// How to fix the names (a prefix to strip or add), empty when none applies.
+    pub hint: String,
 }
 
-/// Copies `tensors` (PyTorch `state_dict` names, e.g.
-/// `down_modules.0.0.blocks.0.block.0.weight`) into the variables of `vs`
-/// of the same name. Every variable must be present with the same shape:
-/// a missing tensor or a shape mismatch is an error naming it (and both
-/// shapes); nothing is written unless every variable can be. Tensors are
-/// converted to each variable's kind and device. Names that match no
-/// variable are returned in [`LoadReport::unused`].
-pub fn load_dp_state_dict(
-    vs: &VarStore,
-    tensors: &[(String, Tensor)],
-) -> Result<LoadReport, NnError> {
-    let by_name: HashMap<&str, &Tensor> = tensors.iter().map(|(n, t)| (n.as_str(), t)).collect();
-    let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-    vars.sort_by(|a, b| a.0.cmp(&b.0));
-    // check everything first
-    for (name, var) in &vars {
-        let Some(src) = by_name.get(name.as_str()) else {
-            let hint = tensors
-                .iter()
-                .find_map(|(n, _)| n.strip_suffix(name.as_str()).filter(|p| !p.is_empty()))
-                .map(|p| {
-                    format!("; it has `{p}{name}`: strip the prefix `{p}` (see `strip_prefix`)")
-                })
-                .unwrap_or_default();
-            return Err(NnError::MissingTensor {
-                name: name.clone(),
-                expected: var.size(),
-                available: tensors.len(),
-                hint,
-            });
-        };
-        if src.size() != var.size() {
-            return Err(NnError::WeightShape {
-                name: name.clone(),
-                expected: var.size(),
-                found: src.size(),
-            });
+impl LoadReport {
+    /// Whether nothing is missing, unexpected, mis-shaped or of another kind.
+    pub fn fits(&self) -> bool {
+        self.missing.is_empty()
+            && self.unexpected.is_empty()
+            && self.mismatched.is_empty()
+            && self.wrong_kind.is_empty()
+    }
+
+    /// The report with every tensor name passed through `f` (e.g. to the
+    /// spelling of the file they came from).
+    pub fn renamed(mut self, f: impl Fn(&str) -> String) -> Self {
+        let f = &f;
+        self.unused = self.unused.iter().map(|n| f(n)).collect();
+        for (n, _) in self.missing.iter_mut().chain(self.unexpected.iter_mut()) {
+            *n = f(n);
+        }
+        for (n, _, _) in &mut self.mismatched {
+            *n = f(n);
+        }
+        for (n, _, _) in &mut self.wrong_kind {
+            *n = f(n);
+        }
+        self
+    }
+}
+
+impl fmt::Display for LoadReport {
+    /// The problems, mis-shaped tensors first, at most [`SHOWN`] named.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let mut counts = Vec::new();
+        for (n, what) in [
+            (self.mismatched.len(), "of another shape"),
+            (self.wrong_kind.len(), "of another dtype"),
+            (self.missing.len(), "missing"),
+            (self.unexpected.len(), "unexpected"),
+        ] {
+            if n > 0 {
+                counts.push(format!("{n} {what}"));
+            }
+        }
+        if counts.is_empty() {
+            return write!(f, "{} tensors loaded", self.loaded);
+        }
+        let items: Vec<String> = self
+            .mismatched
+            .iter()
+            .map(|(n, want, got)| format!("`{n}`: model {want:?}, weights {got:?}"))
+            .chain(
+                self.wrong_kind
+                    .iter()
+                    .map(|(n, want, got)| format!("`{n}`: model {want:?}, weights {got:?}")),
+            )
+            .chain(
+                self.missing
+                    .iter()
+                    .map(|(n, s)| format!("`{n}` {s:?} is missing")),
+            )
+            .chain(
+                self.unexpected
+                    .iter()
+                    .map(|(n, s)| format!("`{n}` {s:?} is not a variable of the model")),
+            )
+            .collect();
+        write!(
+            f,
+            "{}: {}",
+            counts.join(", "),
+            items[..items.len().min(SHOWN)].join("; ")
+        )?;
+        if items.len() > SHOWN {
+            write!(f, "; and {} more", items.len() - SHOWN)?;
+        }
+        if !self.hint.is_empty() {
+            write!(f, " ({})", self.hint)?;
+        }
+        Ok(())
+    }
+}
+
+fn is_float(k: Kind) -> bool {
+    matches!(k, Kind::Half | Kind::BFloat16 | Kind::Float | Kind::Double)
+}
+
+/// A prefix that makes the names fit: the source has `p.name` for a missing
+/// `name` (strip it), or `name` for a missing `p.name` (add it).
+fn prefix_hint(missing: &[(String, Vec<i64>)], unexpected: &[(String, Vec<i64>)]) -> String {
+    let Some((m, _)) = missing.first() else {
+        return String::new();
+    };
+    let with_prefix = |long: &str, short: &str| -> Option<String> {
+        long.strip_suffix(short)
+            .filter(|p| p.ends_with('.'))
+            .map(str::to_string)
+    };
+    for (u, _) in unexpected {
+        if let Some(p) = with_prefix(u, m) {
+            return format!("the weights have `{u}`: strip the prefix `{p}` (see `strip_prefix`)");
+        }
+        if let Some(p) = with_prefix(m, u) {
+            return format!("the weights have `{u}`: they lack the prefix `{p}`");
         }
     }
+    String::new()
+}
+
+/// Copies `source` into `targets` by name, strictly: every target needs a
+/// source tensor of its shape and a convertible kind, and every source
+/// tensor a target, except those for which `not_weight(name)` is true (they
+/// are only listed in [`LoadReport::unused`]). Nothing is written unless
+/// everything fits; tensors are converted to each target's kind and device.
+///
+/// # Errors
+/// [`NnError::Weights`] with the report naming every problem, or
+/// [`NnError::Torch`] when a copy fails.
+pub fn load_tensors(
+    targets: &[(String, Tensor)],
+    source: &[(String, Tensor)],
+    not_weight: impl Fn(&str) -> bool,
+) -> Result<LoadReport, NnError> {
+    let mut report = LoadReport::default();
+    let mut by_name: HashMap<&str, &Tensor> = HashMap::new();
+    for (n, t) in source {
+        if not_weight(n) {
+            report.unused.push(n.clone());
+        } else {
+            by_name.insert(n.as_str(), t);
+        }
+    }
+    report.unused.sort();
+    for (name, var) in targets {
+        match by_name.get(name.as_str()) {
+            None => report.missing.push((name.clone(), var.size())),
+            Some(t) if t.size() != var.size() => {
+                report.mismatched.push((name.clone(), var.size(), t.size()))
+            }
+            Some(t) if t.kind() != var.kind() && !(is_float(t.kind()) && is_float(var.kind())) => {
+                report.wrong_kind.push((name.clone(), var.kind(), t.kind()))
+            }
+            Some(_) => {}
+        }
+    }
+    let known: HashSet<&str> = targets.iter().map(|(n, _)| n.as_str()).collect();
+    report.unexpected = source
+        .iter()
+        .filter(|(n, _)| by_name.contains_key(n.as_str()) && !known.contains(n.as_str()))
+        .map(|(n, t)| (n.clone(), t.size()))
+        .collect();
+    report.missing.sort();
+    report.unexpected.sort();
+    report.mismatched.sort();
+    report.wrong_kind.sort_by(|a, b| a.0.cmp(&b.0));
+    if !report.fits() {
+        report.hint = prefix_hint(&report.missing, &report.unexpected);
+        return Err(NnError::Weights(Box::new(report)));
+    }
     tch::no_grad(|| -> Result<(), NnError> {
-        for (name, var) in &vars {
+        for (name, var) in targets {
             let src = by_name[name.as_str()];
             let mut v = var.shallow_clone();
             v.f_copy_(&src.f_to_kind(var.kind())?.f_to_device(var.device())?)?;
         }
         Ok(())
     })?;
-    let known: std::collections::HashSet<&str> = vars.iter().map(|(n, _)| n.as_str()).collect();
-    let mut unused: Vec<String> = tensors
-        .iter()
-        .filter(|(n, _)| !known.contains(n.as_str()))
-        .map(|(n, _)| n.clone())
-        .collect();
-    unused.sort();
-    Ok(LoadReport {
-        loaded: vars.len(),
-        unused,
-    })
+    report.loaded = targets.len();
+    Ok(report)
 }
 
-/// Keeps the tensors whose name starts with `prefix`, with the prefix removed
-/// (e.g. `model.` of a DP policy checkpoint's `state_dicts.model`).
-pub fn strip_prefix(tensors: Vec<(String, Tensor)>, prefix: &str) -> Vec<(String, Tensor)> {
+/// [`load_tensors`] into the variables of `vs` (e.g. a network's weights
+/// under DP's PyTorch `state_dict` names).
+pub fn load_strict(
+    vs: &VarStore,
+    source: &[(String, Tensor)],
+    not_weight: impl Fn(&str) -> bool,
+) -> Result<LoadReport, NnError> {
+    let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    load_tensors(&vars, source, not_weight)
+}
+
+/// The tensors named `prefix.*`, with `prefix.` removed (shallow copies),
+/// e.g. `model` of a DP policy `state_dict`.
+pub fn strip_prefix(tensors: &[(String, Tensor)], prefix: &str) -> Vec<(String, Tensor)> {
+    let p = format!("{prefix}.");
     tensors
-        .into_iter()
-        .filter_map(|(n, t)| n.strip_prefix(prefix).map(|s| (s.to_string(), t)))
+        .iter()
+        .filter_map(|(n, t)| {
+            n.strip_prefix(&p)
+                .map(|s| (s.to_string(), t.shallow_clone()))
+        })
         .collect()
 }
 
 /// Number of scalar parameters in `vs` (PyTorch's `sum(p.numel() for p in parameters())`).
 pub fn count_parameters(vs: &VarStore) -> usize {
     vs.variables().values().map(|t| t.numel()).sum()
-}
-
-/// The DP `ConditionalUnet1D` name of a LeRobot `DiffusionConditionalUnet1d`
-/// parameter (names relative to the U-Net, e.g. without LeRobot's
-/// `diffusion.unet.` prefix), or `None` for a name that is not a U-Net
-/// parameter. LeRobot (lerobot/common/policies/diffusion/modeling_diffusion.py)
-/// computes the same function but names
-///
-/// - the residual block's two `Conv1dBlock`s `conv1` / `conv2` (DP: `blocks.0` / `blocks.1`);
-/// - the down / up sampling convs as bare `Conv1d` / `ConvTranspose1d`
-///   (`down_modules.{i}.2.weight`; DP wraps them: `down_modules.{i}.2.conv.weight`).
-///
-/// Every other name (`diffusion_step_encoder.*`, `cond_encoder.1.*`,
-/// `residual_conv.*`, `final_conv.*`) is the same in both.
-pub fn lerobot_to_dp_name(name: &str) -> Option<String> {
-    let parts: Vec<&str> = name.split('.').collect();
-    let top = *parts.first()?;
-    let known = [
-        "diffusion_step_encoder",
-        "down_modules",
-        "mid_modules",
-        "up_modules",
-        "final_conv",
-    ];
-    if !known.contains(&top) {
-        return None;
-    }
-    let mut out: Vec<String> = Vec::with_capacity(parts.len() + 1);
-    for (i, p) in parts.iter().enumerate() {
-        match *p {
-            "conv1" => out.extend(["blocks".to_string(), "0".to_string()]),
-            "conv2" => out.extend(["blocks".to_string(), "1".to_string()]),
-            _ => out.push(p.to_string()),
-        }
-        // `down_modules.{i}.2.{weight,bias}` / `up_modules.{i}.2.*`: insert `conv`
-        if (top == "down_modules" || top == "up_modules") && i == 2 && *p == "2" && parts.len() == 4
-        {
-            out.push("conv".to_string());
-        }
-    }
-    Some(out.join("."))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::lerobot_to_dp_name as m;
-
-    #[test]
-    fn lerobot_names_map_to_dp_names() {
-        assert_eq!(
-            m("down_modules.0.0.conv1.block.0.weight").unwrap(),
-            "down_modules.0.0.blocks.0.block.0.weight"
-        );
-        assert_eq!(
-            m("up_modules.1.1.conv2.block.1.bias").unwrap(),
-            "up_modules.1.1.blocks.1.block.1.bias"
-        );
-        assert_eq!(
-            m("down_modules.1.2.weight").unwrap(),
-            "down_modules.1.2.conv.weight"
-        );
-        assert_eq!(
-            m("up_modules.0.2.bias").unwrap(),
-            "up_modules.0.2.conv.bias"
-        );
-        assert_eq!(
-            m("mid_modules.0.cond_encoder.1.weight").unwrap(),
-            "mid_modules.0.cond_encoder.1.weight"
-        );
-        assert_eq!(
-            m("down_modules.0.0.residual_conv.weight").unwrap(),
-            "down_modules.0.0.residual_conv.weight"
-        );
-        assert_eq!(
-            m("final_conv.0.block.0.weight").unwrap(),
-            "final_conv.0.block.0.weight"
-        );
-        assert_eq!(
-            m("diffusion_step_encoder.3.bias").unwrap(),
-            "diffusion_step_encoder.3.bias"
-        );
-        assert_eq!(m("rgb_encoder.backbone.0.weight"), None);
-    }
 }

@@ -143,48 +143,115 @@ fn config_errors_are_named() {
     assert!(bad(|c| c.diffusion_step_embed_dim = 7).contains("diffusion_step_embed_dim"));
 }
 
-#[test]
-fn loader_names_missing_and_misshaped_tensors() {
-    let (vs, _net) = tiny();
+fn tensors(vs: &VarStore) -> Vec<(String, Tensor)> {
     let mut all: Vec<(String, Tensor)> = vs
         .variables()
         .into_iter()
         .map(|(n, t)| (n, t.detach().copy() + 0.5))
         .collect();
     all.sort_by(|a, b| a.0.cmp(&b.0));
-    // prefixed names: the error suggests stripping the prefix
+    all
+}
+
+fn report(e: NnError) -> LoadReport {
+    match e {
+        NnError::Weights(r) => *r,
+        other => panic!("not a weights error: {other}"),
+    }
+}
+
+#[test]
+fn loader_copies_and_suggests_the_prefix_to_strip() {
+    let (vs, _net) = tiny();
+    let all = tensors(&vs);
     let prefixed: Vec<(String, Tensor)> = all
         .iter()
         .map(|(n, t)| (format!("model.{n}"), t.shallow_clone()))
         .collect();
-    let e = load_dp_state_dict(&vs, &prefixed).unwrap_err().to_string();
+    let e = load_strict(&vs, &prefixed, |_| false)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("strip the prefix `model.`"), "{e}");
-    let ok = load_dp_state_dict(&vs, &strip_prefix(prefixed, "model.")).unwrap();
+    // and the other way round
+    let under = VarStore::new(Device::Cpu);
+    let _ = (under.root() / "model").zeros("w", &[2]);
+    let bare = [(
+        "w".to_string(),
+        Tensor::zeros([2], (Kind::Float, Device::Cpu)),
+    )];
+    let e = load_strict(&under, &bare, |_| false)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("they lack the prefix `model.`"), "{e}");
+    let ok = load_strict(&vs, &strip_prefix(&prefixed, "model"), |_| false).unwrap();
     assert_eq!(ok.loaded, all.len());
+    assert!(ok.fits() && ok.unused.is_empty());
     let (n0, t0) = &all[0];
     assert!(vs.variables()[n0].equal(t0));
+    // float64 weights convert to the variables' float32
+    let f64s: Vec<_> = all
+        .iter()
+        .map(|(n, t)| (n.clone(), t.to_kind(Kind::Double) * 2.0))
+        .collect();
+    load_strict(&vs, &f64s, |_| false).unwrap();
+    assert_eq!(vs.variables()[n0].kind(), Kind::Float);
+    assert!(vs.variables()[n0].equal(&(t0 * 2.0)));
+}
 
-    // missing
-    let missing: Vec<_> = all[1..]
+#[test]
+fn loader_refuses_missing_unexpected_misshaped_and_wrong_kind_naming_each() {
+    let (vs, _net) = tiny();
+    let all = tensors(&vs);
+    let before = vs.variables()[&all[0].0].copy();
+    let last = all.len() - 1;
+    let mut bad: Vec<(String, Tensor)> = all[1..]
         .iter()
         .map(|(n, t)| (n.clone(), t.shallow_clone()))
         .collect();
-    let e = load_dp_state_dict(&vs, &missing).unwrap_err();
-    assert!(
-        matches!(&e, NnError::MissingTensor { name, .. } if name == n0),
-        "{e}"
+    let i = bad.len() - 1;
+    bad[i].1 = Tensor::zeros([3, 3], (Kind::Float, Device::Cpu));
+    let k = bad.len() - 2;
+    bad[k].1 = bad[k].1.to_kind(Kind::Int64);
+    bad.push((
+        "normalizer.scale".into(),
+        Tensor::ones([2], (Kind::Float, Device::Cpu)),
+    ));
+    let e = load_strict(&vs, &bad, |_| false).unwrap_err();
+    let msg = e.to_string();
+    let r = report(e);
+    assert_eq!(r.missing, vec![(all[0].0.clone(), all[0].1.size())]);
+    assert_eq!(
+        r.unexpected,
+        vec![("normalizer.scale".to_string(), vec![2])]
     );
-    // mis-shaped: names it and both shapes; nothing written
-    let mut wrong: Vec<_> = all
-        .iter()
-        .map(|(n, t)| (n.clone(), t.shallow_clone() * 0.0))
-        .collect();
-    let last = wrong.len() - 1;
-    wrong[last].1 = Tensor::zeros([3, 3], (Kind::Float, Device::Cpu));
-    let e = load_dp_state_dict(&vs, &wrong).unwrap_err().to_string();
-    assert!(e.contains(&all[last].0) && e.contains("[3, 3]"), "{e}");
-    assert!(vs.variables()[n0].equal(t0), "a failed load wrote weights");
-    // extra tensors are reported, not fatal
+    assert_eq!(
+        r.mismatched,
+        vec![(all[last].0.clone(), all[last].1.size(), vec![3, 3])]
+    );
+    assert_eq!(
+        r.wrong_kind,
+        vec![(all[last - 1].0.clone(), Kind::Float, Kind::Int64)]
+    );
+    assert_eq!(r.loaded, 0);
+    for (name, what) in [
+        (&all[0].0, "is missing"),
+        (
+            &"normalizer.scale".to_string(),
+            "is not a variable of the model",
+        ),
+        (&all[last].0, "weights [3, 3]"),
+        (&all[last - 1].0, "weights Int64"),
+    ] {
+        assert!(
+            msg.contains(&format!("`{name}`")) && msg.contains(what),
+            "{msg}"
+        );
+    }
+    assert!(
+        vs.variables()[&all[0].0].equal(&before),
+        "a failed load wrote weights"
+    );
+    // set aside by the caller: listed, not refused
     let mut extra: Vec<_> = all
         .iter()
         .map(|(n, t)| (n.clone(), t.shallow_clone()))
@@ -193,8 +260,13 @@ fn loader_names_missing_and_misshaped_tensors() {
         "normalizer.scale".into(),
         Tensor::ones([2], (Kind::Float, Device::Cpu)),
     ));
-    assert_eq!(
-        load_dp_state_dict(&vs, &extra).unwrap().unused,
-        vec!["normalizer.scale".to_string()]
+    let r = load_strict(&vs, &extra, |n| n.starts_with("normalizer.")).unwrap();
+    assert_eq!(r.unused, vec!["normalizer.scale".to_string()]);
+    // names in the caller's spelling
+    let r = report(
+        load_strict(&vs, &all[1..], |_| false)
+            .unwrap_err()
+            .map_names(|n| format!("diffusion.unet.{n}")),
     );
+    assert_eq!(r.missing[0].0, format!("diffusion.unet.{}", all[0].0));
 }

@@ -1,12 +1,12 @@
 //! Parity with Diffusion Policy's PyTorch ConditionalUnet1D: tiny networks
 //! recorded by `tools/make_parity_fixtures.py` (weights under DP's
 //! `state_dict` names, inputs, outputs) must give the same output here after
-//! `load_dp_state_dict`, within 1e-5 absolute + 1e-5 relative.
+//! `load_strict`, within 1e-5 absolute + 1e-5 relative.
 use std::path::PathBuf;
 
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
-use vadf_nn::{count_parameters, load_dp_state_dict, strip_prefix, ConditionalUnet1D, UnetConfig};
+use vadf_nn::{count_parameters, load_strict, strip_prefix, ConditionalUnet1D, UnetConfig};
 
 fn fixture(name: &str) -> (UnetConfig, serde_json::Value, Vec<(String, Tensor)>) {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/parity");
@@ -48,14 +48,8 @@ fn check(name: &str) {
             .1
             .shallow_clone()
     };
-    let weights = strip_prefix(
-        tensors
-            .iter()
-            .map(|(n, t)| (n.clone(), t.shallow_clone()))
-            .collect(),
-        "weights.",
-    );
-    let report = load_dp_state_dict(&vs, &weights).unwrap();
+    let weights = strip_prefix(&tensors, "weights");
+    let report = load_strict(&vs, &weights, |_| false).unwrap();
     assert_eq!(report.loaded, weights.len());
     assert!(report.unused.is_empty(), "{:?}", report.unused);
     let out = net

@@ -16,12 +16,10 @@
 #![warn(missing_docs)]
 
 pub mod episode;
-pub mod optim;
 pub mod schedule;
 pub mod timestep;
 
 pub use episode::{AlnReweight, AlnReweightParams, UniformEpisodeParams, UniformEpisodes};
-pub use optim::{Adam, AdamConfig};
 pub use timestep::{
     AlnParams, AlnSampler, ImportanceParams, ImportanceSampler, RewardSign, UniformParams,
     UniformTimesteps,
@@ -39,6 +37,9 @@ pub enum AlnError {
     /// A saved state does not fit this sampler.
     #[error("sampler state: {0}")]
     State(String),
+    /// Saved network weights or optimiser moments do not fit.
+    #[error("sampler state: {0}")]
+    Tensors(#[from] vadf_nn::NnError),
     /// libtorch failed.
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),

@@ -3,8 +3,8 @@ use rand::Rng as _;
 use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, Device, Kind, Tensor};
 use vadf_api::{rng::Rng, ComponentState, Result, TimestepSampler, TrainProgress};
+use vadf_nn::optim::{Adam, AdamConfig};
 
-use crate::optim::{Adam, AdamConfig};
 use crate::schedule::{betas, importance_distribution, BetaSchedule};
 use crate::{check_losses, cumulative, draw_weighted, normalised_reward, AlnError};
 
@@ -567,32 +567,20 @@ impl TimestepSampler for AlnSampler {
                 .into());
             }
         }
-        let vars = self.vs.variables();
-        for (name, var) in &vars {
-            let key = format!("net.{name}");
-            let t = state
-                .tensors
-                .iter()
-                .find(|(n, _)| *n == key)
-                .map(|(_, t)| t)
-                .ok_or_else(|| AlnError::State(format!("tensor `{key}` is missing")))?;
-            if t.size() != var.size() {
-                return Err(AlnError::State(format!(
-                    "tensor `{key}`: expected shape {:?}, found {:?}",
-                    var.size(),
-                    t.size()
-                ))
-                .into());
-            }
-            let mut v = var.shallow_clone();
-            tch::no_grad(|| v.copy_(t));
-        }
+        vadf_nn::load_strict(
+            &self.vs,
+            &vadf_nn::strip_prefix(&state.tensors, "net"),
+            |_| false,
+        )
+        .map_err(|e| AlnError::from(e.map_names(|n| format!("net.{n}"))))?;
         let adam_step = state
             .json
             .get("adam_step")
             .and_then(|v| v.as_u64())
             .ok_or_else(|| AlnError::State("`adam_step` is missing".into()))?;
-        self.opt.load_state(adam_step, &state.tensors, "adam.")?;
+        self.opt
+            .load_state(adam_step, &state.tensors, "adam.")
+            .map_err(AlnError::from)?;
         self.step = state
             .json
             .get("step")

@@ -6,7 +6,7 @@
 use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Tensor};
 
-use crate::AlnError;
+use crate::{load_tensors, NnError};
 
 /// Hyper-parameters of [`Adam`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -180,32 +180,20 @@ impl Adam {
     }
 
     /// Restores the step count and the moment buffers saved by
-    /// [`Adam::state_tensors`]; a missing buffer or a shape that differs is an error.
+    /// [`Adam::state_tensors`] from the tensors named `{prefix}*` (others are
+    /// ignored); a missing, unexpected or mis-shaped buffer is an error
+    /// naming it, and then nothing is restored.
     pub fn load_state(
         &mut self,
         step: u64,
         tensors: &[(String, Tensor)],
         prefix: &str,
-    ) -> Result<(), AlnError> {
-        let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t);
-        for (i, n) in self.names.iter().enumerate() {
-            for (kind, buf) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
-                let key = format!("{prefix}{kind}.{n}");
-                let t = find(&key).ok_or_else(|| {
-                    AlnError::State(format!(
-                        "optimiser buffer `{key}` is missing from the checkpoint"
-                    ))
-                })?;
-                if t.size() != buf.size() {
-                    return Err(AlnError::State(format!(
-                        "optimiser buffer `{key}`: expected shape {:?}, found {:?}",
-                        buf.size(),
-                        t.size()
-                    )));
-                }
-                tch::no_grad(|| buf.copy_(t));
-            }
-        }
+    ) -> Result<(), NnError> {
+        let targets = self.state_tensors(prefix);
+        load_tensors(&targets, tensors, |n| !n.starts_with(prefix)).map_err(|e| match e {
+            NnError::Weights(r) => NnError::OptimizerState(r),
+            other => other,
+        })?;
         self.step = step;
         Ok(())
     }

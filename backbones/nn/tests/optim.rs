@@ -1,6 +1,6 @@
 //! The checkpointable Adam(W) against libtorch's own AdamW.
 use tch::{nn, nn::Module, nn::OptimizerConfig, Device, Kind, Tensor};
-use vadf_aln::{Adam, AdamConfig};
+use vadf_nn::optim::{Adam, AdamConfig};
 
 fn model(seed: i64) -> (nn::VarStore, nn::Sequential) {
     tch::manual_seed(seed);
@@ -109,4 +109,48 @@ fn decay_filter_and_clipping() {
         .sum::<f64>()
         .sqrt();
     assert!((after - 1.0).abs() < 1e-4, "clipped norm {after}");
+}
+
+#[test]
+fn state_round_trips_and_a_wrong_state_is_named() {
+    let (vs, net) = model(0);
+    let mut opt = Adam::new(&vs, AdamConfig::default());
+    let x = Tensor::ones([3, 4], (Kind::Float, Device::Cpu));
+    opt.zero_grad();
+    net.forward(&x).sum(Kind::Float).backward();
+    opt.step();
+    let saved: Vec<(String, Tensor)> = opt
+        .state_tensors("optimizer.")
+        .into_iter()
+        .map(|(n, t)| (n, t.copy()))
+        .chain([(
+            "other.x".to_string(),
+            Tensor::ones([1], (Kind::Float, Device::Cpu)),
+        )])
+        .collect();
+    let mut fresh = Adam::new(&vs, AdamConfig::default());
+    fresh.load_state(1, &saved, "optimizer.").unwrap();
+    assert_eq!(fresh.step_count(), 1);
+    for ((n, a), (_, b)) in fresh.state_tensors("").iter().zip(opt.state_tensors("")) {
+        assert!(a.equal(&b), "{n}");
+    }
+    // a buffer of another model
+    let (small, _) = {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let l = nn::linear(vs.root() / "a", 4, 3, Default::default());
+        (vs, l)
+    };
+    let e = Adam::new(&small, AdamConfig::default())
+        .load_state(1, &saved, "optimizer.")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("optimiser state")
+            && e.contains("`optimizer.m.a.weight`: model [3, 4], weights [8, 4]"),
+        "{e}"
+    );
+    assert!(
+        e.contains("`optimizer.m.b.weight` [2, 8] is not a variable"),
+        "{e}"
+    );
 }

@@ -1,0 +1,319 @@
+//! Which tensors of a Diffusion Policy or LeRobot checkpoint are this
+//! backbone's weights, under which name, and where their normalisers are:
+//! pure functions of the names, for `vadf import`.
+use crate::DpUnetError;
+
+/// The checkpoint format the names come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// A DP policy `state_dict` (e.g. from `tools/export_dp_ckpt.py`): the
+    /// `ConditionalUnet1D` under `model.` in DP's own names,
+    /// `normalizer.params_dict.*` and anything else beside it.
+    DpPolicy,
+    /// A LeRobot diffusion `model.safetensors`: the U-Net under
+    /// `diffusion.unet.` in LeRobot's spelling ([`lerobot_to_dp_name`]),
+    /// `Normalize` buffers beside it.
+    LeRobot,
+}
+
+/// A checkpoint's tensor names sorted into the backbone's and the rest.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NameMap {
+    /// The format.
+    pub format: Format,
+    /// `(source name, dp-unet name)` of the network's tensors, in source order.
+    pub weights: Vec<(String, String)>,
+    /// The other names (normalisers, buffers), in source order.
+    pub other: Vec<String>,
+}
+
+const DP_PREFIX: &str = "model.";
+const LEROBOT_PREFIX: &str = "diffusion.unet.";
+const LEROBOT_IMAGES: &str = "diffusion.rgb_encoder.";
+
+impl NameMap {
+    /// Sorts `names` of a checkpoint in `format`.
+    ///
+    /// # Errors
+    /// [`DpUnetError::Tensor`] naming a LeRobot image encoder tensor (this
+    /// backbone conditions on low-dim state only) or a `diffusion.unet.*`
+    /// name that is no U-Net parameter; [`DpUnetError::NoNetwork`] when no
+    /// name is the network's.
+    pub fn new<'a>(
+        format: Format,
+        names: impl IntoIterator<Item = &'a str>,
+    ) -> Result<NameMap, DpUnetError> {
+        let names: Vec<&str> = names.into_iter().collect();
+        let (mut weights, mut other) = (Vec::new(), Vec::new());
+        match format {
+            Format::DpPolicy => {
+                for n in &names {
+                    match n.strip_prefix(DP_PREFIX) {
+                        Some(rest) => weights.push((n.to_string(), rest.to_string())),
+                        None => other.push(n.to_string()),
+                    }
+                }
+            }
+            Format::LeRobot => {
+                if let Some(n) = names.iter().find(|n| n.starts_with(LEROBOT_IMAGES)) {
+                    return Err(DpUnetError::Tensor {
+                        name: n.to_string(),
+                        message: "this LeRobot policy encodes images; the dp-unet backbone \
+                                  conditions on low-dim state only"
+                            .into(),
+                    });
+                }
+                for n in &names {
+                    let Some(rest) = n.strip_prefix(LEROBOT_PREFIX) else {
+                        other.push(n.to_string());
+                        continue;
+                    };
+                    let dp = lerobot_to_dp_name(rest).ok_or_else(|| DpUnetError::Tensor {
+                        name: n.to_string(),
+                        message: "not a parameter of LeRobot's U-Net".into(),
+                    })?;
+                    weights.push((n.to_string(), dp));
+                }
+            }
+        }
+        if weights.is_empty() {
+            let mut top: Vec<&str> = names
+                .iter()
+                .map(|n| n.split('.').next().unwrap_or(n))
+                .collect();
+            top.sort_unstable();
+            top.dedup();
+            let expected = match format {
+                Format::DpPolicy => {
+                    "`model.*` tensors; expected a DP policy state_dict \
+                     (tools/export_dp_ckpt.py writes one from a .ckpt)"
+                }
+                Format::LeRobot => {
+                    "`diffusion.unet.*` tensors: not a LeRobot diffusion policy checkpoint"
+                }
+            };
+            return Err(DpUnetError::NoNetwork {
+                expected: expected.into(),
+                top_level: top.join(", "),
+            });
+        }
+        Ok(NameMap {
+            format,
+            weights,
+            other,
+        })
+    }
+
+    /// The source's spelling of a dp-unet variable name (for error messages),
+    /// whether or not the source has it.
+    pub fn source_name(&self, dp: &str) -> String {
+        match self.format {
+            Format::DpPolicy => format!("{DP_PREFIX}{dp}"),
+            Format::LeRobot => format!("{LEROBOT_PREFIX}{}", dp_to_lerobot_name(dp)),
+        }
+    }
+}
+
+/// The name of one of DP's `LinearNormalizer` parameters in a policy
+/// `state_dict`: `normalizer.params_dict.{key}.{what}` (`what`: `scale` or `offset`).
+pub fn dp_normalizer_name(key: &str, what: &str) -> String {
+    format!("normalizer.params_dict.{key}.{what}")
+}
+
+/// LeRobot's `Normalize` buffer of a feature in a module:
+/// (`normalize_inputs`, `observation.state`) → `normalize_inputs.buffer_observation_state`;
+/// the statistics are `.min`/`.max` or `.mean`/`.std` under it.
+pub fn lerobot_buffer_name(module: &str, feature: &str) -> String {
+    format!("{module}.buffer_{}", feature.replace('.', "_"))
+}
+
+const UNET_TOP: [&str; 5] = [
+    "diffusion_step_encoder",
+    "down_modules",
+    "mid_modules",
+    "up_modules",
+    "final_conv",
+];
+
+/// Whether segment `i` of `parts` is a `{down,up}_modules.{i}.2` sampling conv
+/// (followed by only `weight` / `bias`).
+fn is_sampling_conv(parts: &[&str], i: usize) -> bool {
+    matches!(parts[0], "down_modules" | "up_modules") && i == 2 && parts[i] == "2"
+}
+
+/// The DP `ConditionalUnet1D` name of a LeRobot `DiffusionConditionalUnet1d`
+/// parameter (names relative to the U-Net, e.g. without LeRobot's
+/// `diffusion.unet.` prefix), or `None` for a name that is not a U-Net
+/// parameter. LeRobot (lerobot/common/policies/diffusion/modeling_diffusion.py)
+/// computes the same function but names
+///
+/// - the residual block's two `Conv1dBlock`s `conv1` / `conv2` (DP: `blocks.0` / `blocks.1`);
+/// - the down / up sampling convs as bare `Conv1d` / `ConvTranspose1d`
+///   (`down_modules.{i}.2.weight`; DP wraps them: `down_modules.{i}.2.conv.weight`).
+///
+/// Every other name (`diffusion_step_encoder.*`, `cond_encoder.1.*`,
+/// `residual_conv.*`, `final_conv.*`) is the same in both.
+pub fn lerobot_to_dp_name(name: &str) -> Option<String> {
+    let parts: Vec<&str> = name.split('.').collect();
+    if !UNET_TOP.contains(&parts[0]) {
+        return None;
+    }
+    let mut out: Vec<&str> = Vec::with_capacity(parts.len() + 1);
+    for (i, p) in parts.iter().enumerate() {
+        match *p {
+            "conv1" => out.extend(["blocks", "0"]),
+            "conv2" => out.extend(["blocks", "1"]),
+            _ => out.push(*p),
+        }
+        if is_sampling_conv(&parts, i) && parts.len() == 4 {
+            out.push("conv");
+        }
+    }
+    Some(out.join("."))
+}
+
+/// LeRobot's spelling of a DP `ConditionalUnet1D` name: the inverse of
+/// [`lerobot_to_dp_name`] (names it does not rename come back unchanged).
+pub fn dp_to_lerobot_name(name: &str) -> String {
+    let parts: Vec<&str> = name.split('.').collect();
+    let mut out: Vec<&str> = Vec::with_capacity(parts.len());
+    let mut i = 0;
+    while i < parts.len() {
+        let p = parts[i];
+        if p == "blocks" && matches!(parts.get(i + 1), Some(&"0") | Some(&"1")) {
+            out.push(if parts[i + 1] == "0" {
+                "conv1"
+            } else {
+                "conv2"
+            });
+            i += 2;
+            continue;
+        }
+        // `{down,up}_modules.{i}.2.conv.{weight,bias}`: LeRobot's conv is bare
+        if !(p == "conv" && i == 3 && parts.len() == 5 && is_sampling_conv(&parts, 2)) {
+            out.push(p);
+        }
+        i += 1;
+    }
+    out.join(".")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lerobot_names_map_to_dp_names_and_back() {
+        for (lr, dp) in [
+            (
+                "down_modules.0.0.conv1.block.0.weight",
+                "down_modules.0.0.blocks.0.block.0.weight",
+            ),
+            (
+                "up_modules.1.1.conv2.block.1.bias",
+                "up_modules.1.1.blocks.1.block.1.bias",
+            ),
+            ("down_modules.1.2.weight", "down_modules.1.2.conv.weight"),
+            ("up_modules.0.2.bias", "up_modules.0.2.conv.bias"),
+            (
+                "mid_modules.0.cond_encoder.1.weight",
+                "mid_modules.0.cond_encoder.1.weight",
+            ),
+            (
+                "down_modules.0.0.residual_conv.weight",
+                "down_modules.0.0.residual_conv.weight",
+            ),
+            ("final_conv.0.block.0.weight", "final_conv.0.block.0.weight"),
+            (
+                "diffusion_step_encoder.3.bias",
+                "diffusion_step_encoder.3.bias",
+            ),
+        ] {
+            assert_eq!(lerobot_to_dp_name(lr).unwrap(), dp);
+            assert_eq!(dp_to_lerobot_name(dp), lr);
+        }
+        assert_eq!(lerobot_to_dp_name("rgb_encoder.backbone.0.weight"), None);
+    }
+
+    #[test]
+    fn dp_policy_names_are_sorted_and_spelled_back() {
+        let m = NameMap::new(
+            Format::DpPolicy,
+            [
+                "model.final_conv.1.weight",
+                "normalizer.params_dict.obs.scale",
+                "_dummy_variable",
+            ],
+        )
+        .unwrap();
+        assert_eq!(
+            m.weights,
+            vec![(
+                "model.final_conv.1.weight".to_string(),
+                "final_conv.1.weight".to_string()
+            )]
+        );
+        assert_eq!(m.other.len(), 2);
+        assert_eq!(
+            m.source_name("mid_modules.0.blocks.1.block.0.bias"),
+            "model.mid_modules.0.blocks.1.block.0.bias"
+        );
+        assert_eq!(
+            dp_normalizer_name("obs", "scale"),
+            "normalizer.params_dict.obs.scale"
+        );
+        let e = NameMap::new(Format::DpPolicy, ["ema_model.final_conv.1.weight"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`model.*`") && e.contains("ema_model"), "{e}");
+    }
+
+    #[test]
+    fn lerobot_names_are_mapped_and_unknown_ones_refused_by_name() {
+        let m = NameMap::new(
+            Format::LeRobot,
+            [
+                "diffusion.unet.down_modules.0.2.weight",
+                "normalize_inputs.buffer_observation_state.min",
+            ],
+        )
+        .unwrap();
+        assert_eq!(m.weights[0].1, "down_modules.0.2.conv.weight");
+        assert_eq!(
+            m.other,
+            vec!["normalize_inputs.buffer_observation_state.min".to_string()]
+        );
+        assert_eq!(
+            m.source_name("up_modules.0.0.blocks.1.block.0.weight"),
+            "diffusion.unet.up_modules.0.0.conv2.block.0.weight"
+        );
+        assert_eq!(
+            lerobot_buffer_name("normalize_inputs", "observation.state"),
+            "normalize_inputs.buffer_observation_state"
+        );
+        let e = NameMap::new(Format::LeRobot, ["diffusion.unet.bogus.weight"])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("`diffusion.unet.bogus.weight`") && e.contains("not a parameter"),
+            "{e}"
+        );
+        let e = NameMap::new(
+            Format::LeRobot,
+            [
+                "diffusion.unet.final_conv.1.weight",
+                "diffusion.rgb_encoder.backbone.0.weight",
+            ],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("`diffusion.rgb_encoder.backbone.0.weight`") && e.contains("images"),
+            "{e}"
+        );
+        let e = NameMap::new(Format::LeRobot, ["normalize_inputs.x"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("diffusion.unet.*"), "{e}");
+    }
+}
