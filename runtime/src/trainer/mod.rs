@@ -16,7 +16,7 @@
 //! summary), [`summary`] (what a run reports).
 use rand::Rng as _;
 use tch::{Device, Kind, Tensor};
-use vadf_aln::{Adam, AdamConfig};
+use vadf_nn::optim::{Adam, AdamConfig};
 use vadf_api::rng::{seeded, Rng};
 use vadf_api::{EpisodeBuffer, PolicyDims, TrainProgress};
 
