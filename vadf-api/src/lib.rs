@@ -13,6 +13,8 @@ pub mod error;
 pub mod guard;
 pub mod registry;
 pub mod rng;
+#[cfg(feature = "testing")]
+pub mod testing;
 mod traits;
 mod types;
 

@@ -1,0 +1,194 @@
+//! A linear denoiser, correct and with one flaw at a time.
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use vadf_api::guard::GuardedDenoiser;
+use vadf_api::tch::nn::{self, Module, VarStore};
+use vadf_api::tch::{Device, Kind, Tensor};
+use vadf_api::testing::conformance::denoiser::check;
+use vadf_api::testing::fixtures::{dims, tensor};
+use vadf_api::{Denoiser, ObsBatch, PolicyDims, Result, VadfError};
+
+use crate::{fails_with, passes};
+
+#[derive(Clone, Copy, PartialEq)]
+enum Flaw {
+    FlatOutput,
+    Unseeded,
+    NoShapeChecks,
+    EvalDropout,
+    StaysInTrainMode,
+    NoGradInTrain,
+}
+
+struct Linear {
+    vs: VarStore,
+    lin: nn::Linear,
+    dims: PolicyDims,
+    flaw: Option<Flaw>,
+    train_mode: Cell<bool>,
+}
+
+static BUILDS: AtomicU64 = AtomicU64::new(0);
+
+fn linear(dims: &PolicyDims, flaw: Option<Flaw>) -> Linear {
+    let (s, a) = (
+        (dims.n_obs_steps * dims.state_dim) as i64,
+        (dims.horizon * dims.action_dim) as i64,
+    );
+    let vs = VarStore::new(Device::Cpu);
+    let lin = nn::linear(vs.root() / "lin", a + s + 1, a, Default::default());
+    let seed = match flaw {
+        Some(Flaw::Unseeded) => BUILDS.fetch_add(1, Ordering::Relaxed) + 100,
+        _ => 7,
+    };
+    let mut vars: Vec<_> = vs.variables().into_iter().collect();
+    vars.sort_by(|x, y| x.0.cmp(&y.0));
+    vadf_api::tch::no_grad(|| {
+        for (i, (_, mut v)) in vars.into_iter().enumerate() {
+            v.copy_(&(tensor(&v.size(), seed + i as u64, Device::Cpu) * 0.1));
+        }
+    });
+    Linear {
+        vs,
+        lin,
+        dims: dims.clone(),
+        flaw,
+        train_mode: Cell::new(false),
+    }
+}
+
+impl Linear {
+    fn has(&self, f: Flaw) -> bool {
+        self.flaw == Some(f)
+    }
+
+    fn check_shape(&self, what: &str, t: &Tensor, want: &[i64]) -> Result<()> {
+        if self.has(Flaw::NoShapeChecks) || t.size() == want {
+            return Ok(());
+        }
+        Err(VadfError::shape(
+            what,
+            format!("{want:?}"),
+            format!("{:?}", t.size()),
+        ))
+    }
+}
+
+impl Denoiser for Linear {
+    fn var_store(&self) -> &VarStore {
+        &self.vs
+    }
+
+    fn var_store_mut(&mut self) -> &mut VarStore {
+        &mut self.vs
+    }
+
+    fn encode(&self, obs: &ObsBatch, _train: bool) -> Result<Tensor> {
+        let b = obs.state.size().first().copied().unwrap_or(0);
+        let d = &self.dims;
+        self.check_shape(
+            "obs.state",
+            &obs.state,
+            &[b, d.n_obs_steps as i64, d.state_dim as i64],
+        )?;
+        Ok(obs.state.flatten(1, -1))
+    }
+
+    fn predict(&self, sample: &Tensor, t: &Tensor, cond: &Tensor, train: bool) -> Result<Tensor> {
+        let d = &self.dims;
+        let (h, a) = (d.horizon as i64, d.action_dim as i64);
+        let b = sample.size().first().copied().unwrap_or(0);
+        self.check_shape("sample", sample, &[b, h, a])?;
+        self.check_shape("timesteps", t, &[b])?;
+        self.check_shape("cond", cond, &[b, (d.n_obs_steps * d.state_dim) as i64])?;
+        if train {
+            self.train_mode.set(true);
+        } else if !self.has(Flaw::StaysInTrainMode) {
+            self.train_mode.set(false);
+        }
+        let x = Tensor::cat(
+            &[
+                sample.flatten(1, -1),
+                cond.shallow_clone(),
+                t.to_kind(Kind::Float).unsqueeze(1),
+            ],
+            1,
+        );
+        let dropout = self.train_mode.get() || self.has(Flaw::EvalDropout);
+        let x = x.dropout(0.5, dropout);
+        let y = if train && self.has(Flaw::NoGradInTrain) {
+            vadf_api::tch::no_grad(|| self.lin.forward(&x))
+        } else {
+            self.lin.forward(&x)
+        };
+        Ok(if self.has(Flaw::FlatOutput) {
+            y
+        } else {
+            y.view([b, h, a])
+        })
+    }
+}
+
+fn run(
+    flaw: Option<Flaw>,
+) -> std::result::Result<(), vadf_api::testing::conformance::ConformanceFailure> {
+    let d = dims(3, 2, 4);
+    check(&d, || Ok(Box::new(linear(&d, flaw)) as Box<dyn Denoiser>))
+}
+
+#[test]
+fn a_correct_denoiser_passes() {
+    passes(run(None));
+}
+
+#[test]
+fn a_flattened_output_fails() {
+    fails_with(run(Some(Flaw::FlatOutput)), "shaped like the sample");
+}
+
+#[test]
+fn unseeded_weights_fail() {
+    fails_with(
+        run(Some(Flaw::Unseeded)),
+        "seed must fix the initial weights",
+    );
+}
+
+#[test]
+fn unchecked_shapes_fail_as_panics() {
+    fails_with(run(Some(Flaw::NoShapeChecks)), "panicked");
+}
+
+#[test]
+fn a_guard_is_no_substitute_for_shape_checks() {
+    let d = dims(3, 2, 4);
+    let r = check(&d, || {
+        Ok(Box::new(GuardedDenoiser::new(
+            "linear",
+            linear(&d, Some(Flaw::NoShapeChecks)),
+        )) as Box<dyn Denoiser>)
+    });
+    fails_with(r, "caught by a guard");
+}
+
+#[test]
+fn dropout_in_eval_mode_fails() {
+    fails_with(
+        run(Some(Flaw::EvalDropout)),
+        "eval mode gave two different results",
+    );
+}
+
+#[test]
+fn a_mode_left_on_after_training_fails() {
+    fails_with(
+        run(Some(Flaw::StaysInTrainMode)),
+        "a train-mode call changed eval-mode results",
+    );
+}
+
+#[test]
+fn a_train_mode_without_gradients_fails() {
+    fails_with(run(Some(Flaw::NoGradInTrain)), "without a gradient graph");
+}

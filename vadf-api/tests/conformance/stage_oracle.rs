@@ -1,0 +1,166 @@
+//! An oracle splitting the demo into equal segments recognised by their mean
+//! first state value, correct and with one flaw at a time.
+use vadf_api::testing::conformance::{stage_oracle::check, ConformanceFailure};
+use vadf_api::testing::fixtures::episodes;
+use vadf_api::{
+    async_trait, BudgetRanges, DemoTrace, Result, StageBelief, StageBudget, StageOracle,
+    StageQuery, StageTemplate, TaskContext, VadfError,
+};
+
+use crate::{fails_with, passes};
+
+#[derive(Clone, Copy, PartialEq)]
+enum Flaw {
+    SameNames,
+    EveryStageHardest,
+    UnknownStage,
+    AcceptsNoStages,
+    WorstFirst,
+}
+
+struct Segments(Option<Flaw>);
+
+fn mean0(states: &[Vec<f32>]) -> f32 {
+    states.iter().map(|s| s[0]).sum::<f32>() / states.len().max(1) as f32
+}
+
+#[async_trait]
+impl StageOracle for Segments {
+    fn describe(&self) -> String {
+        "segments".into()
+    }
+
+    async fn decompose(&self, task: &TaskContext) -> Result<Vec<StageTemplate>> {
+        let demo = task
+            .demos
+            .first()
+            .ok_or_else(|| VadfError::invalid("task", "no demo"))?;
+        let k = task.n_stages;
+        if k == 0 {
+            return Err(VadfError::invalid("n_stages", "must be at least 1"));
+        }
+        let len = demo.states.len().div_ceil(k);
+        Ok(demo
+            .states
+            .chunks(len)
+            .enumerate()
+            .map(|(i, seg)| StageTemplate {
+                name: if self.0 == Some(Flaw::SameNames) {
+                    "stage".into()
+                } else {
+                    format!("stage_{i}")
+                },
+                description: format!("segment {i}"),
+                signature: vec![mean0(seg)],
+            })
+            .collect())
+    }
+
+    async fn assign(
+        &self,
+        _task: &TaskContext,
+        stages: &[StageTemplate],
+        ranges: &BudgetRanges,
+    ) -> Result<Vec<StageBudget>> {
+        Ok(stages
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let hard = i == 1 || self.0 == Some(Flaw::EveryStageHardest);
+                let b = if hard {
+                    ranges.safe()
+                } else {
+                    vadf_api::Budget {
+                        n_action_steps: ranges.n_action_steps[1],
+                        n_denoise_steps: ranges.n_denoise_steps[0],
+                    }
+                };
+                StageBudget {
+                    name: s.name.clone(),
+                    n_action_steps: b.n_action_steps,
+                    n_denoise_steps: b.n_denoise_steps,
+                }
+            })
+            .collect())
+    }
+
+    async fn classify(
+        &self,
+        stages: &[StageTemplate],
+        query: &StageQuery,
+        top_k: usize,
+    ) -> Result<StageBelief> {
+        if stages.is_empty() && self.0 != Some(Flaw::AcceptsNoStages) {
+            return Err(VadfError::invalid("stages", "none to classify into"));
+        }
+        let x = mean0(&query.states);
+        let mut ranked: Vec<(String, f32)> = stages
+            .iter()
+            .map(|s| (s.name.clone(), (-(s.signature[0] - x).abs()).exp()))
+            .collect();
+        let total: f32 = ranked.iter().map(|r| r.1).sum();
+        ranked.iter_mut().for_each(|r| r.1 /= total);
+        ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
+        if self.0 == Some(Flaw::WorstFirst) {
+            ranked.reverse();
+        }
+        if self.0 == Some(Flaw::UnknownStage) {
+            ranked[0].0 = "somewhere".into();
+        }
+        ranked.truncate(top_k);
+        Ok(StageBelief { ranked })
+    }
+}
+
+fn task() -> TaskContext {
+    let b = episodes(2, 2, &[20], None);
+    TaskContext {
+        task: "move along the line".into(),
+        n_stages: 3,
+        demos: vec![DemoTrace {
+            frames: vec![],
+            states: (0..20).map(|t| b.state_row(t).to_vec()).collect(),
+            actions: (0..20).map(|t| b.action_row(t).to_vec()).collect(),
+        }],
+    }
+}
+
+async fn run(flaw: Option<Flaw>) -> std::result::Result<(), ConformanceFailure> {
+    check(&Segments(flaw), &task(), &BudgetRanges::default()).await
+}
+
+#[tokio::test]
+async fn a_correct_oracle_passes() {
+    passes(run(None).await);
+}
+
+#[tokio::test]
+async fn duplicate_stage_names_fail() {
+    fails_with(run(Some(Flaw::SameNames)).await, "are not unique");
+}
+
+#[tokio::test]
+async fn more_than_one_hardest_stage_fails() {
+    fails_with(run(Some(Flaw::EveryStageHardest)).await, "exactly one must");
+}
+
+#[tokio::test]
+async fn ranking_an_unknown_stage_fails() {
+    fails_with(
+        run(Some(Flaw::UnknownStage)).await,
+        "which is not one of the stages",
+    );
+}
+
+#[tokio::test]
+async fn classifying_into_no_stages_fails() {
+    fails_with(
+        run(Some(Flaw::AcceptsNoStages)).await,
+        "empty stage list was accepted",
+    );
+}
+
+#[tokio::test]
+async fn a_ranking_worst_first_fails() {
+    fails_with(run(Some(Flaw::WorstFirst)).await, "not sorted best first");
+}
