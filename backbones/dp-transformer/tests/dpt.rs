@@ -1,8 +1,8 @@
 //! DP-T: parameter count, names, masks, shapes and error paths.
 use std::collections::HashMap;
-use std::path::PathBuf;
 
 use tch::{Device, Kind, Tensor};
+use vadf_api::testing::fixtures;
 use vadf_api::{BuildContext, Denoiser, ObsBatch, PolicyDims, Registry};
 use vadf_dp_transformer::{DpTransformer, DpTransformerError, TransformerConfig};
 
@@ -15,15 +15,7 @@ fn one_thread() {
 /// DP's Push-T low-dim policy dims (`train_diffusion_transformer_lowdim_pusht_workspace.yaml`
 /// with `task: pusht_lowdim`): obs 20, action 2, horizon 16, n_obs_steps 2.
 fn pusht_dims() -> PolicyDims {
-    PolicyDims {
-        state_dim: 20,
-        action_dim: 2,
-        horizon: 16,
-        n_obs_steps: 2,
-        n_action_steps: 8,
-        image_size: None,
-        n_points: None,
-    }
+    fixtures::dims(20, 2, 16)
 }
 
 fn tiny() -> TransformerConfig {
@@ -45,14 +37,10 @@ fn tiny() -> TransformerConfig {
 }
 
 fn ctx<'a>(registry: &'a Registry, policy: PolicyDims) -> BuildContext<'a> {
-    BuildContext {
-        registry,
-        policy,
-        device: Device::Cpu,
-        file: PathBuf::from("/tmp/vadf-test/config.toml"),
-        key: "policy.denoiser".into(),
-        seed: 3,
-    }
+    fixtures::context(registry, policy)
+        .with_file("/tmp/vadf-test/config.toml")
+        .with_key("policy.denoiser")
+        .with_seed(3)
 }
 
 #[test]

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Tensor};
+use vadf_api::testing::fixtures::{self, dims};
 use vadf_api::{
     BuildContext, Denoiser, NoiseScheduler, ObsBatch, PluginKind, PolicyDims, Registry, VadfError,
 };
@@ -19,27 +20,11 @@ fn rng_lock() -> std::sync::MutexGuard<'static, ()> {
     TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-fn dims(state_dim: usize, action_dim: usize, horizon: usize) -> PolicyDims {
-    PolicyDims {
-        state_dim,
-        action_dim,
-        horizon,
-        n_obs_steps: 2,
-        n_action_steps: 8,
-        image_size: None,
-        n_points: None,
-    }
-}
-
 fn ctx(reg: &Registry, policy: PolicyDims) -> BuildContext<'_> {
-    BuildContext {
-        registry: reg,
-        policy,
-        device: Device::Cpu,
-        file: PathBuf::from("run.toml"),
-        key: "policy.backbone".into(),
-        seed: 7,
-    }
+    fixtures::context(reg, policy)
+        .with_file("run.toml")
+        .with_key("policy.backbone")
+        .with_seed(7)
 }
 
 fn tiny() -> DpUnetConfig {

@@ -1,8 +1,8 @@
 //! The `dp3` denoiser: shapes, FPS in encode, config errors, a training step,
 //! parameter count.
-use std::path::PathBuf;
 
 use tch::{nn::OptimizerConfig, Device, Kind, Tensor};
+use vadf_api::testing::fixtures;
 use vadf_api::{BuildContext, Denoiser, ObsBatch, PluginKind, PolicyDims, Registry};
 use vadf_dp3::{Dp3, Dp3Params};
 
@@ -15,13 +15,8 @@ fn one_thread() {
 /// MetaWorld-like DP3 dims: agent_pos 9, action 4, horizon 4, 2 obs steps, 512 points.
 fn dims() -> PolicyDims {
     PolicyDims {
-        state_dim: 9,
-        action_dim: 4,
-        horizon: 4,
-        n_obs_steps: 2,
-        n_action_steps: 3,
-        image_size: None,
         n_points: Some(512),
+        ..fixtures::dims(9, 4, 4)
     }
 }
 
@@ -35,14 +30,10 @@ fn small() -> Dp3Params {
 }
 
 fn ctx(reg: &Registry) -> BuildContext<'_> {
-    BuildContext {
-        registry: reg,
-        policy: dims(),
-        device: Device::Cpu,
-        file: PathBuf::from("/tmp/vadf-dp3-test/config.toml"),
-        key: "policy.denoiser".into(),
-        seed: 11,
-    }
+    fixtures::context(reg, dims())
+        .with_file("/tmp/vadf-dp3-test/config.toml")
+        .with_key("policy.denoiser")
+        .with_seed(11)
 }
 
 fn batch(b: i64, n: i64) -> ObsBatch {

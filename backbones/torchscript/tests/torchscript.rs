@@ -3,6 +3,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 
 use tch::{nn::OptimizerConfig, Device, Kind, Tensor};
+use vadf_api::testing::fixtures;
 use vadf_api::{BuildContext, Denoiser, ObsBatch, PluginKind, PolicyDims, Registry};
 use vadf_torchscript::TorchScriptDenoiser;
 
@@ -25,26 +26,13 @@ fn io() -> HashMap<String, Tensor> {
 
 /// The fixture's dims: horizon 4, action 2, 2 obs steps of 3.
 fn dims() -> PolicyDims {
-    PolicyDims {
-        state_dim: 3,
-        action_dim: 2,
-        horizon: 4,
-        n_obs_steps: 2,
-        n_action_steps: 2,
-        image_size: None,
-        n_points: None,
-    }
+    fixtures::dims(3, 2, 4)
 }
 
 fn ctx<'a>(reg: &'a Registry, file: PathBuf) -> BuildContext<'a> {
-    BuildContext {
-        registry: reg,
-        policy: dims(),
-        device: Device::Cpu,
-        file,
-        key: "policy.denoiser".into(),
-        seed: 0,
-    }
+    fixtures::context(reg, dims())
+        .with_file(file)
+        .with_key("policy.denoiser")
 }
 
 fn obs(state: &Tensor) -> ObsBatch {

@@ -381,24 +381,12 @@ fn uniform_episodes_follow_window_counts() {
 #[test]
 fn registry_builds_every_plugin_and_rejects_bad_keys() {
     one_thread();
-    use vadf_api::{BuildContext, PolicyDims, Registry};
+    use vadf_api::testing::fixtures;
+    use vadf_api::Registry;
     let reg = Registry::with_builtins().unwrap();
-    let ctx = BuildContext {
-        registry: &reg,
-        policy: PolicyDims {
-            state_dim: 2,
-            action_dim: 2,
-            horizon: 16,
-            n_obs_steps: 2,
-            n_action_steps: 8,
-            image_size: None,
-            n_points: None,
-        },
-        device: tch::Device::Cpu,
-        file: "test.toml".into(),
-        key: "train.timestep_sampler".into(),
-        seed: 0,
-    };
+    let ctx = fixtures::context(&reg, fixtures::dims(2, 2, 16))
+        .with_file("test.toml")
+        .with_key("train.timestep_sampler");
     for src in [
         "kind = \"uniform\"",
         "kind = \"importance\"\nbeta_schedule = \"linear\"",

@@ -1,8 +1,8 @@
 //! Error paths, purity in N_d, add_noise and the plugin registrations.
-use std::path::PathBuf;
 
 use tch::{Kind, Tensor};
-use vadf_api::{BuildContext, NoiseScheduler, PolicyDims, PredictionType, Registry, VadfError};
+use vadf_api::testing::fixtures;
+use vadf_api::{BuildContext, NoiseScheduler, PredictionType, Registry, VadfError};
 use vadf_noise::{BetaSchedule, Ddim, DdimConfig, Ddpm, DdpmConfig};
 
 fn ddpm() -> Ddpm {
@@ -173,22 +173,9 @@ fn add_noise_checks_inputs() {
 }
 
 fn ctx(reg: &Registry) -> BuildContext<'_> {
-    BuildContext {
-        registry: reg,
-        policy: PolicyDims {
-            state_dim: 20,
-            action_dim: 2,
-            horizon: 16,
-            n_obs_steps: 2,
-            n_action_steps: 8,
-            image_size: None,
-            n_points: None,
-        },
-        device: tch::Device::Cpu,
-        file: PathBuf::from("run.toml"),
-        key: "noise".into(),
-        seed: 0,
-    }
+    fixtures::context(reg, fixtures::dims(20, 2, 16))
+        .with_file("run.toml")
+        .with_key("noise")
 }
 
 #[test]

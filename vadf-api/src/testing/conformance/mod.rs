@@ -105,6 +105,20 @@ impl Report {
         self.settle(what, r)
     }
 
+    /// Runs `f`, which may refuse its input: an error is `None`, a panic a failure.
+    pub(crate) fn optional<T>(&mut self, what: &str, f: impl FnOnce() -> Result<T>) -> Option<T> {
+        match catch_unwind(AssertUnwindSafe(f)) {
+            Ok(r) => r.ok(),
+            Err(p) => {
+                self.fail(format!(
+                    "{what} panicked: {}",
+                    crate::error::panic_message(&*p)
+                ));
+                None
+            }
+        }
+    }
+
     /// Runs `f`, which is given bad input: it must return an error, and not
     /// one made of a caught panic.
     pub(crate) fn rejects<T>(&mut self, what: &str, f: impl FnOnce() -> Result<T>) {

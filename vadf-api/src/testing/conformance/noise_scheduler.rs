@@ -1,6 +1,6 @@
 //! The [`NoiseScheduler`] suite: β and ᾱ tables of length K with
-//! ᾱ = ∏(1 − β); `timesteps(n)` gives n descending values in `[0, K)` and
-//! refuses 0 and K + 1; `add_noise` is `sqrt(ᾱ) x₀ + sqrt(1 − ᾱ) ε` and
+//! ᾱ = ∏(1 − β); `timesteps(n)` gives n descending values in `[0, K)` (for
+//! small n; n = K may be refused) and refuses 0 and K + 1; `add_noise` is `sqrt(ᾱ) x₀ + sqrt(1 − ᾱ) ε` and
 //! refuses mismatched shapes and out-of-range timesteps; a reverse process
 //! of `step`s stays finite and shaped like the sample, is deterministic for
 //! given noise, and refuses a missing variance noise, wrong shapes, NaN
@@ -62,19 +62,30 @@ fn tables(r: &mut Report, s: &dyn NoiseScheduler) -> bool {
     true
 }
 
-/// Step counts the suite runs: 1, 2, a few and K (deduplicated, ≤ K).
-fn step_counts(k: usize) -> Vec<usize> {
-    let mut n = vec![1, 2, k.min(5), k];
+/// Step counts the suite runs: 1, 2 and a few (deduplicated, ≤ K), which
+/// must work, and K, which a configuration may refuse (e.g. a steps offset
+/// pushing the first of K timesteps to K).
+fn step_counts(k: usize) -> Vec<(usize, bool)> {
+    let mut n = vec![1, 2, k.min(5)];
     n.retain(|&x| x <= k);
     n.sort_unstable();
     n.dedup();
-    n
+    let mut out: Vec<(usize, bool)> = n.into_iter().map(|n| (n, true)).collect();
+    if out.last().map(|x| x.0) != Some(k) {
+        out.push((k, false));
+    }
+    out
 }
 
 fn timesteps(r: &mut Report, s: &dyn NoiseScheduler) {
     let k = s.num_train_timesteps();
-    for n in step_counts(k) {
-        let Some(ts) = r.call(&format!("timesteps({n})"), || s.timesteps(n)) else {
+    for (n, must) in step_counts(k) {
+        let ts = if must {
+            r.call(&format!("timesteps({n})"), || s.timesteps(n))
+        } else {
+            r.optional(&format!("timesteps({n})"), || s.timesteps(n))
+        };
+        let Some(ts) = ts else {
             continue;
         };
         r.expect(ts.len() == n, || {

@@ -1,0 +1,17 @@
+//! `dp-unet`, built from TOML with tiny dims, against the denoiser suite.
+use vadf_api::testing::{conformance::denoiser, fixtures};
+use vadf_api::Registry;
+// linked, so its plugin is registered
+use vadf_dp_unet as _;
+
+#[test]
+fn dp_unet_conforms() {
+    tch::set_num_threads(1);
+    let reg = Registry::with_builtins().unwrap();
+    let dims = fixtures::dims(3, 2, 8);
+    let ctx = fixtures::context(&reg, dims.clone()).with_seed(4);
+    let table = "kind = \"dp-unet\"\ndiffusion_step_embed_dim = 16\ndown_dims = [16, 32]"
+        .parse()
+        .unwrap();
+    denoiser::assert_conforms(&dims, || reg.build_denoiser(&ctx, &table));
+}
