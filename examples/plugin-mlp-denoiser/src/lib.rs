@@ -3,6 +3,8 @@
 //! The network sees the flattened noisy chunk, a sinusoidal embedding of the
 //! timestep and the flattened observation window, and predicts the noise (or
 //! the clean chunk) for the whole chunk at once.
+use std::sync::Mutex;
+
 use serde::Deserialize;
 use vadf_api::guard::{guarded, GuardedDenoiser};
 use vadf_api::tch::{nn, nn::Module, Kind, Tensor};
@@ -44,9 +46,17 @@ pub struct MlpDenoiser {
     time_embed_dim: i64,
 }
 
+/// Held while torch's global generator is seeded and the layers drawn, so
+/// two denoisers built at once still get the weights of their own seed.
+static SEEDED_INIT: Mutex<()> = Mutex::new(());
+
 impl MlpDenoiser {
+    /// Builds the layers with torch's default initialisation drawn after
+    /// `manual_seed(ctx.seed)`: the same context gives the same weights.
     fn new(ctx: &BuildContext, p: &MlpParams) -> Self {
         let d = &ctx.policy;
+        let _seeded = SEEDED_INIT.lock().unwrap_or_else(|e| e.into_inner());
+        vadf_api::tch::manual_seed(ctx.seed as i64);
         let vs = nn::VarStore::new(ctx.device);
         let root = vs.root();
         let input =
@@ -125,6 +135,22 @@ impl Denoiser for MlpDenoiser {
                 format!("{size:?}"),
             ));
         }
+        let b = size[0];
+        if timesteps.size() != [b] {
+            return Err(VadfError::shape(
+                "timesteps",
+                format!("[{b}] (one per sample)"),
+                format!("{:?}", timesteps.size()),
+            ));
+        }
+        let c = (self.dims.n_obs_steps * self.dims.state_dim) as i64;
+        if cond.size() != [b, c] {
+            return Err(VadfError::shape(
+                "cond",
+                format!("[{b}, {c}] (what `encode` returns)"),
+                format!("{:?}", cond.size()),
+            ));
+        }
         let x = Tensor::cat(
             &[
                 sample.flatten(1, -1),
@@ -161,6 +187,7 @@ fn build(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<Box<dyn De
     })
 }
 
+/// Adds the plugin (the host calls it through `export_plugin!`).
 fn register(r: &mut Registrar) {
     r.add(PluginEntry {
         name: "mlp-denoiser",
@@ -171,3 +198,6 @@ fn register(r: &mut Registrar) {
 }
 
 vadf_api::export_plugin!("mlp-denoiser", register);
+
+#[cfg(test)]
+mod tests;

@@ -1,27 +1,15 @@
 //! Registration, config validation and the replay camera.
 use std::path::{Path, PathBuf};
 
-use vadf_api::{BuildContext, PluginKind, PolicyDims, Registry, RobotIo};
+use vadf_api::testing::fixtures;
+use vadf_api::{BuildContext, PluginKind, Registry, RobotIo};
 use vadf_arx5::camera::{CameraSource, ReplaySource};
 use vadf_arx5::{Arx5Params, Arx5Robot};
 
 fn ctx(reg: &Registry) -> BuildContext<'_> {
-    BuildContext {
-        registry: reg,
-        policy: PolicyDims {
-            state_dim: 7,
-            action_dim: 7,
-            horizon: 16,
-            n_obs_steps: 2,
-            n_action_steps: 8,
-            image_size: None,
-            n_points: None,
-        },
-        device: vadf_api::tch::Device::Cpu,
-        file: PathBuf::from("robot.toml"),
-        key: "robot".into(),
-        seed: 0,
-    }
+    fixtures::context(reg, fixtures::dims(7, 7, 16))
+        .with_file("robot.toml")
+        .with_key("robot")
 }
 
 fn table(s: &str) -> vadf_api::toml::Table {

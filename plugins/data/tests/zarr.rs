@@ -6,6 +6,7 @@ use std::path::Path;
 use std::process::Command;
 
 use common::{chain, copy_dir, expected, fixtures, rows};
+use vadf_api::testing::fixtures;
 use vadf_api::{Dataset, EpisodeBuffer, RgbFrame};
 use vadf_data::{
     read_replay_zarr, write_replay_zarr, DataError, KeySpec, ReplayKeys, ZarrDataset, ZarrKeys,
@@ -102,21 +103,10 @@ fn plugin_builds_from_toml_and_checks_dims() {
     let reg = vadf_api::Registry::with_builtins().unwrap();
     let dir = fixtures();
     let cfg = dir.join("config.toml"); // paths resolve against its folder; need not exist
-    let ctx = |state_dim| vadf_api::BuildContext {
-        registry: &reg,
-        policy: vadf_api::PolicyDims {
-            state_dim,
-            action_dim: 2,
-            horizon: 16,
-            n_obs_steps: 2,
-            n_action_steps: 8,
-            image_size: None,
-            n_points: None,
-        },
-        device: vadf_api::tch::Device::Cpu,
-        file: cfg.clone(),
-        key: "data".into(),
-        seed: 0,
+    let ctx = |state_dim| {
+        fixtures::context(&reg, fixtures::dims(state_dim, 2, 16))
+            .with_file(cfg.clone())
+            .with_key("data")
     };
     let table: toml::Table = toml::from_str(
         r#"kind = "zarr"

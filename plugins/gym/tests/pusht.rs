@@ -2,6 +2,7 @@
 //! gym-pusht called directly from Python; start-up and crash failures.
 use std::process::Command;
 
+use vadf_api::testing::fixtures;
 use vadf_api::RobotIo;
 use vadf_gym::{GymError, GymParams, GymRobot};
 
@@ -295,22 +296,7 @@ gym.register("SlowEnv-v0", entry_point=Slow)
 #[test]
 fn builds_from_toml_through_the_registry() {
     let reg = vadf_api::Registry::with_builtins().unwrap();
-    let ctx = vadf_api::BuildContext {
-        registry: &reg,
-        policy: vadf_api::PolicyDims {
-            state_dim: 18,
-            action_dim: 2,
-            horizon: 16,
-            n_obs_steps: 2,
-            n_action_steps: 8,
-            image_size: None,
-            n_points: None,
-        },
-        device: vadf_api::tch::Device::Cpu,
-        file: "<inline>".into(),
-        key: "robot".into(),
-        seed: 0,
-    };
+    let ctx = fixtures::context(&reg, fixtures::dims(18, 2, 16)).with_key("robot");
     let table: toml::Table = toml::from_str(&format!(
         r#"kind = "gym"
 python = {:?}

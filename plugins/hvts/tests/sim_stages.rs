@@ -5,8 +5,9 @@
 //! forward prior), with the oracle params a user writes in
 //! `[scheduler.oracle]`; and the budgets `vadf hvts plan` gets for the demo
 //! config's pick-place task from 100 demos.
+use vadf_api::testing::fixtures;
 use vadf_api::{
-    BuildContext, DemoTrace, PluginKind, PolicyDims, Registry, StageOracle, StageQuery, TaskContext,
+    BuildContext, DemoTrace, PluginKind, Registry, StageOracle, StageQuery, TaskContext,
 };
 use vadf_hvts::trajectory::{TrajectoryOracle, TrajectoryParams};
 use vadf_sim::{generate_demos, DemoOptions, TaskKind};
@@ -33,32 +34,15 @@ smooth = 3
 stage_names = ["approach", "push", "align", "retract"]
 "#;
 
-fn policy(state_dim: usize) -> PolicyDims {
-    PolicyDims {
-        state_dim,
-        action_dim: 3,
-        horizon: 16,
-        n_obs_steps: 2,
-        n_action_steps: 8,
-        image_size: None,
-        n_points: None,
-    }
-}
-
 fn ctx<'a>(
     reg: &'a Registry,
     state_dim: usize,
     file: &std::path::Path,
     key: &str,
 ) -> BuildContext<'a> {
-    BuildContext {
-        registry: reg,
-        policy: policy(state_dim),
-        device: vadf_api::tch::Device::Cpu,
-        file: file.to_path_buf(),
-        key: key.into(),
-        seed: 0,
-    }
+    fixtures::context(reg, fixtures::dims(state_dim, 3, 16))
+        .with_file(file)
+        .with_key(key)
 }
 
 /// The oracle from its TOML table, after the plugin's own `validate`.

@@ -2,6 +2,7 @@
 //! pick-place demos (≥ 80% frame accuracy), offline and online.
 mod common;
 
+use vadf_api::testing::fixtures;
 use vadf_api::{BudgetRanges, StageOracle, StageQuery, TaskContext};
 use vadf_hvts::trajectory::{TrajectoryOracle, TrajectoryParams};
 
@@ -193,22 +194,9 @@ fn signature_round_trip_and_gripper_detection() {
 }
 
 fn build_ctx(reg: &vadf_api::Registry, state_dim: usize) -> vadf_api::BuildContext<'_> {
-    vadf_api::BuildContext {
-        registry: reg,
-        policy: vadf_api::PolicyDims {
-            state_dim,
-            action_dim: 3,
-            horizon: 16,
-            n_obs_steps: 2,
-            n_action_steps: 8,
-            image_size: None,
-            n_points: None,
-        },
-        device: vadf_api::tch::Device::Cpu,
-        file: "demo.toml".into(),
-        key: "scheduler.oracle".into(),
-        seed: 0,
-    }
+    fixtures::context(reg, fixtures::dims(state_dim, 3, 16))
+        .with_file("demo.toml")
+        .with_key("scheduler.oracle")
 }
 
 #[test]

@@ -1,25 +1,13 @@
 //! The registered plugins, built from TOML as the runtime does.
-use std::path::PathBuf;
 
-use vadf_api::{BuildContext, PluginKind, PolicyDims, Registry};
+use vadf_api::testing::fixtures;
+use vadf_api::{BuildContext, PluginKind, Registry};
 
 fn ctx<'a>(registry: &'a Registry, key: &str) -> BuildContext<'a> {
-    BuildContext {
-        registry,
-        policy: PolicyDims {
-            state_dim: 8,
-            action_dim: 3,
-            horizon: 16,
-            n_obs_steps: 2,
-            n_action_steps: 8,
-            image_size: None,
-            n_points: None,
-        },
-        device: vadf_api::tch::Device::Cpu,
-        file: PathBuf::from("run.toml"),
-        key: key.into(),
-        seed: 7,
-    }
+    fixtures::context(registry, fixtures::dims(8, 3, 16))
+        .with_file("run.toml")
+        .with_key(key)
+        .with_seed(7)
 }
 
 fn table(s: &str) -> vadf_api::toml::Table {

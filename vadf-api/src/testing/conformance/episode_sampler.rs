@@ -14,7 +14,8 @@ const WINDOWS: [usize; 4] = [3, 5, 0, 2];
 const BATCH: usize = 16;
 const STEPS: usize = 4;
 
-/// Checks the samplers `build` makes. `build` is called five times.
+/// Checks the samplers `build` makes; `build` is called for each fresh
+/// sampler the suite needs.
 pub fn check(
     build: impl Fn() -> Result<Box<dyn EpisodeSampler>>,
 ) -> std::result::Result<(), ConformanceFailure> {
