@@ -1,9 +1,14 @@
 //! Bakes the facts the dynamic-plugin ABI check compares into the crate:
-//! rustc version, target triple, libtorch version and a fingerprint of this
-//! crate's own source (so two builds of "the same version" with different
-//! trait definitions still refuse each other).
-use std::path::{Path, PathBuf};
+//! rustc version, target triple, libtorch version and the ABI fingerprint of
+//! this crate's own code (so two builds of "the same version" with different
+//! trait definitions still refuse each other; doc edits do not count).
+use std::path::Path;
 use std::process::Command;
+
+// `fingerprint_source` is for the crate's tests.
+#[allow(dead_code)]
+#[path = "src/fingerprint.rs"]
+mod fingerprint;
 
 fn main() {
     let rustc = std::env::var("RUSTC").unwrap_or_else(|_| "rustc".into());
@@ -20,10 +25,9 @@ fn main() {
         std::env::var("TARGET").unwrap_or_default()
     );
     println!("cargo:rustc-env=VADF_TORCH_VERSION={}", torch_version());
-    println!(
-        "cargo:rustc-env=VADF_API_FINGERPRINT={:016x}",
-        fingerprint()
-    );
+    let fingerprint = fingerprint::fingerprint_dir(Path::new("src"))
+        .unwrap_or_else(|e| panic!("reading vadf-api/src for the ABI fingerprint: {e}"));
+    println!("cargo:rustc-env=VADF_API_FINGERPRINT={fingerprint:016x}");
     for var in [
         "LIBTORCH",
         "LIBTORCH_USE_PYTORCH",
@@ -54,36 +58,4 @@ fn torch_version() -> String {
         }
     }
     "unknown".into()
-}
-
-/// FNV-1a over the crate's sources, in sorted path order.
-fn fingerprint() -> u64 {
-    let mut files = Vec::new();
-    collect(&PathBuf::from("src"), &mut files);
-    files.sort();
-    let mut h: u64 = 0xcbf29ce484222325;
-    for f in files {
-        for b in f
-            .to_string_lossy()
-            .bytes()
-            .chain(std::fs::read(&f).unwrap_or_default())
-        {
-            h ^= b as u64;
-            h = h.wrapping_mul(0x100000001b3);
-        }
-    }
-    h
-}
-
-fn collect(dir: &Path, out: &mut Vec<PathBuf>) {
-    if let Ok(rd) = std::fs::read_dir(dir) {
-        for e in rd.flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                collect(&p, out);
-            } else if p.extension().is_some_and(|x| x == "rs") {
-                out.push(p);
-            }
-        }
-    }
 }
