@@ -1,58 +1,352 @@
 //! Panic guards for dynamic plugins. A panic must not unwind from a plugin
 //! library into the host (each has its own Rust runtime; the host would
-//! abort), so plugin code catches panics itself and returns errors. These
-//! helpers are generic, so they are compiled into the plugin and use its runtime.
+//! abort), so plugin code catches panics itself and returns errors. Nothing
+//! here is for plugin authors to call: [`crate::Registrar::add`] runs in the
+//! library and wraps every object its factories build in [`Guarded`], whose
+//! methods are compiled into the library and so use its runtime.
+use std::future::Future;
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::pin::pin;
+use std::task::Poll;
 
+use async_trait::async_trait;
 use tch::{nn::VarStore, Tensor};
 
-use crate::{Denoiser, ObsBatch, Result, VadfError};
+use crate::error::panic_message;
+use crate::rng::Rng;
+use crate::{
+    BudgetRanges, ChunkPlan, ComponentState, Dataset, DemoTrace, Denoiser, EpisodeBuffer,
+    EpisodeSampler, NoiseScheduler, ObsBatch, Observation, PredictionType, Result, RgbFrame,
+    RobotIo, RobotSpec, Scheduler, StageBelief, StageBudget, StageOracle, StageQuery,
+    StageTemplate, StepOutcome, TaskContext, TimestepSampler, TrainProgress, VadfError, Vlm,
+    VlmReply, VlmRequest,
+};
 
 /// Runs `f`, turning a panic into [`VadfError::Panicked`] named `plugin`.
 pub fn guarded<T>(plugin: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
     catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|p| {
         Err(VadfError::Panicked {
             plugin: plugin.to_string(),
-            message: crate::error::panic_message(&*p),
+            message: panic_message(&*p),
         })
     })
 }
 
-/// A [`Denoiser`] whose every call runs under [`guarded`].
-pub struct GuardedDenoiser<D> {
-    name: &'static str,
-    inner: D,
+/// A plugin object whose every trait method catches its panics: those that
+/// return a `Result` return [`VadfError::Panicked`] naming the plugin and the
+/// method; a robot is safe-stopped after a panic in a method that may move
+/// it; the few methods that cannot return an error end the process with the
+/// message (what a panic unwinding into the host would do, without the message).
+pub struct Guarded<T: ?Sized> {
+    label: String,
+    inner: Box<T>,
 }
 
-impl<D: Denoiser> GuardedDenoiser<D> {
-    /// Wraps a denoiser; `name` appears in panic errors.
-    pub fn new(name: &'static str, inner: D) -> Self {
-        GuardedDenoiser { name, inner }
+impl<T: ?Sized> Guarded<T> {
+    /// Wraps `inner`; `label` (kind, name, library) starts every message.
+    pub fn new(label: String, inner: Box<T>) -> Self {
+        Guarded { label, inner }
     }
 }
 
-impl<D: Denoiser> Denoiser for GuardedDenoiser<D> {
-    fn var_store(&self) -> &VarStore {
-        self.inner.var_store()
+fn panicked(label: &str, method: &str, message: String) -> VadfError {
+    VadfError::Panicked {
+        plugin: format!("{label} in `{method}`"),
+        message,
+    }
+}
+
+/// For methods returning a `Result`.
+fn fallible<I, T>(
+    label: &str,
+    method: &str,
+    inner: I,
+    f: impl FnOnce(I) -> Result<T>,
+) -> Result<T> {
+    catch_unwind(AssertUnwindSafe(|| f(inner)))
+        .unwrap_or_else(|p| Err(panicked(label, method, panic_message(&*p))))
+}
+
+/// For methods with no error to return.
+fn infallible<I, T>(label: &str, method: &str, inner: I, f: impl FnOnce(I) -> T) -> T {
+    catch_unwind(AssertUnwindSafe(|| f(inner))).unwrap_or_else(|p| {
+        eprintln!(
+            "vadf: {}; `{method}` cannot return an error, so the process stops here",
+            panicked(label, method, panic_message(&*p))
+        );
+        std::process::abort()
+    })
+}
+
+/// For a robot's methods that may move it: after a panic, `safe_stop` is
+/// called (guarded too) and the error says how that went.
+fn stop_on_panic<T>(
+    label: &str,
+    method: &str,
+    robot: &mut Box<dyn RobotIo>,
+    f: impl FnOnce(&mut Box<dyn RobotIo>) -> Result<T>,
+) -> Result<T> {
+    let payload = match catch_unwind(AssertUnwindSafe(|| f(&mut *robot))) {
+        Ok(r) => return r,
+        Err(p) => p,
+    };
+    let stop = match catch_unwind(AssertUnwindSafe(|| robot.safe_stop())) {
+        Ok(Ok(())) => "the robot was safe-stopped (safe_stop returned Ok)".to_string(),
+        Ok(Err(e)) => format!("safe_stop was called after it and failed: {e}"),
+        Err(p) => format!(
+            "safe_stop was called after it and panicked too: {}",
+            panic_message(&*p)
+        ),
+    };
+    let message = format!("{}; {stop}", panic_message(&*payload));
+    Err(panicked(label, method, message))
+}
+
+/// For async methods: the call that makes the future, and every poll of it.
+async fn future<I, T, F: Future<Output = Result<T>>>(
+    label: &str,
+    method: &str,
+    inner: I,
+    call: impl FnOnce(I) -> F,
+) -> Result<T> {
+    let fut = match catch_unwind(AssertUnwindSafe(|| call(inner))) {
+        Ok(f) => f,
+        Err(p) => return Err(panicked(label, method, panic_message(&*p))),
+    };
+    let mut fut = pin!(fut);
+    std::future::poll_fn(|cx| {
+        catch_unwind(AssertUnwindSafe(|| fut.as_mut().poll(cx)))
+            .unwrap_or_else(|p| Poll::Ready(Err(panicked(label, method, panic_message(&*p)))))
+    })
+    .await
+}
+
+/// `impl Trait for Guarded<dyn Trait>` forwarding each listed method through
+/// the named guard. List every method of the trait, defaulted ones too
+/// (otherwise the default would run instead of the plugin's own).
+macro_rules! guard_impls {
+    ($($tr:ident { $($methods:tt)* })*) => {
+        $(impl $tr for Guarded<dyn $tr> {
+            guard_impls!(@methods $($methods)*);
+        })*
+    };
+    (@methods) => {};
+    (@methods $guard:ident fn $m:ident(&self $(, $a:ident: $t:ty)*) -> $ret:ty; $($rest:tt)*) => {
+        fn $m(&self $(, $a: $t)*) -> $ret {
+            $guard(&self.label, stringify!($m), &self.inner, |inner| inner.$m($($a),*))
+        }
+        guard_impls!(@methods $($rest)*);
+    };
+    (@methods $guard:ident fn $m:ident(&mut self $(, $a:ident: $t:ty)*) -> $ret:ty; $($rest:tt)*) => {
+        fn $m(&mut self $(, $a: $t)*) -> $ret {
+            let Guarded { label, inner } = self;
+            $guard(label, stringify!($m), inner, |inner| inner.$m($($a),*))
+        }
+        guard_impls!(@methods $($rest)*);
+    };
+}
+
+/// The same for the `#[async_trait]` traits, in one expansion (`async_trait`
+/// must see every method). Argument types go in brackets, passed on as plain
+/// tokens: `async_trait` must see their `&` to give them the trait's lifetimes.
+macro_rules! guard_async_impls {
+    ($($tr:ident {
+        $(infallible fn $s:ident(&self) -> $sret:ty;)*
+        $(async fn $m:ident(&self $(, $a:ident: [$($t:tt)*])*) -> $ret:ty;)*
+    })*) => {
+        $(#[async_trait] impl $tr for Guarded<dyn $tr> {
+            $(fn $s(&self) -> $sret {
+                infallible(&self.label, stringify!($s), &self.inner, |inner| inner.$s())
+            })*
+            $(async fn $m(&self $(, $a: $($t)*)*) -> $ret {
+                future(&self.label, stringify!($m), &self.inner, |inner| inner.$m($($a),*)).await
+            })*
+        })*
+    };
+}
+
+guard_impls! {
+    Denoiser {
+        infallible fn var_store(&self) -> &VarStore;
+        infallible fn var_store_mut(&mut self) -> &mut VarStore;
+        fallible fn encode(&self, obs: &ObsBatch, train: bool) -> Result<Tensor>;
+        fallible fn predict(
+            &self, sample: &Tensor, timesteps: &Tensor, cond: &Tensor, train: bool
+        ) -> Result<Tensor>;
+    }
+    NoiseScheduler {
+        infallible fn num_train_timesteps(&self) -> usize;
+        infallible fn prediction_type(&self) -> PredictionType;
+        infallible fn betas(&self) -> &[f64];
+        infallible fn alphas_cumprod(&self) -> &[f64];
+        fallible fn add_noise(
+            &self, original: &Tensor, noise: &Tensor, timesteps: &Tensor
+        ) -> Result<Tensor>;
+        fallible fn timesteps(&self, n_denoise_steps: usize) -> Result<Vec<i64>>;
+        fallible fn step(
+            &self,
+            model_output: &Tensor,
+            timestep: i64,
+            sample: &Tensor,
+            n_denoise_steps: usize,
+            variance_noise: Option<&Tensor>
+        ) -> Result<Tensor>;
+        infallible fn needs_variance_noise(&self) -> bool;
+    }
+    TimestepSampler {
+        fallible fn sample(&mut self, batch_size: usize, rng: &mut Rng) -> Result<Vec<i64>>;
+        infallible fn loss_weights(&self, timesteps: &[i64]) -> Vec<f32>;
+        fallible fn update(
+            &mut self, timesteps: &[i64], losses: &[f32], progress: TrainProgress
+        ) -> Result<()>;
+        infallible fn distribution(&self) -> Vec<f32>;
+        fallible fn save_state(&self) -> Result<ComponentState>;
+        fallible fn load_state(&mut self, state: &ComponentState) -> Result<()>;
+    }
+    EpisodeSampler {
+        fallible fn init(&mut self, windows_per_episode: &[usize]) -> Result<()>;
+        fallible fn sample(&mut self, batch_size: usize, rng: &mut Rng) -> Result<Vec<usize>>;
+        fallible fn update(
+            &mut self, episodes: &[usize], losses: &[f32], progress: TrainProgress
+        ) -> Result<()>;
+        infallible fn weights(&self) -> Vec<f32>;
+        fallible fn save_state(&self) -> Result<ComponentState>;
+        fallible fn load_state(&mut self, state: &ComponentState) -> Result<()>;
+    }
+    Scheduler {
+        fallible fn reset(&mut self, seed: u64) -> Result<()>;
+        fallible fn observe(&mut self, step: usize, obs: &Observation) -> Result<()>;
+        fallible fn plan(&mut self, step: usize) -> Result<ChunkPlan>;
+    }
+    RobotIo {
+        infallible fn spec(&self) -> &RobotSpec;
+        stop_on_panic fn reset(&mut self, seed: u64) -> Result<Observation>;
+        stop_on_panic fn observe(&mut self) -> Result<Observation>;
+        stop_on_panic fn act(&mut self, action: &[f32]) -> Result<StepOutcome>;
+        stop_on_panic fn frame(&mut self) -> Result<Option<RgbFrame>>;
+        fallible fn safe_stop(&mut self) -> Result<()>;
+    }
+    Dataset {
+        infallible fn describe(&self) -> String;
+        fallible fn load(&self) -> Result<EpisodeBuffer>;
+        infallible fn demo(&self, buffer: &EpisodeBuffer, episode: usize) -> DemoTrace;
+    }
+}
+
+guard_async_impls! {
+    Vlm {
+        infallible fn describe(&self) -> String;
+        async fn chat(&self, request: [&VlmRequest]) -> Result<VlmReply>;
+    }
+    StageOracle {
+        infallible fn describe(&self) -> String;
+        async fn decompose(&self, task: [&TaskContext]) -> Result<Vec<StageTemplate>>;
+        async fn assign(
+            &self, task: [&TaskContext], stages: [&[StageTemplate]], ranges: [&BudgetRanges]
+        ) -> Result<Vec<StageBudget>>;
+        async fn classify(
+            &self, stages: [&[StageTemplate]], query: [&StageQuery], top_k: [usize]
+        ) -> Result<StageBelief>;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A robot whose `act` panics, counting `safe_stop` calls.
+    struct Panicky {
+        spec: RobotSpec,
+        stops: std::sync::Arc<std::sync::atomic::AtomicUsize>,
     }
 
-    fn var_store_mut(&mut self) -> &mut VarStore {
-        self.inner.var_store_mut()
+    impl RobotIo for Panicky {
+        fn spec(&self) -> &RobotSpec {
+            &self.spec
+        }
+        fn reset(&mut self, _: u64) -> Result<Observation> {
+            Ok(Observation::default())
+        }
+        fn observe(&mut self) -> Result<Observation> {
+            Ok(Observation::default())
+        }
+        fn act(&mut self, _: &[f32]) -> Result<StepOutcome> {
+            panic!("act blew up")
+        }
+        fn frame(&mut self) -> Result<Option<RgbFrame>> {
+            Err(VadfError::invalid("frame", "this robot has no camera"))
+        }
+        fn safe_stop(&mut self) -> Result<()> {
+            self.stops.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            Ok(())
+        }
     }
 
-    fn encode(&self, obs: &ObsBatch, train: bool) -> Result<Tensor> {
-        guarded(self.name, || self.inner.encode(obs, train))
+    #[test]
+    fn a_panicking_act_is_an_error_and_the_robot_is_stopped() {
+        let stops = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let spec = RobotSpec {
+            name: "panicky".into(),
+            state_dim: 2,
+            action_dim: 2,
+            control_hz: 10.0,
+            action_low: vec![-1.0; 2],
+            action_high: vec![1.0; 2],
+            max_steps: 10,
+            frame_size: None,
+        };
+        let mut robot = Guarded::<dyn RobotIo>::new(
+            "robot `panicky` (test)".into(),
+            Box::new(Panicky {
+                spec,
+                stops: stops.clone(),
+            }),
+        );
+        robot.reset(0).unwrap();
+        let e = robot.act(&[0.0, 0.0]).unwrap_err().to_string();
+        assert!(
+            e.contains("robot `panicky` (test) in `act` panicked: act blew up"),
+            "{e}"
+        );
+        assert!(e.contains("safe-stopped"), "{e}");
+        assert_eq!(stops.load(std::sync::atomic::Ordering::SeqCst), 1);
+        // Errors (not panics) pass through untouched.
+        let e = robot.frame().unwrap_err().to_string();
+        assert!(e.contains("no camera"), "{e}");
+        assert_eq!(stops.load(std::sync::atomic::Ordering::SeqCst), 1);
     }
 
-    fn predict(
-        &self,
-        sample: &Tensor,
-        timesteps: &Tensor,
-        cond: &Tensor,
-        train: bool,
-    ) -> Result<Tensor> {
-        guarded(self.name, || {
-            self.inner.predict(sample, timesteps, cond, train)
-        })
+    struct PanickyVlm;
+
+    #[async_trait]
+    impl Vlm for PanickyVlm {
+        fn describe(&self) -> String {
+            "panicky".into()
+        }
+        async fn chat(&self, _: &VlmRequest) -> Result<VlmReply> {
+            std::future::ready(()).await;
+            panic!("chat blew up while polled")
+        }
+    }
+
+    #[test]
+    fn a_panicking_chat_future_is_an_error() {
+        let vlm = Guarded::<dyn Vlm>::new("vlm `panicky` (test)".into(), Box::new(PanickyVlm));
+        let request = VlmRequest {
+            system: None,
+            parts: Vec::new(),
+            decoding: Default::default(),
+        };
+        let mut fut = vlm.chat(&request);
+        let mut cx = std::task::Context::from_waker(std::task::Waker::noop());
+        let Poll::Ready(r) = fut.as_mut().poll(&mut cx) else {
+            panic!("the guarded future should finish on its first poll")
+        };
+        let e = r.unwrap_err().to_string();
+        assert!(
+            e.contains("vlm `panicky` (test) in `chat` panicked: chat blew up while polled"),
+            "{e}"
+        );
+        assert_eq!(vlm.describe(), "panicky");
     }
 }

@@ -10,6 +10,8 @@
 pub mod abi;
 pub mod data;
 pub mod error;
+#[cfg(test)]
+mod fingerprint;
 pub mod guard;
 pub mod registry;
 pub mod rng;

@@ -1,11 +1,17 @@
 //! The plugin registry: every implementation of a trait is a named factory
 //! that builds it from its TOML table. Built-in crates submit factories with
 //! `inventory`; dynamic libraries add theirs through a [`Registrar`].
+//!
+//! The registry reaches a factory only through functions compiled on the
+//! factory's own side of a library boundary ([`Calls`]), and hands it its
+//! table as TOML text that side parses: a panic is caught by the runtime it
+//! was raised in, and no `toml` value crosses (the two sides' `toml` may differ).
 use std::fmt;
 use std::path::{Path, PathBuf};
 
 use serde::de::DeserializeOwned;
 
+use crate::guard::{guarded, Guarded};
 use crate::{
     Dataset, Denoiser, EpisodeSampler, NoiseScheduler, PolicyDims, Result, RobotIo, Scheduler,
     StageOracle, TimestepSampler, VadfError, Vlm,
@@ -198,6 +204,24 @@ macro_rules! constructors {
             pub fn kind(&self) -> PluginKind {
                 match self { $(Constructor::$variant(_) => PluginKind::$variant,)* }
             }
+
+            fn call(&self, ctx: &BuildContext, table: &toml::Table) -> Result<Built> {
+                match self { $(Constructor::$variant(f) => f(ctx, table).map(Built::$variant),)* }
+            }
+        }
+
+        /// What a [`Constructor`] built.
+        enum Built {
+            $($variant(Box<dyn $tr>),)*
+        }
+
+        impl Built {
+            /// Wraps the object so each of its methods catches its panics.
+            fn guarded(self, label: String) -> Built {
+                match self {
+                    $(Built::$variant(b) => Built::$variant(Box::new(Guarded::new(label, b))),)*
+                }
+            }
         }
     };
 }
@@ -257,10 +281,80 @@ impl fmt::Display for Origin {
 /// A registry entry and its origin.
 #[derive(Clone)]
 pub struct Registered {
-    /// The factory.
+    /// The factory. Call it through the [`Registry`], never directly: only
+    /// the registry goes through the entry's own side of a library boundary.
     pub entry: PluginEntry,
     /// Where it came from.
     pub origin: Origin,
+    calls: Calls,
+}
+
+impl Registered {
+    /// `kind `name` (origin)`, for panic messages.
+    fn label(&self) -> String {
+        format!(
+            "{} `{}` ({})",
+            self.entry.kind(),
+            self.entry.name,
+            self.origin
+        )
+    }
+}
+
+/// How the registry calls an entry: function pointers taken by the code that
+/// registered it, so they run that side's copy of vadf-api. Tables go as TOML text.
+#[derive(Clone, Copy)]
+struct Calls {
+    validate: fn(&Registered, &BuildContext, &str) -> Result<()>,
+    build: fn(&Registered, &BuildContext, &str) -> Result<Built>,
+}
+
+impl Calls {
+    /// Entries linked into this binary: the factory's panics are caught.
+    const LINKED: Calls = Calls {
+        validate: validate_text,
+        build: build_text,
+    };
+    /// Entries of a dynamic library (taken in its own copy, by [`Registrar::add`]):
+    /// the objects built are wrapped in [`Guarded`] too.
+    const LIBRARY: Calls = Calls {
+        validate: validate_text,
+        build: build_guarded,
+    };
+}
+
+fn table_from_text(ctx: &BuildContext, text: &str) -> Result<toml::Table> {
+    toml::from_str(text).map_err(|e| {
+        ctx.config_error(
+            "",
+            format!("the table did not come through as TOML text: {e}"),
+        )
+    })
+}
+
+fn table_to_text(ctx: &BuildContext, table: &toml::Table) -> Result<String> {
+    toml::to_string(table).map_err(|e| {
+        ctx.config_error(
+            "",
+            format!("cannot hand this table to its plugin as TOML text: {e}"),
+        )
+    })
+}
+
+fn validate_text(r: &Registered, ctx: &BuildContext, text: &str) -> Result<()> {
+    guarded(&r.label(), || {
+        (r.entry.validate)(ctx, &table_from_text(ctx, text)?)
+    })
+}
+
+fn build_text(r: &Registered, ctx: &BuildContext, text: &str) -> Result<Built> {
+    guarded(&r.label(), || {
+        r.entry.build.call(ctx, &table_from_text(ctx, text)?)
+    })
+}
+
+fn build_guarded(r: &Registered, ctx: &BuildContext, text: &str) -> Result<Built> {
+    build_text(r, ctx, text).map(|b| b.guarded(r.label()))
 }
 
 /// All plugins known to this process.
@@ -284,18 +378,61 @@ impl Registry {
         Ok(r)
     }
 
-    /// Adds one plugin; a second plugin of the same kind and name is an error.
+    /// Adds one plugin linked into this binary; a second plugin of the same
+    /// kind and name is an error.
     pub fn add(&mut self, entry: PluginEntry, origin: Origin) -> Result<()> {
-        if let Some(prev) = self.get(entry.kind(), entry.name) {
-            return Err(VadfError::DuplicatePlugin {
+        self.check_new(&entry, &origin, &[])?;
+        self.entries.push(Registered {
+            entry,
+            origin,
+            calls: Calls::LINKED,
+        });
+        Ok(())
+    }
+
+    /// Adds every plugin a dynamic library registered, or none: the first
+    /// one whose kind and name is taken (by a registered plugin or an earlier
+    /// one of the same library) refuses the library. Returns `(kind, name)` of each.
+    pub fn add_library(
+        &mut self,
+        registrar: Registrar,
+        origin: Origin,
+    ) -> Result<Vec<(PluginKind, &'static str)>> {
+        let mut new: Vec<Registered> = Vec::new();
+        for (entry, calls) in registrar.entries {
+            self.check_new(&entry, &origin, &new)?;
+            new.push(Registered {
+                entry,
+                origin: origin.clone(),
+                calls,
+            });
+        }
+        let added = new.iter().map(|r| (r.entry.kind(), r.entry.name)).collect();
+        self.entries.extend(new);
+        Ok(added)
+    }
+
+    /// Errors if `entry`'s kind and name is registered already or in `pending`.
+    fn check_new(
+        &self,
+        entry: &PluginEntry,
+        origin: &Origin,
+        pending: &[Registered],
+    ) -> Result<()> {
+        let taken = self
+            .entries
+            .iter()
+            .chain(pending)
+            .find(|r| r.entry.kind() == entry.kind() && r.entry.name == entry.name);
+        match taken {
+            Some(prev) => Err(VadfError::DuplicatePlugin {
                 kind: entry.kind().to_string(),
                 name: entry.name.to_string(),
                 first: prev.origin.to_string(),
                 second: origin.to_string(),
-            });
+            }),
+            None => Ok(()),
         }
-        self.entries.push(Registered { entry, origin });
-        Ok(())
     }
 
     /// The plugin of `kind` called `name`.
@@ -357,23 +494,8 @@ impl Registry {
         table: &toml::Table,
     ) -> Result<()> {
         let r = self.resolve(ctx, kind, table)?;
-        guard(r, || (r.entry.validate)(ctx, table))
+        (r.calls.validate)(r, ctx, &table_to_text(ctx, table)?)
     }
-}
-
-/// Runs a built-in plugin's code, turning a panic into an error. A dynamic
-/// plugin's panics cannot be caught here (its Rust runtime is another copy):
-/// its code catches them itself, with [`crate::guard`].
-fn guard<T>(r: &Registered, f: impl FnOnce() -> Result<T>) -> Result<T> {
-    if r.origin != Origin::Builtin {
-        return f();
-    }
-    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).unwrap_or_else(|p| {
-        Err(VadfError::Panicked {
-            plugin: format!("{} `{}` ({})", r.entry.kind(), r.entry.name, r.origin),
-            message: crate::error::panic_message(&*p),
-        })
-    })
 }
 
 macro_rules! builders {
@@ -383,9 +505,9 @@ macro_rules! builders {
                 #[doc = concat!("Builds the [`", stringify!($tr), "`] a component table names.")]
                 pub fn $fn_name(&self, ctx: &BuildContext, table: &toml::Table) -> Result<Box<dyn $tr>> {
                     let r = self.resolve(ctx, PluginKind::$variant, table)?;
-                    match r.entry.build {
-                        Constructor::$variant(f) => guard(r, || f(ctx, table)),
-                        _ => unreachable!("resolve returns entries of the kind asked for"),
+                    match (r.calls.build)(r, ctx, &table_to_text(ctx, table)?)? {
+                        Built::$variant(b) => Ok(b),
+                        _ => unreachable!("an entry builds the kind it is registered as"),
                     }
                 }
             )*
@@ -412,7 +534,7 @@ pub fn validate_parse<P: DeserializeOwned>(ctx: &BuildContext, table: &toml::Tab
 
 /// Handed to a dynamic library's register function; collects its plugins.
 pub struct Registrar {
-    pub(crate) entries: Vec<PluginEntry>,
+    entries: Vec<(PluginEntry, Calls)>,
 }
 
 impl Registrar {
@@ -423,19 +545,73 @@ impl Registrar {
         }
     }
 
-    /// Adds a plugin.
+    /// Adds a plugin. Runs in the library, so the calls recorded for it are
+    /// the library's own: its factory's panics are caught there, and every
+    /// object it builds is wrapped in [`Guarded`].
     pub fn add(&mut self, entry: PluginEntry) {
-        self.entries.push(entry);
-    }
-
-    /// The plugins added so far.
-    pub fn into_entries(self) -> Vec<PluginEntry> {
-        self.entries
+        self.entries.push((entry, Calls::LIBRARY));
     }
 }
 
 impl Default for Registrar {
     fn default() -> Self {
         Registrar::new()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn entry(name: &'static str) -> PluginEntry {
+        PluginEntry {
+            name,
+            description: "test entry",
+            validate: |_, _| Ok(()),
+            build: Constructor::Scheduler(|ctx, _| Err(ctx.config_error("", "not built"))),
+        }
+    }
+
+    #[test]
+    fn a_library_registers_all_or_nothing() {
+        let mut reg = Registry::empty();
+        reg.add(entry("taken"), Origin::Builtin).unwrap();
+        let lib = Origin::Library("/x/libdup.so".into());
+
+        let mut r = Registrar::new();
+        r.add(entry("fresh"));
+        r.add(entry("taken"));
+        let e = reg.add_library(r, lib.clone()).unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "duplicate scheduler plugin `taken`: first from built-in, again from /x/libdup.so"
+        );
+        assert_eq!(reg.names(PluginKind::Scheduler), ["taken"]);
+
+        let mut r = Registrar::new();
+        r.add(entry("twice"));
+        r.add(entry("twice"));
+        let e = reg.add_library(r, lib.clone()).unwrap_err().to_string();
+        assert!(
+            e.contains("first from /x/libdup.so, again from /x/libdup.so"),
+            "{e}"
+        );
+        assert_eq!(reg.names(PluginKind::Scheduler), ["taken"]);
+
+        let mut r = Registrar::new();
+        r.add(entry("fresh"));
+        r.add(entry("other"));
+        let added = reg.add_library(r, lib).unwrap();
+        assert_eq!(
+            added,
+            [
+                (PluginKind::Scheduler, "fresh"),
+                (PluginKind::Scheduler, "other")
+            ]
+        );
+        assert_eq!(
+            reg.names(PluginKind::Scheduler),
+            ["fresh", "other", "taken"]
+        );
     }
 }
