@@ -1,7 +1,15 @@
 //! Loading dynamic plugin libraries. Every header field is checked before
 //! anything in the library runs beyond its entry function; a refused library
-//! is reported and the process carries on. Libraries are never unloaded:
-//! their code backs trait objects that may live until exit.
+//! registers nothing, is reported, and the process carries on.
+//!
+//! Libraries are never unloaded, structurally: the handle is leaked to a
+//! `&'static` and the library is opened with `RTLD_NODELETE`, so no
+//! `dlclose` (ours or anyone's) unmaps it. What a library hands the host may
+//! point into it until exit: entry names and descriptions are `&'static str`,
+//! trait objects, their futures and boxed errors have their vtables there,
+//! panic messages are leaked from there. Counting references (an
+//! `Arc<Library>` per object) would miss the strings and the errors, which
+//! outlive the objects that made them.
 use std::path::Path;
 
 use vadf_api::abi::{check_header, HeaderFields, PluginHeader, ENTRY_SYMBOL};
@@ -16,7 +24,7 @@ pub struct LoadedLibrary {
     pub plugins: Vec<(PluginKind, &'static str)>,
 }
 
-/// Loads one plugin library into `registry`.
+/// Loads one plugin library into `registry`: all its plugins, or none.
 pub fn load_library(path: &Path, registry: &mut Registry) -> Result<LoadedLibrary> {
     let refuse = |field: &str, expected: &str, found: String| VadfError::PluginRefused {
         library: path.to_path_buf(),
@@ -31,28 +39,23 @@ pub fn load_library(path: &Path, registry: &mut Registry) -> Result<LoadedLibrar
             "no such file (build the plugin with `cargo build`, then point `[plugins] load` at target/<profile>/lib<name>.so)".into(),
         ));
     }
-    // SAFETY: loading runs the library's initialisers; that is the one thing
-    // we must trust before the header can be read. Rust cdylibs have none
-    // beyond what their own crates register.
-    let lib = unsafe { libloading::Library::new(path) }.map_err(|e| {
+    let lib = open_forever(path).map_err(|e| {
         refuse(
             "library",
             "a loadable shared library (ELF .so for this target)",
             crate::error_chain(&e),
         )
     })?;
-    let header_ptr = {
-        // SAFETY: the symbol's type is fixed by the ABI (header version 1).
-        let entry: libloading::Symbol<'_, extern "C" fn() -> *const PluginHeader> =
-            unsafe { lib.get(ENTRY_SYMBOL) }.map_err(|e| {
-                refuse(
-                    "entry symbol",
-                    "an exported `vadf_plugin_entry_v1` (use vadf_api::export_plugin!)",
-                    crate::error_chain(&e),
-                )
-            })?;
-        entry()
-    };
+    // SAFETY: the symbol's type is fixed by the ABI (every header version).
+    let entry: libloading::Symbol<'static, extern "C" fn() -> *const PluginHeader> =
+        unsafe { lib.get(ENTRY_SYMBOL) }.map_err(|e| {
+            refuse(
+                "entry symbol",
+                "an exported `vadf_plugin_entry_v1` (use vadf_api::export_plugin!)",
+                crate::error_chain(&e),
+            )
+        })?;
+    let header_ptr = entry();
     // SAFETY: check_header reads only magic and version until both match ours.
     let header = unsafe { check_header(path, header_ptr)? };
     let mut registrar = Registrar::new();
@@ -63,17 +66,23 @@ pub fn load_library(path: &Path, registry: &mut Registry) -> Result<LoadedLibrar
     if !failure.is_null() {
         return Err(VadfError::Panicked {
             plugin: format!("plugin library {} (register)", path.display()),
-            // SAFETY: a leaked, never-freed string from the library.
+            // SAFETY: a leaked, never-freed string from a never-unloaded library.
             message: unsafe { failure.as_str() }.to_string(),
         });
     }
-    let mut plugins = Vec::new();
-    for entry in registrar.into_entries() {
-        plugins.push((entry.kind(), entry.name));
-        registry.add(entry, Origin::Library(path.to_path_buf()))?;
-    }
-    // Never unload: factories and vtables point into the library.
-    std::mem::forget(lib);
+    let plugins = registry.add_library(registrar, Origin::Library(path.to_path_buf()))?;
     tracing::info!(library = %path.display(), plugin = %header.plugin_name, count = plugins.len(), "loaded plugin library");
     Ok(LoadedLibrary { header, plugins })
+}
+
+/// Opens a library that stays mapped until the process exits.
+fn open_forever(
+    path: &Path,
+) -> std::result::Result<&'static libloading::Library, libloading::Error> {
+    use libloading::os::unix::{Library, RTLD_LOCAL, RTLD_NOW};
+    // SAFETY: loading runs the library's initialisers; that is the one thing
+    // we must trust before the header can be read. Rust cdylibs have none
+    // beyond what their own crates register.
+    let lib = unsafe { Library::open(Some(path), RTLD_NOW | RTLD_LOCAL | libc::RTLD_NODELETE) }?;
+    Ok(Box::leak(Box::new(lib.into())))
 }

@@ -1,12 +1,15 @@
 //! Dynamic plugins end to end: the out-of-tree example cdylib loads through a
-//! config and trains; tampered libraries are refused naming the field.
+//! config and trains; tampered libraries are refused naming the field; a
+//! library registers all its plugins or none; a panicking plugin object is
+//! contained (a robot is safe-stopped); libraries stay mapped.
 mod common;
 
 use std::path::{Path, PathBuf};
 
 use vadf::Composition;
+use vadf_api::abi::{DEPENDENCIES_TEXT, LAYOUT};
 use vadf_api::tch::{nn, nn::OptimizerConfig, Kind, Tensor};
-use vadf_api::{ObsBatch, Origin, PluginKind, Registry, VadfError};
+use vadf_api::{ObsBatch, Origin, PluginKind, Registry, VadfError, VlmRequest};
 
 fn write_config(dir: &Path, lib: &Path) -> PathBuf {
     let file = dir.join("run.toml");
@@ -118,6 +121,9 @@ fn plugin_shape_errors_cross_the_boundary() {
 }
 
 fn tamper(envs: &[(&str, &str)], features: &[&str]) -> PathBuf {
+    // Tests run in parallel; every variant is built to the same path.
+    static BUILD: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = BUILD.lock().unwrap_or_else(|e| e.into_inner());
     let manifest = common::root().join("tests/plugin-tamper/Cargo.toml");
     let built = common::build_cdylib(&manifest, features, envs);
     // Each variant overwrites the same artifact: keep a copy.
@@ -166,20 +172,40 @@ fn tampered_headers_are_refused_field_by_field() {
     let loaded = vadf::dynamic::load_library(&good, &mut reg).expect("untampered fixture loads");
     assert_eq!(
         loaded.plugins,
-        vec![(PluginKind::Scheduler, "tamper-scheduler-test")]
+        vec![
+            (PluginKind::Scheduler, "tamper-scheduler-test"),
+            (PluginKind::RobotIo, "tamper-panicky-robot"),
+            (PluginKind::Vlm, "tamper-panicky-vlm"),
+        ]
     );
 
+    let other_json = DEPENDENCIES_TEXT.replace("serde_json=1.0.157", "serde_json=1.0.99");
+    let layout = format!("{:016x}", LAYOUT ^ 1);
     let cases: &[(&str, &str, &str, &str)] = &[
         ("TAMPER_MAGIC", "1", "magic", "NOTVADF!"),
-        ("TAMPER_HEADER_VERSION", "1", "header_version", "2"),
+        ("TAMPER_HEADER_VERSION", "1", "header_version", "3"),
         ("TAMPER_API_VERSION", "7.0.0", "api_version", "7.0.0"),
+        (
+            "TAMPER_FINGERPRINT",
+            "0123456789abcdef",
+            "api_fingerprint",
+            "0123456789abcdef",
+        ),
         (
             "TAMPER_RUSTC",
             "rustc 1.10.0 (cafebabe 2016-07-04)",
             "rustc_version",
             "rustc 1.10.0",
         ),
-        ("TAMPER_TCH", "0.19.0", "tch_version", "0.19.0"),
+        // A plugin whose serde_json is another version (with vadf-api's exact
+        // pins no build of vadf-api can have one: the header is tampered).
+        (
+            "TAMPER_DEPENDENCIES",
+            &other_json,
+            "dependency `serde_json`",
+            "serde_json 1.0.99",
+        ),
+        ("TAMPER_LAYOUT", "1", "layout", &layout),
         ("TAMPER_TORCH", "2.5.1", "torch_version", "2.5.1"),
         (
             "TAMPER_TARGET",
@@ -253,4 +279,120 @@ fn a_refused_library_in_a_config_is_a_clear_error() {
         msg.contains("libmissing.so") && msg.contains("file"),
         "{msg}"
     );
+}
+
+#[test]
+fn a_library_duplicating_a_builtin_registers_nothing() {
+    let lib = tamper(&[], &["duplicate"]);
+    let mut reg = Registry::with_builtins().unwrap();
+    assert!(reg.get(PluginKind::Scheduler, "fixed").is_some());
+    let before = reg.list().len();
+    let e = vadf::dynamic::load_library(&lib, &mut reg).unwrap_err();
+    let VadfError::DuplicatePlugin {
+        kind,
+        name,
+        first,
+        second,
+    } = &e
+    else {
+        panic!("expected a duplicate, got {e}")
+    };
+    assert_eq!(
+        (kind.as_str(), name.as_str(), first.as_str()),
+        ("scheduler", "fixed", "built-in")
+    );
+    assert_eq!(second, lib.to_str().unwrap());
+    let msg = e.to_string();
+    assert!(
+        msg.contains("`fixed`") && msg.contains("built-in") && msg.contains(lib.to_str().unwrap()),
+        "{msg}"
+    );
+    // Its first three plugins were not registered either.
+    assert_eq!(reg.list().len(), before);
+    assert!(reg
+        .get(PluginKind::Scheduler, "tamper-scheduler-test")
+        .is_none());
+    assert!(reg
+        .get(PluginKind::RobotIo, "tamper-panicky-robot")
+        .is_none());
+}
+
+#[test]
+fn a_panicking_robot_in_a_library_is_contained_and_safe_stopped() {
+    let lib = tamper(&[], &[]);
+    let dir = tempfile::tempdir().unwrap();
+    let comp = Composition::load(&write_config(dir.path(), &lib)).unwrap();
+    let stop_file = dir.path().join("stopped");
+    let table: vadf_api::toml::Table = vadf_api::toml::from_str(&format!(
+        "kind = \"tamper-panicky-robot\"\nstop_file = {:?}",
+        stop_file.to_str().unwrap()
+    ))
+    .unwrap();
+    let ctx = comp.context("robot").unwrap();
+    comp.registry
+        .validate(&ctx, PluginKind::RobotIo, &table)
+        .expect("the table crosses as TOML text and validates");
+    let mut robot = comp.registry.build_robot(&ctx, &table).unwrap();
+    robot.reset(0).unwrap();
+    assert!(!stop_file.exists());
+    let e = robot.act(&[0.0, 0.0]).unwrap_err();
+    assert!(matches!(e, VadfError::Panicked { .. }), "{e}");
+    let msg = e.to_string();
+    assert!(
+        msg.contains("robot `tamper-panicky-robot`")
+            && msg.contains(lib.to_str().unwrap())
+            && msg.contains("in `act` panicked: act panicked on purpose")
+            && msg.contains("safe-stopped"),
+        "{msg}"
+    );
+    assert_eq!(std::fs::read_to_string(&stop_file).unwrap(), "stopped");
+    // The process and the robot object go on.
+    robot.observe().unwrap();
+}
+
+#[test]
+fn a_panicking_vlm_future_in_a_library_is_an_error() {
+    let lib = tamper(&[], &[]);
+    let dir = tempfile::tempdir().unwrap();
+    let comp = Composition::load(&write_config(dir.path(), &lib)).unwrap();
+    let table: vadf_api::toml::Table =
+        vadf_api::toml::from_str("kind = \"tamper-panicky-vlm\"").unwrap();
+    let vlm = comp
+        .registry
+        .build_vlm(&comp.context("vlm").unwrap(), &table)
+        .unwrap();
+    let request = VlmRequest {
+        system: None,
+        parts: Vec::new(),
+        decoding: Default::default(),
+    };
+    let mut fut = vlm.chat(&request);
+    let mut cx = std::task::Context::from_waker(std::task::Waker::noop());
+    let std::task::Poll::Ready(r) = fut.as_mut().poll(&mut cx) else {
+        panic!("a panicking chat finishes on its first poll")
+    };
+    let msg = r.unwrap_err().to_string();
+    assert!(
+        msg.contains("vlm `tamper-panicky-vlm`")
+            && msg.contains("in `chat` panicked: chat panicked on purpose"),
+        "{msg}"
+    );
+    assert_eq!(vlm.describe(), "tamper/panicky");
+}
+
+#[test]
+fn a_loaded_library_stays_mapped() {
+    use libloading::os::unix::{Library, RTLD_NOW};
+    // A copy of its own: other tests load the fixture in this process.
+    let dir = tempfile::tempdir().unwrap();
+    let lib = dir.path().join("libmapped.so");
+    std::fs::copy(tamper(&[], &[]), &lib).unwrap();
+    // SAFETY: RTLD_NOLOAD only looks the library up; nothing runs.
+    let resident =
+        |p: &Path| unsafe { Library::open(Some(p), RTLD_NOW | libc::RTLD_NOLOAD) }.is_ok();
+    assert!(!resident(&lib), "not loaded yet");
+    let mut reg = Registry::empty();
+    vadf::dynamic::load_library(&lib, &mut reg).unwrap();
+    drop(reg);
+    assert!(resident(&lib), "unmapped after its registry went");
 }

@@ -56,8 +56,13 @@ dependencies! {
     "zip" = "0.6.6" via "tch",
     "ndarray" = "0.16.1" via "tch",
     "safetensors" = "0.3.3" via "tch",
-    // ComponentState::json.
+    // ComponentState::json (crossing as a string, but its enum layout is
+    // made of the map's): vadf-api turns `preserve_order` on, so every build
+    // has the same map, an IndexMap with foldhash's hasher.
     "serde_json" = "1.0.157",
+    "indexmap" = "2.14.2" via "serde_json",
+    "hashbrown" = "0.17.2" via "indexmap",
+    "foldhash" = "0.2.0" via "serde_json",
     // rng::Rng, lent to the samplers, and what it is made of.
     "rand_chacha" = "0.9.0",
     "rand_core" = "0.9.5" via "rand_chacha",

@@ -102,6 +102,45 @@ fn stop_on_panic<T>(
     Err(panicked(label, method, message))
 }
 
+/// For `save_state`: the JSON leaves as text, in a [`serde_json::Value::String`].
+/// A live map must not cross: with `preserve_order` its hasher is seeded from a
+/// static that each copy of foldhash has its own of, so the other side's
+/// lookups would miss. The host stores the string as it is; `load_state` gets it back.
+fn state_out<I>(
+    label: &str,
+    method: &str,
+    inner: I,
+    f: impl FnOnce(I) -> Result<ComponentState>,
+) -> Result<ComponentState> {
+    fallible(label, method, inner, |inner| {
+        let state = f(inner)?;
+        Ok(ComponentState {
+            json: serde_json::Value::String(state.json.to_string()),
+            tensors: state.tensors,
+        })
+    })
+}
+
+/// For `load_state`: parses the text `state_out` made into this side's JSON.
+fn state_in(label: &str, state: &ComponentState) -> Result<ComponentState> {
+    let serde_json::Value::String(text) = &state.json else {
+        return Err(VadfError::invalid(
+            format!("state for {label}"),
+            "a dynamic plugin's state crosses as JSON text (what its save_state returned)",
+        ));
+    };
+    let json = serde_json::from_str(text)
+        .map_err(|e| VadfError::invalid(format!("state for {label}"), e.to_string()))?;
+    Ok(ComponentState {
+        json,
+        tensors: state
+            .tensors
+            .iter()
+            .map(|(n, t)| (n.clone(), t.shallow_clone()))
+            .collect(),
+    })
+}
+
 /// For async methods: the call that makes the future, and every poll of it.
 async fn future<I, T, F: Future<Output = Result<T>>>(
     label: &str,
@@ -131,6 +170,14 @@ macro_rules! guard_impls {
         })*
     };
     (@methods) => {};
+    (@methods state_in fn $m:ident(&mut self, $a:ident: &ComponentState) -> Result<()>; $($rest:tt)*) => {
+        fn $m(&mut self, $a: &ComponentState) -> Result<()> {
+            let Guarded { label, inner } = self;
+            let label: &str = label;
+            fallible(label, stringify!($m), inner, |inner| inner.$m(&state_in(label, $a)?))
+        }
+        guard_impls!(@methods $($rest)*);
+    };
     (@methods $guard:ident fn $m:ident(&self $(, $a:ident: $t:ty)*) -> $ret:ty; $($rest:tt)*) => {
         fn $m(&self $(, $a: $t)*) -> $ret {
             $guard(&self.label, stringify!($m), &self.inner, |inner| inner.$m($($a),*))
@@ -200,8 +247,8 @@ guard_impls! {
             &mut self, timesteps: &[i64], losses: &[f32], progress: TrainProgress
         ) -> Result<()>;
         infallible fn distribution(&self) -> Vec<f32>;
-        fallible fn save_state(&self) -> Result<ComponentState>;
-        fallible fn load_state(&mut self, state: &ComponentState) -> Result<()>;
+        state_out fn save_state(&self) -> Result<ComponentState>;
+        state_in fn load_state(&mut self, state: &ComponentState) -> Result<()>;
     }
     EpisodeSampler {
         fallible fn init(&mut self, windows_per_episode: &[usize]) -> Result<()>;
@@ -210,8 +257,8 @@ guard_impls! {
             &mut self, episodes: &[usize], losses: &[f32], progress: TrainProgress
         ) -> Result<()>;
         infallible fn weights(&self) -> Vec<f32>;
-        fallible fn save_state(&self) -> Result<ComponentState>;
-        fallible fn load_state(&mut self, state: &ComponentState) -> Result<()>;
+        state_out fn save_state(&self) -> Result<ComponentState>;
+        state_in fn load_state(&mut self, state: &ComponentState) -> Result<()>;
     }
     Scheduler {
         fallible fn reset(&mut self, seed: u64) -> Result<()>;
@@ -314,6 +361,54 @@ mod tests {
         let e = robot.frame().unwrap_err().to_string();
         assert!(e.contains("no camera"), "{e}");
         assert_eq!(stops.load(std::sync::atomic::Ordering::SeqCst), 1);
+    }
+
+    /// A sampler whose state is a map.
+    #[derive(Default)]
+    struct Keyed(Option<serde_json::Value>);
+
+    impl TimestepSampler for Keyed {
+        fn sample(&mut self, n: usize, _: &mut Rng) -> Result<Vec<i64>> {
+            Ok(vec![0; n])
+        }
+        fn update(&mut self, _: &[i64], _: &[f32], _: TrainProgress) -> Result<()> {
+            Ok(())
+        }
+        fn distribution(&self) -> Vec<f32> {
+            vec![1.0]
+        }
+        fn save_state(&self) -> Result<ComponentState> {
+            Ok(ComponentState {
+                json: serde_json::json!({"b": 2, "a": [1]}),
+                tensors: Vec::new(),
+            })
+        }
+        fn load_state(&mut self, state: &ComponentState) -> Result<()> {
+            self.0 = Some(state.json.clone());
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn sampler_state_crosses_as_json_text() {
+        let mut s = Guarded::<dyn TimestepSampler>::new(
+            "sampler `keyed` (test)".into(),
+            Box::<Keyed>::default(),
+        );
+        let saved = s.save_state().unwrap();
+        assert_eq!(
+            saved.json,
+            serde_json::Value::String(r#"{"b":2,"a":[1]}"#.into())
+        );
+        s.load_state(&saved).unwrap();
+        let e = s
+            .load_state(&ComponentState {
+                json: serde_json::json!({"b": 2}),
+                tensors: Vec::new(),
+            })
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("crosses as JSON text"), "{e}");
     }
 
     struct PanickyVlm;

@@ -4,7 +4,6 @@
 //! timestep and the flattened observation window, and predicts the noise (or
 //! the clean chunk) for the whole chunk at once.
 use serde::Deserialize;
-use vadf_api::guard::{guarded, GuardedDenoiser};
 use vadf_api::tch::{nn, nn::Module, Kind, Tensor};
 use vadf_api::{
     BuildContext, Constructor, Denoiser, ObsBatch, PluginEntry, PolicyDims, Registrar, Result,
@@ -138,27 +137,18 @@ impl Denoiser for MlpDenoiser {
 }
 
 fn validate(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<()> {
-    guarded("mlp-denoiser", || check(ctx, table))
-}
-
-fn check(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<()> {
     let p: MlpParams = ctx.parse(table)?;
     ctx.check_range("hidden", p.hidden, 1, 1 << 16)?;
     ctx.check_range("layers", p.layers, 1, 64)?;
     ctx.check_range("time_embed_dim", p.time_embed_dim, 2, 4096)
 }
 
-// Dynamic plugins catch their own panics (they cannot unwind into the host):
-// the factory runs guarded and the denoiser is wrapped in a guard.
+// No panic handling here: the registrar runs this factory, and every method
+// of the denoiser it returns, under a guard compiled into this library.
 fn build(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<Box<dyn Denoiser>> {
-    guarded("mlp-denoiser", || {
-        check(ctx, table)?;
-        let p: MlpParams = ctx.parse(table)?;
-        Ok(Box::new(GuardedDenoiser::new(
-            "mlp-denoiser",
-            MlpDenoiser::new(ctx, &p),
-        )) as Box<dyn Denoiser>)
-    })
+    validate(ctx, table)?;
+    let p: MlpParams = ctx.parse(table)?;
+    Ok(Box::new(MlpDenoiser::new(ctx, &p)))
 }
 
 fn register(r: &mut Registrar) {
