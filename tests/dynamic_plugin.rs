@@ -348,7 +348,7 @@ fn a_panicking_robot_in_a_library_is_contained_and_safe_stopped() {
     );
     assert_eq!(std::fs::read_to_string(&stop_file).unwrap(), "stopped");
     // The process and the robot object go on.
-    robot.observe().unwrap();
+    robot.reset(1).unwrap();
 }
 
 #[test]

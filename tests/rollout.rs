@@ -1,6 +1,6 @@
 //! The receding-horizon loop: chunk indexing, budgets, safe stop on every exit path.
 use vadf_api::{
-    ActionChunk, Budget, ChunkPlan, Observation, Result, RgbFrame, RobotIo, RobotSpec, Scheduler,
+    ActionChunk, Budget, ChunkPlan, Observation, Result, RobotIo, RobotSpec, Scheduler,
     StepOutcome, VadfError,
 };
 use vadf_runtime::rollout::{run_episode, ChunkPolicy};
@@ -33,6 +33,15 @@ impl LineRobot {
     }
 }
 
+impl LineRobot {
+    fn observation(&self) -> Observation {
+        Observation {
+            state: vec![self.pos],
+            ..Default::default()
+        }
+    }
+}
+
 impl RobotIo for LineRobot {
     fn spec(&self) -> &RobotSpec {
         &self.spec
@@ -40,27 +49,18 @@ impl RobotIo for LineRobot {
     fn reset(&mut self, seed: u64) -> Result<Observation> {
         self.pos = seed as f32;
         self.actions.clear();
-        self.observe()
-    }
-    fn observe(&mut self) -> Result<Observation> {
-        Ok(Observation {
-            state: vec![self.pos],
-            ..Default::default()
-        })
+        Ok(self.observation())
     }
     fn act(&mut self, action: &[f32]) -> Result<StepOutcome> {
         self.actions.push(action[0]);
         self.pos += action[0];
         Ok(StepOutcome {
-            observation: self.observe()?,
+            observation: self.observation(),
             reward: (self.pos / 100.0).min(1.0),
             done: self.pos >= 100.0,
             success: self.pos >= 100.0,
             true_stage: Some((self.pos >= 50.0) as usize),
         })
-    }
-    fn frame(&mut self) -> Result<Option<RgbFrame>> {
-        Ok(None)
     }
     fn safe_stop(&mut self) -> Result<()> {
         self.stops += 1;

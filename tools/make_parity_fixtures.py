@@ -314,7 +314,7 @@ def unet_fixtures():
             f.write("\n")
         print(f"{name}.safetensors: {meta['n_parameters']} parameters")
 
-    # the Push-T low-dim DP-C network: only its parameter count (REFERENCE.md)
+    # the Push-T low-dim DP-C network: only its parameter count (the figure in benches/README.md)
     full = ConditionalUnet1D(input_dim=2, global_cond_dim=40, diffusion_step_embed_dim=256,
                              down_dims=[256, 512, 1024], kernel_size=5, n_groups=8,
                              cond_predict_scale=True)

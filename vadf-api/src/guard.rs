@@ -16,7 +16,7 @@ use crate::error::panic_message;
 use crate::rng::Rng;
 use crate::{
     BudgetRanges, ChunkPlan, ComponentState, Dataset, DemoTrace, Denoiser, EpisodeBuffer,
-    EpisodeSampler, NoiseScheduler, ObsBatch, Observation, PredictionType, Result, RgbFrame,
+    EpisodeSampler, NoiseScheduler, ObsBatch, Observation, PredictionType, Result,
     RobotIo, RobotSpec, Scheduler, StageBelief, StageBudget, StageOracle, StageQuery,
     StageTemplate, StepOutcome, TaskContext, TimestepSampler, TrainProgress, VadfError, Vlm,
     VlmReply, VlmRequest,
@@ -268,9 +268,7 @@ guard_impls! {
     RobotIo {
         infallible fn spec(&self) -> &RobotSpec;
         stop_on_panic fn reset(&mut self, seed: u64) -> Result<Observation>;
-        stop_on_panic fn observe(&mut self) -> Result<Observation>;
         stop_on_panic fn act(&mut self, action: &[f32]) -> Result<StepOutcome>;
-        stop_on_panic fn frame(&mut self) -> Result<Option<RgbFrame>>;
         fallible fn safe_stop(&mut self) -> Result<()>;
     }
     Dataset {
@@ -311,17 +309,14 @@ mod tests {
         fn spec(&self) -> &RobotSpec {
             &self.spec
         }
-        fn reset(&mut self, _: u64) -> Result<Observation> {
-            Ok(Observation::default())
-        }
-        fn observe(&mut self) -> Result<Observation> {
-            Ok(Observation::default())
+        fn reset(&mut self, seed: u64) -> Result<Observation> {
+            match seed {
+                7 => Err(VadfError::invalid("seed", "seed 7 is refused")),
+                _ => Ok(Observation::default()),
+            }
         }
         fn act(&mut self, _: &[f32]) -> Result<StepOutcome> {
             panic!("act blew up")
-        }
-        fn frame(&mut self) -> Result<Option<RgbFrame>> {
-            Err(VadfError::invalid("frame", "this robot has no camera"))
         }
         fn safe_stop(&mut self) -> Result<()> {
             self.stops.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
@@ -358,8 +353,8 @@ mod tests {
         assert!(e.contains("safe-stopped"), "{e}");
         assert_eq!(stops.load(std::sync::atomic::Ordering::SeqCst), 1);
         // Errors (not panics) pass through untouched.
-        let e = robot.frame().unwrap_err().to_string();
-        assert!(e.contains("no camera"), "{e}");
+        let e = robot.reset(7).unwrap_err().to_string();
+        assert!(e.contains("seed 7 is refused"), "{e}");
         assert_eq!(stops.load(std::sync::atomic::Ordering::SeqCst), 1);
     }
 

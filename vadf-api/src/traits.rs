@@ -6,7 +6,7 @@ use tch::{nn::VarStore, Tensor};
 use crate::rng::Rng;
 use crate::{
     BudgetRanges, ChunkPlan, ComponentState, DemoTrace, EpisodeBuffer, ObsBatch, Observation,
-    PredictionType, Result, RgbFrame, RobotSpec, StageBelief, StageBudget, StageQuery,
+    PredictionType, Result, RobotSpec, StageBelief, StageBudget, StageQuery,
     StageTemplate, StepOutcome, TaskContext, TrainProgress, VlmReply, VlmRequest,
 };
 
@@ -142,14 +142,13 @@ pub trait Scheduler: Send {
 pub trait RobotIo: Send {
     /// Dimensions, rate and limits.
     fn spec(&self) -> &RobotSpec;
-    /// Starts an episode; the same seed gives the same initial state.
+    /// Starts an episode; the same seed gives the same initial state. The
+    /// observation carries the camera image when the robot was configured
+    /// with one (`Observation::image`, sized `spec().frame_size`).
     fn reset(&mut self, seed: u64) -> Result<Observation>;
-    /// The current observation.
-    fn observe(&mut self) -> Result<Observation>;
-    /// Applies one action (robot units) and advances one control period.
+    /// Applies one action (robot units), advances one control period and
+    /// returns the observation after it.
     fn act(&mut self, action: &[f32]) -> Result<StepOutcome>;
-    /// The current camera frame, when the robot has one.
-    fn frame(&mut self) -> Result<Option<RgbFrame>>;
     /// Brings the robot to a safe, non-moving state. Called on every exit path.
     fn safe_stop(&mut self) -> Result<()>;
 }

@@ -39,7 +39,7 @@ fn tiny() -> TransformerConfig {
 fn ctx<'a>(registry: &'a Registry, policy: PolicyDims) -> BuildContext<'a> {
     fixtures::context(registry, policy)
         .with_file("/tmp/vadf-test/config.toml")
-        .with_key("policy.denoiser")
+        .with_key("backbone")
         .with_seed(3)
 }
 
@@ -346,7 +346,7 @@ fn config_errors_name_the_key() {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("policy.denoiser") && e.contains(key) && e.contains(word),
+            e.contains("backbone") && e.contains(key) && e.contains(word),
             "{toml}: {e}"
         );
     }

@@ -32,7 +32,7 @@ fn small() -> Dp3Params {
 fn ctx(reg: &Registry) -> BuildContext<'_> {
     fixtures::context(reg, dims())
         .with_file("/tmp/vadf-dp3-test/config.toml")
-        .with_key("policy.denoiser")
+        .with_key("backbone")
         .with_seed(11)
 }
 
@@ -180,7 +180,7 @@ fn plugin_builds_and_errors_are_named() {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("policy.denoiser") && e.contains(key) && e.contains(word),
+            e.contains("backbone") && e.contains(key) && e.contains(word),
             "{extra}: {e}"
         );
     }

@@ -32,7 +32,7 @@ fn dims() -> PolicyDims {
 fn ctx<'a>(reg: &'a Registry, file: PathBuf) -> BuildContext<'a> {
     fixtures::context(reg, dims())
         .with_file(file)
-        .with_key("policy.denoiser")
+        .with_key("backbone")
 }
 
 fn obs(state: &Tensor) -> ObsBatch {
@@ -206,11 +206,11 @@ fn errors_are_clear() {
     for (toml, key) in [
         (
             "kind = \"torchscript\"\npath = \"nope.pt\"",
-            "policy.denoiser.path",
+            "backbone.path",
         ),
         (
             "kind = \"torchscript\"\npath = \"eps_mlp.pt\"\nobs_encoder = \"nope.pt\"",
-            "policy.denoiser.obs_encoder",
+            "backbone.obs_encoder",
         ),
         ("kind = \"torchscript\"", "path"),
         (

@@ -82,7 +82,7 @@ impl StateField {
     }
 }
 
-/// Which camera feeds `frame()` (and observations).
+/// Which camera feeds the observations' `image`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CameraKind {
@@ -120,9 +120,6 @@ pub struct CameraParams {
     /// Replay: start over after the last frame (default) or hold it.
     #[serde(default = "yes")]
     pub looped: bool,
-    /// Put the frame into every observation's `image` (default true).
-    #[serde(default = "yes")]
-    pub in_observation: bool,
 }
 
 impl CameraParams {
@@ -261,7 +258,7 @@ pub struct Arx5Params {
     /// Sim backend only: joint position the simulated arm starts in.
     #[serde(default)]
     pub sim_initial_joint_pos: Option<Vec<f64>>,
-    /// Camera source for `frame()`.
+    /// Camera source for the observations' `image`.
     #[serde(default)]
     pub camera: Option<CameraParams>,
 }

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
 use vadf_api::{
-    BuildContext, Observation, Result, RgbFrame, RobotIo, RobotSpec, StepOutcome, VadfError,
+    BuildContext, Observation, Result, RobotIo, RobotSpec, StepOutcome, VadfError,
 };
 
 use crate::camera::{self, CameraSource};
@@ -189,9 +189,9 @@ impl Arx5Robot {
             }
             .into());
         }
-        let image = match (&mut self.camera, &self.params.camera) {
-            (Some(c), Some(p)) if p.in_observation => Some(c.frame(self.step)?),
-            _ => None,
+        let image = match &mut self.camera {
+            Some(c) => Some(c.frame(self.step)?),
+            None => None,
         };
         Ok(Observation {
             state,
@@ -490,15 +490,6 @@ impl RobotIo for Arx5Robot {
         self.observation(&s)
     }
 
-    fn observe(&mut self) -> Result<Observation> {
-        self.touch();
-        let s = {
-            let r = self.lock().state();
-            r.map_err(|e| self.map_err(e))?
-        };
-        self.observation(&s)
-    }
-
     fn act(&mut self, action: &[f32]) -> Result<StepOutcome> {
         self.refuse_if_emergency()?;
         self.touch();
@@ -538,13 +529,6 @@ impl RobotIo for Arx5Robot {
             success: false,
             true_stage: None,
         })
-    }
-
-    fn frame(&mut self) -> Result<Option<RgbFrame>> {
-        match &mut self.camera {
-            Some(c) => Ok(Some(c.frame(self.step)?)),
-            None => Ok(None),
-        }
     }
 
     /// Damping: the arm stops following targets and is held by damping

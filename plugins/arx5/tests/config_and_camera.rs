@@ -136,11 +136,10 @@ fn the_robot_serves_replayed_frames_in_step() {
     assert_eq!(obs.image.as_ref().unwrap().data[0], 10);
     let out = r.act(&[0.0; 7]).unwrap();
     assert_eq!(out.observation.image.as_ref().unwrap().data[0], 20);
-    assert_eq!(r.frame().unwrap().unwrap().data[0], 20);
-    r.act(&[0.0; 7]).unwrap();
-    assert_eq!(r.frame().unwrap().unwrap().data[0], 30);
+    let out = r.act(&[0.0; 7]).unwrap();
+    assert_eq!(out.observation.image.as_ref().unwrap().data[0], 30);
     // Without a camera there is no frame.
     let mut plain = Arx5Robot::start(Arx5Params::default(), Path::new(".")).unwrap();
-    assert_eq!(plain.frame().unwrap(), None);
     assert_eq!(plain.spec().frame_size, None);
+    assert_eq!(plain.reset(0).unwrap().image, None);
 }

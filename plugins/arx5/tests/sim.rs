@@ -402,7 +402,7 @@ fn a_killed_sidecar_is_a_clear_error_not_a_hang() {
         .to_string();
     assert!(e.contains("lost the sidecar"), "{e}");
     // Sticky: no silent reconnect or retry.
-    let e = r.observe().unwrap_err().to_string();
+    let e = r.reset(1).unwrap_err().to_string();
     assert!(
         e.contains("lost the sidecar") && e.contains("already failed"),
         "{e}"

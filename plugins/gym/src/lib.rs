@@ -134,7 +134,7 @@ pub struct GymParams {
     /// Control rate in Hz (default: the env's `render_fps` metadata, else 10).
     #[serde(default)]
     pub control_hz: Option<f64>,
-    /// Render RGB frames (`render_mode = "rgb_array"`), for `frame()`.
+    /// Render RGB frames (`render_mode = "rgb_array"`) into every observation's `image`.
     #[serde(default)]
     pub render: bool,
     /// Info key of the success flag (default `is_success`; gym-pusht and many envs set it).
@@ -425,7 +425,6 @@ pub struct GymRobot {
     info: WorkerInfo,
     spec: RobotSpec,
     params: GymParams,
-    last: Observation,
     steps: usize,
 }
 
@@ -499,7 +498,6 @@ impl GymRobot {
             info,
             spec: spec.clone(),
             params: p,
-            last: Observation::default(),
             steps: 0,
         };
         if robot.params.render {
@@ -548,7 +546,6 @@ impl GymRobot {
             .worker
             .request(json!({"cmd": "reset", "seed": seed}), t)?;
         let obs = self.observation(&v)?;
-        self.last = obs.clone();
         self.steps = 0;
         Ok(obs)
     }
@@ -576,13 +573,8 @@ impl RobotIo for GymRobot {
         let mut obs = self.reset_inner(seed)?;
         if self.params.render {
             obs.image = Some(self.render_inner()?);
-            self.last = obs.clone();
         }
         Ok(obs)
-    }
-
-    fn observe(&mut self) -> vadf_api::Result<Observation> {
-        Ok(self.last.clone())
     }
 
     fn act(&mut self, action: &[f32]) -> vadf_api::Result<StepOutcome> {
@@ -617,7 +609,6 @@ impl RobotIo for GymRobot {
             .and_then(Value::as_bool)
             .unwrap_or(false);
         let reward = v["reward"].as_f64().unwrap_or(f64::NAN) as f32;
-        self.last = observation.clone();
         Ok(StepOutcome {
             observation,
             reward,
@@ -625,13 +616,6 @@ impl RobotIo for GymRobot {
             success,
             true_stage: None,
         })
-    }
-
-    fn frame(&mut self) -> vadf_api::Result<Option<RgbFrame>> {
-        if !self.params.render {
-            return Ok(None);
-        }
-        Ok(Some(self.render_inner()?))
     }
 
     fn safe_stop(&mut self) -> vadf_api::Result<()> {

@@ -108,7 +108,7 @@ fn pusht_matches_python_reset_and_steps() {
     let want = reference(42);
     let obs = robot.reset(42).unwrap();
     assert_close(&obs.state, &want["reset"], "reset obs");
-    assert_eq!(robot.observe().unwrap(), obs);
+    assert!(obs.image.is_none(), "render is off");
     for (k, a) in ACTIONS.iter().enumerate() {
         let out = robot.act(a).unwrap();
         let w = &want["steps"][k];
@@ -121,7 +121,6 @@ fn pusht_matches_python_reset_and_steps() {
     assert_eq!(again.state, obs.state);
     let other = robot.reset(7).unwrap();
     assert_ne!(other.state, obs.state);
-    assert!(robot.frame().unwrap().is_none(), "render is off");
 
     let msg = chain(&robot.act(&[1.0, 2.0, 3.0]).unwrap_err());
     assert!(msg.contains("action") && msg.contains("3 values"), "{msg}");
@@ -160,12 +159,13 @@ fn renders_frames_of_the_configured_size() {
         .data
         .chunks(3)
         .any(|p| p[1] > 200 && p[0] < 180 && p[2] < 180));
-    let mut done = false;
+    let mut last = None;
     for _ in 0..3 {
-        done = robot.act(&[256.0, 256.0]).unwrap().done;
+        last = Some(robot.act(&[256.0, 256.0]).unwrap());
     }
-    assert!(done, "max_steps = 3 ends the episode");
-    assert!(robot.frame().unwrap().is_some());
+    let last = last.unwrap();
+    assert!(last.done, "max_steps = 3 ends the episode");
+    assert!(last.observation.image.is_some(), "every step renders");
 }
 
 #[test]

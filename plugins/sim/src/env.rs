@@ -89,7 +89,7 @@ fn one() -> f32 {
 pub struct SimConfig {
     /// Which task.
     pub task: TaskKind,
-    /// Frame size for `frame()` and image observations.
+    /// Frame size of image observations and of `SimEnv::render`.
     #[serde(default)]
     pub image_size: ImageSize,
     /// Step limit of an episode (default 300).
@@ -98,7 +98,7 @@ pub struct SimConfig {
     /// Out-of-range actions: refuse or clip.
     #[serde(default)]
     pub on_bad_action: OnBadAction,
-    /// Whether observations carry a rendered frame (off: frames only on request).
+    /// Whether observations carry a rendered frame (off: none; `SimEnv::render` draws one on request).
     #[serde(default)]
     pub obs_image: bool,
     /// Multiplies every success tolerance of the task (1 = the documented values).
@@ -316,16 +316,8 @@ impl RobotIo for SimEnv {
         Ok(self.observation())
     }
 
-    fn observe(&mut self) -> Result<Observation> {
-        Ok(self.observation())
-    }
-
     fn act(&mut self, action: &[f32]) -> Result<StepOutcome> {
         Ok(self.step(action)?)
-    }
-
-    fn frame(&mut self) -> Result<Option<RgbFrame>> {
-        Ok(Some(self.render()))
     }
 
     fn safe_stop(&mut self) -> Result<()> {

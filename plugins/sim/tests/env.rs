@@ -94,8 +94,8 @@ fn episode_ends_at_the_step_limit_then_refuses_until_reset() {
 #[test]
 fn observations_carry_frames_only_when_configured() {
     let mut plain = env_with(TaskKind::PickPlace, |_| {});
-    assert!(plain.observe().unwrap().image.is_none());
-    let f = plain.frame().unwrap().unwrap();
+    assert!(plain.reset(3).unwrap().image.is_none());
+    let f = plain.render();
     assert_eq!((f.width, f.height, f.data.len()), (96, 96, 96 * 96 * 3));
     let mut with = env_with(TaskKind::Push, |c| {
         c.obs_image = true;
@@ -104,7 +104,7 @@ fn observations_carry_frames_only_when_configured() {
             width: 64,
         };
     });
-    let img = with.observe().unwrap().image.unwrap();
+    let img = with.reset(3).unwrap().image.unwrap();
     assert_eq!((img.width, img.height), (64, 48));
     let out = with.act(&[0.5, 0.5]).unwrap();
     assert!(out.observation.image.is_some());
@@ -126,7 +126,7 @@ fn frames_show_the_scene_and_the_gripper_state() {
         }
     });
     let s = e.state();
-    let f = e.frame().unwrap().unwrap();
+    let f = e.render();
     assert_eq!(pixel(&f, s[4], s[5]), [235, 120, 30], "object is orange");
     assert_eq!(pixel(&f, s[6], s[7]), [120, 200, 120], "zone is green");
     assert_eq!(pixel(&f, 0.5, 0.5), [90, 90, 96], "wall is grey");
@@ -135,7 +135,7 @@ fn frames_show_the_scene_and_the_gripper_state() {
     for _ in 0..5 {
         e.act(&[s[0], s[1], 1.0]).unwrap();
     }
-    let closed = pixel(&e.frame().unwrap().unwrap(), s[0], s[1]);
+    let closed = pixel(&e.render(), s[0], s[1]);
     assert_ne!(open, closed);
     assert!(closed[2] > closed[0], "closed gripper is blue: {closed:?}");
 }

@@ -26,9 +26,6 @@ fn sim_robot_builds_and_steps() {
     let mut robot = r.build_robot(&c, &t).unwrap();
     assert_eq!(robot.spec().max_steps, 120);
     assert_eq!(robot.spec().frame_size, Some([64, 80]));
-    // Built with the run seed.
-    let o = robot.observe().unwrap();
-    assert_eq!(o.state, robot.reset(7).unwrap().state);
     // Clip mode from the config.
     assert!(robot.act(&[2.0, 0.5, 0.0]).is_ok());
 }

@@ -11,7 +11,7 @@ use std::path::PathBuf;
 
 use vadf_api::abi::*;
 use vadf_api::{
-    async_trait, BuildContext, Constructor, Observation, PluginEntry, Registrar, Result, RgbFrame,
+    async_trait, BuildContext, Constructor, Observation, PluginEntry, Registrar, Result,
     RobotIo, RobotSpec, Scheduler, StepOutcome, Vlm, VlmReply, VlmRequest,
 };
 
@@ -120,9 +120,6 @@ impl RobotIo for PanickyRobot {
         &self.spec
     }
     fn reset(&mut self, _: u64) -> Result<Observation> {
-        self.observe()
-    }
-    fn observe(&mut self) -> Result<Observation> {
         Ok(Observation {
             state: vec![0.0; 2],
             ..Default::default()
@@ -130,9 +127,6 @@ impl RobotIo for PanickyRobot {
     }
     fn act(&mut self, _: &[f32]) -> Result<StepOutcome> {
         panic!("act panicked on purpose")
-    }
-    fn frame(&mut self) -> Result<Option<RgbFrame>> {
-        Ok(None)
     }
     fn safe_stop(&mut self) -> Result<()> {
         std::fs::write(&self.stop_file, "stopped")

@@ -3,7 +3,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use vadf_api::testing::conformance::{robot::check, ConformanceFailure};
 use vadf_api::testing::fixtures::frame;
-use vadf_api::{Observation, Result, RgbFrame, RobotIo, RobotSpec, StepOutcome, VadfError};
+use vadf_api::{Observation, Result, RobotIo, RobotSpec, StepOutcome, VadfError};
 
 use crate::{fails_with, passes};
 
@@ -58,9 +58,10 @@ impl Point {
         if self.has(Flaw::LongState) {
             state.push(0.0);
         }
+        let w = if self.has(Flaw::FrameSizeLies) { 5 } else { 6 };
         Observation {
             state,
-            image: None,
+            image: Some(frame(w, 4, 9)),
             points: None,
         }
     }
@@ -79,10 +80,6 @@ impl RobotIo for Point {
         };
         self.x = [(s % 7) as f32 / 7.0, 0.0];
         self.started = true;
-        Ok(self.obs())
-    }
-
-    fn observe(&mut self) -> Result<Observation> {
         Ok(self.obs())
     }
 
@@ -105,11 +102,6 @@ impl RobotIo for Point {
             success: false,
             true_stage: None,
         })
-    }
-
-    fn frame(&mut self) -> Result<Option<RgbFrame>> {
-        let w = if self.has(Flaw::FrameSizeLies) { 5 } else { 6 };
-        Ok(Some(frame(w, 4, 9)))
     }
 
     fn safe_stop(&mut self) -> Result<()> {

@@ -23,18 +23,6 @@ pub fn check(robot: &mut dyn RobotIo, seed: u64) -> std::result::Result<(), Conf
         return r.finish();
     };
     observation(&mut r, &spec, &first, "reset");
-    if let Some(o) = r.call("observe after reset", || robot.observe()) {
-        observation(&mut r, &spec, &o, "observe");
-        r.expect(close(&o.state, &first.state, RESET_TOLERANCE), || {
-            format!(
-                "observe right after reset returned {:?}, reset {:?}",
-                o.state, first.state
-            )
-        });
-    }
-    if let Some(f) = r.call("frame", || robot.frame()) {
-        frame(&mut r, &spec, f.as_ref(), "frame()");
-    }
     let neutral = neutral_action(&spec);
     let mut wrong = neutral.clone();
     wrong.push(0.0);
@@ -134,34 +122,27 @@ fn observation(r: &mut Report, s: &RobotSpec, o: &Observation, from: &str) {
         format!("{from} returned a non-finite state {:?}", o.state)
     });
     if let Some(f) = &o.image {
-        frame(r, s, Some(f), &format!("the image {from} returned"));
+        frame(r, s, f, &format!("the image {from} returned"));
     }
 }
 
-fn frame(r: &mut Report, s: &RobotSpec, f: Option<&RgbFrame>, what: &str) {
-    match (f, s.frame_size) {
-        (None, None) => {}
-        (None, Some(size)) => r.fail(format!(
-            "{what} is none, but spec.frame_size says frames are {size:?}"
-        )),
-        (Some(f), size) => {
-            r.expect(size == Some([f.height, f.width]), || {
-                format!(
-                    "{what} is {}x{} (height x width), spec.frame_size is {size:?}",
-                    f.height, f.width
-                )
-            });
-            r.expect(
-                f.data.len() == f.width as usize * f.height as usize * 3,
-                || {
-                    format!(
-                        "{what} has {} bytes for {}x{}x3",
-                        f.data.len(),
-                        f.width,
-                        f.height
-                    )
-                },
-            );
-        }
-    }
+fn frame(r: &mut Report, s: &RobotSpec, f: &RgbFrame, what: &str) {
+    let size = s.frame_size;
+    r.expect(size == Some([f.height, f.width]), || {
+        format!(
+            "{what} is {}x{} (height x width), spec.frame_size is {size:?}",
+            f.height, f.width
+        )
+    });
+    r.expect(
+        f.data.len() == f.width as usize * f.height as usize * 3,
+        || {
+            format!(
+                "{what} has {} bytes for {}x{}x3",
+                f.data.len(),
+                f.width,
+                f.height
+            )
+        },
+    );
 }
