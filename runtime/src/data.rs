@@ -151,24 +151,7 @@ impl LinearNormalizer {
 mod tests {
     use super::*;
 
-    fn buffer(lens: &[usize]) -> EpisodeBuffer {
-        let mut b = EpisodeBuffer {
-            state_dim: 1,
-            action_dim: 1,
-            ..Default::default()
-        };
-        let mut t = 0.0;
-        for &l in lens {
-            let rows: Vec<Vec<f32>> = (0..l)
-                .map(|_| {
-                    t += 1.0;
-                    vec![t]
-                })
-                .collect();
-            b.push_episode(&rows, &rows).unwrap();
-        }
-        b
-    }
+    use vadf_api::testing::fixtures::counting_episodes as buffer;
 
     #[test]
     fn windows_follow_dp_padding() {

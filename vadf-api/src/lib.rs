@@ -15,7 +15,7 @@ mod fingerprint;
 pub mod guard;
 pub mod registry;
 pub mod rng;
-#[cfg(feature = "testing")]
+#[cfg(any(test, feature = "testing"))]
 pub mod testing;
 mod traits;
 mod types;

@@ -96,6 +96,29 @@ pub fn episodes(
     b
 }
 
+/// One-dimensional episodes of the given lengths whose state and action at
+/// every step is the running step count (1, 2, 3... across episodes), so a
+/// window's values say which steps it took.
+pub fn counting_episodes(lens: &[usize]) -> EpisodeBuffer {
+    let mut b = EpisodeBuffer {
+        state_dim: 1,
+        action_dim: 1,
+        ..Default::default()
+    };
+    let mut t = 0.0;
+    for &l in lens {
+        let rows: Vec<Vec<f32>> = (0..l)
+            .map(|_| {
+                t += 1.0;
+                vec![t]
+            })
+            .collect();
+        b.push_episode(&rows, &rows)
+            .expect("rows of one value match dims of 1");
+    }
+    b
+}
+
 /// A `width` x `height` frame filled with `value`.
 pub fn frame(width: u32, height: u32, value: u8) -> RgbFrame {
     RgbFrame {
