@@ -13,10 +13,12 @@ pub mod error;
 #[cfg(test)]
 mod fingerprint;
 pub mod guard;
+pub mod lines;
 pub mod registry;
 pub mod rng;
 #[cfg(any(test, feature = "testing"))]
 pub mod testing;
+pub mod text;
 mod traits;
 mod types;
 
