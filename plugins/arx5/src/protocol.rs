@@ -1,16 +1,21 @@
 //! The sidecar's JSON-lines protocol over loopback TCP: one request object per
 //! line, one reply per line, `hello` first. See `sidecar/arx5_sidecar.py`.
-use std::io::{BufRead, BufReader, ErrorKind, Write};
+use std::io::{BufReader, ErrorKind, Write};
 use std::net::{TcpStream, ToSocketAddrs};
 use std::time::Duration;
 
 use serde::Deserialize;
 use serde_json::{json, Map, Value};
+use vadf_api::lines::{read_line_limited, Deadline, LineError};
+use vadf_api::text::excerpt;
 
 use crate::Arx5Error;
 
 /// Protocol version this client speaks; the sidecar must speak the same.
 pub const PROTOCOL_VERSION: u32 = 1;
+
+/// The longest reply line accepted (the largest, `hello`, is a few KiB).
+pub const MAX_REPLY_BYTES: usize = 1 << 20;
 
 /// Joint limits and rates from the SDK's robot configuration, as the sidecar reports them.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -114,12 +119,14 @@ pub struct Conn {
     addr: String,
     writer: TcpStream,
     reader: BufReader<TcpStream>,
+    timeout: Duration,
     next_id: u64,
     broken: Option<String>,
 }
 
 impl Conn {
-    /// Connects with `timeout` for connecting and for every reply.
+    /// Connects with `timeout` for connecting and for every reply (the
+    /// whole reply: a sidecar that trickles bytes does not stretch it).
     pub fn connect(addr: &str, timeout: Duration) -> Result<Conn, Arx5Error> {
         let err = |source| Arx5Error::Connect {
             addr: addr.to_string(),
@@ -139,6 +146,7 @@ impl Conn {
             addr: addr.to_string(),
             writer: stream,
             reader,
+            timeout,
             next_id: 1,
             broken: None,
         })
@@ -151,9 +159,21 @@ impl Conn {
 
     /// Changes the reply timeout (reset takes longer than a command).
     pub fn set_timeout(&mut self, timeout: Duration) -> Result<(), Arx5Error> {
-        self.writer
-            .set_read_timeout(Some(timeout))
-            .map_err(|e| self.lost("set_timeout", e.to_string()))
+        if timeout.is_zero() {
+            return Err(self.lost("set_timeout", "a zero timeout".into()));
+        }
+        self.timeout = timeout;
+        Ok(())
+    }
+
+    /// One reply line: at most [`MAX_REPLY_BYTES`], complete within the
+    /// reply timeout; `None` when the sidecar closed the connection.
+    fn read_reply(&mut self) -> Result<Option<Vec<u8>>, LineError> {
+        // The writer is the same socket: its timeout is the reader's.
+        let socket = &self.writer;
+        let mut set = |left: Duration| socket.set_read_timeout(Some(left));
+        let deadline = Deadline::after(self.timeout, &mut set);
+        read_line_limited(&mut self.reader, MAX_REPLY_BYTES, Some(deadline))
     }
 
     fn lost(&self, op: &str, detail: String) -> Arx5Error {
@@ -197,18 +217,17 @@ impl Conn {
         if let Err(e) = self.writer.write_all(line.as_bytes()) {
             return Err(self.lost(op, format!("write failed: {e}")));
         }
-        let mut reply = String::new();
-        match self.reader.read_line(&mut reply) {
-            Ok(0) => return Err(self.lost(op, "the sidecar closed the connection".into())),
-            Ok(_) => {}
-            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {
-                return Err(self.lost(op, "no reply before the read timeout".into()))
-            }
-            Err(e) => return Err(self.lost(op, format!("read failed: {e}"))),
-        }
-        let v: Value = serde_json::from_str(&reply).map_err(|e| Arx5Error::BadReply {
+        let reply = match self.read_reply() {
+            Ok(Some(line)) => line,
+            Ok(None) => return Err(self.lost(op, "the sidecar closed the connection".into())),
+            Err(e) => return Err(self.lost(op, e.to_string())),
+        };
+        let v: Value = serde_json::from_slice(&reply).map_err(|e| Arx5Error::BadReply {
             op: op.into(),
-            detail: format!("not JSON ({e}): {}", reply.trim()),
+            detail: format!(
+                "not JSON ({e}): {}",
+                excerpt(String::from_utf8_lossy(&reply).trim())
+            ),
         })?;
         if v.get("id").and_then(Value::as_u64) != Some(id) {
             self.broken = Some("reply id out of sequence".into());
@@ -272,12 +291,10 @@ impl Conn {
         if self.writer.shutdown(std::net::Shutdown::Write).is_err() {
             return;
         }
-        let mut sink = String::new();
-        loop {
-            sink.clear();
-            match self.reader.read_line(&mut sink) {
-                Ok(0) | Err(_) => return,
-                Ok(_) => {}
+        let until = std::time::Instant::now() + self.timeout;
+        while std::time::Instant::now() < until {
+            if !matches!(self.read_reply(), Ok(Some(_))) {
+                return;
             }
         }
     }
@@ -334,5 +351,54 @@ pub fn check_hello(addr: &str, v: Value) -> Result<Hello, Arx5Error> {
             detail: format!("limits and home pose do not match joint_dof = {d}"),
         });
     }
+    let positive = [
+        ("controller_dt", h.controller_dt),
+        ("watchdog_ms", h.watchdog_ms),
+        ("limits.gripper_width", l.gripper_width),
+    ];
+    if let Some((name, x)) = positive.iter().find(|(_, x)| !(x.is_finite() && *x > 0.0)) {
+        return Err(Arx5Error::BadReply {
+            op: "hello".into(),
+            detail: format!("{name} = {x}: expected a positive number"),
+        });
+    }
+    let limits = l
+        .joint_pos_min
+        .iter()
+        .chain(&l.joint_pos_max)
+        .chain(&h.home_joint_pos);
+    if limits.chain(&h.home_pose).any(|x| !x.is_finite()) {
+        return Err(Arx5Error::BadReply {
+            op: "hello".into(),
+            detail: "joint limits or the home pose hold a non-finite number".into(),
+        });
+    }
     Ok(h)
+}
+
+impl ArmState {
+    /// The state if its lists fit an arm of `dof` joints (pose: 6 values),
+    /// else the reply to `op` is refused.
+    pub fn checked(self, op: &str, dof: usize) -> Result<ArmState, Arx5Error> {
+        let joints = [
+            ("joint_pos", self.joint_pos.len()),
+            ("joint_vel", self.joint_vel.len()),
+            ("joint_torque", self.joint_torque.len()),
+        ];
+        let bad = joints
+            .into_iter()
+            .find(|&(_, n)| n != dof)
+            .map(|(name, n)| format!("{name} has {n} values, the arm has {dof} joints"))
+            .or_else(|| {
+                (self.eef_pose.len() != 6)
+                    .then(|| format!("eef_pose has {} values, expected 6", self.eef_pose.len()))
+            });
+        match bad {
+            Some(detail) => Err(Arx5Error::BadReply {
+                op: op.into(),
+                detail,
+            }),
+            None => Ok(self),
+        }
+    }
 }

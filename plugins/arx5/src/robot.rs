@@ -5,9 +5,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
-use vadf_api::{
-    BuildContext, Observation, Result, RobotIo, RobotSpec, StepOutcome, VadfError,
-};
+use vadf_api::{BuildContext, Observation, Result, RobotIo, RobotSpec, StepOutcome, VadfError};
 
 use crate::camera::{self, CameraSource};
 use crate::error::Arx5Error;
@@ -132,7 +130,8 @@ impl Arx5Robot {
 
     /// The sidecar's full state (mode, joints, watchdog counters).
     pub fn arm_state(&mut self) -> Result<ArmState> {
-        let s = self.lock().state()?;
+        let dof = self.hello.joint_dof;
+        let s = self.lock().state()?.checked("get_state", dof)?;
         Ok(s)
     }
 
@@ -473,6 +472,7 @@ impl RobotIo for Arx5Robot {
                     c.set_timeout(io_timeout)?;
                     protocol::parse::<ArmState>("reset_to_home", v)
                 })
+                .and_then(|s| s.checked("reset_to_home", self.hello.joint_dof))
         };
         let s = r.map_err(|e| self.map_err(e))?;
         self.check_mode(&s)?;
@@ -516,7 +516,11 @@ impl RobotIo for Arx5Robot {
         self.hold_rate();
         self.touch();
         let s = {
-            let r = self.lock().state();
+            let dof = self.hello.joint_dof;
+            let r = self
+                .lock()
+                .state()
+                .and_then(|s| s.checked("get_state", dof));
             r.map_err(|e| self.map_err(e))?
         };
         self.check_mode(&s)?;

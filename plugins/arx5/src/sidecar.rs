@@ -1,6 +1,6 @@
 //! Starting and stopping the sidecar process.
 use std::collections::VecDeque;
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::mpsc;
@@ -16,6 +16,8 @@ pub const SIDECAR_SOURCE: &str = include_str!("../sidecar/arx5_sidecar.py");
 pub const READY_PREFIX: &str = "VADF_ARX5_READY";
 
 const TAIL_LINES: usize = 40;
+/// A printed line longer than this is kept in pieces, never unbounded.
+const LINE_BYTES: u64 = 64 << 10;
 
 /// The Python interpreter to run the sidecar with when none is configured:
 /// `$VADF_ARX5_PYTHON`, else `$VIRTUAL_ENV/bin/python3`, else `python3`.
@@ -110,7 +112,7 @@ impl SidecarProcess {
             let mut buf = Vec::new();
             loop {
                 buf.clear();
-                match r.read_until(b'\n', &mut buf) {
+                match r.by_ref().take(LINE_BYTES).read_until(b'\n', &mut buf) {
                     Ok(0) | Err(_) => break,
                     Ok(_) => {}
                 }
@@ -136,7 +138,7 @@ impl SidecarProcess {
             let mut buf = Vec::new();
             loop {
                 buf.clear();
-                match r.read_until(b'\n', &mut buf) {
+                match r.by_ref().take(LINE_BYTES).read_until(b'\n', &mut buf) {
                     Ok(0) | Err(_) => break,
                     Ok(_) => {}
                 }
