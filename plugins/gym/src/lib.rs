@@ -7,8 +7,10 @@
 //! - Start-up checks the protocol version and reports Python/gymnasium
 //!   versions; a missing interpreter, an env that is not installed or a wrong
 //!   env id is an error naming the cause (gymnasium's own message).
-//! - Every answer is awaited with a timeout; a crashed or killed worker is an
-//!   error carrying the tail of its stderr, never a hang.
+//! - Every answer is awaited with a timeout that covers the whole answer; an
+//!   answer line longer than [`MAX_REPLY_BYTES`] is an error, not an
+//!   unbounded read; a crashed or killed worker is an error carrying the
+//!   tail of its stderr, never a hang.
 //! - The worker never outlives us: it exits on stdin EOF (which a dead parent
 //!   causes), [`GymRobot`]'s `Drop` closes and then kills it, and with
 //!   `die_with_parent = true` it asks Linux to kill it when the spawning thread
@@ -29,10 +31,16 @@ use std::time::Duration;
 use base64::Engine as _;
 use serde::Deserialize;
 use serde_json::{json, Value};
+use vadf_api::lines::{read_line_limited, LineError};
+use vadf_api::text::excerpt;
 use vadf_api::{BuildContext, Observation, RgbFrame, RobotIo, RobotSpec, StepOutcome};
 
 /// Protocol version this crate speaks; the worker reports its own in `hello`.
 pub const PROTOCOL_VERSION: u64 = 1;
+
+/// The longest answer line accepted: 16 MiB (a base64 RGB frame of about
+/// 2300 × 2300 pixels).
+pub const MAX_REPLY_BYTES: usize = 16 << 20;
 
 /// The worker script shipped with this crate (used when the file at
 /// [`DEFAULT_WORKER`] is gone, e.g. for an installed binary).
@@ -208,12 +216,13 @@ struct MakeInfo {
 struct Worker {
     child: Child,
     stdin: Option<ChildStdin>,
-    lines: Receiver<std::io::Result<String>>,
+    lines: Receiver<Result<Vec<u8>, LineError>>,
     stderr: Arc<Mutex<VecDeque<String>>>,
     dead: bool,
 }
 
 const STDERR_LINES: usize = 40;
+const STDERR_LINE_BYTES: u64 = 64 << 10;
 
 impl Worker {
     fn spawn(p: &GymParams) -> GResult<Worker> {
@@ -260,11 +269,10 @@ impl Worker {
             .spawn(move || {
                 let mut r = BufReader::new(stdout);
                 loop {
-                    let mut s = String::new();
-                    match r.read_line(&mut s) {
-                        Ok(0) => break,
-                        Ok(_) => {
-                            if tx.send(Ok(s)).is_err() {
+                    match read_line_limited(&mut r, MAX_REPLY_BYTES, None) {
+                        Ok(None) => break,
+                        Ok(Some(line)) => {
+                            if tx.send(Ok(line)).is_err() {
                                 break;
                             }
                         }
@@ -288,7 +296,12 @@ impl Worker {
                 let mut buf = Vec::new();
                 loop {
                     buf.clear();
-                    match r.by_ref().read_until(b'\n', &mut buf) {
+                    // A line over the cap is kept in pieces, never unbounded.
+                    match r
+                        .by_ref()
+                        .take(STDERR_LINE_BYTES)
+                        .read_until(b'\n', &mut buf)
+                    {
                         Ok(0) | Err(_) => break,
                         Ok(_) => {
                             let line = String::from_utf8_lossy(&buf).trim_end().to_string();
@@ -362,11 +375,11 @@ impl Worker {
             return Err(self.exited(&cmd));
         }
         match self.lines.recv_timeout(timeout) {
-            Ok(Ok(text)) => {
-                let v: Value = serde_json::from_str(text.trim()).map_err(|e| {
+            Ok(Ok(line)) => {
+                let v: Value = serde_json::from_slice(&line).map_err(|e| {
                     GymError::Protocol(format!(
                         "answer to `{cmd}` is not JSON ({e}): {}",
-                        text.trim()
+                        excerpt(String::from_utf8_lossy(&line).trim())
                     ))
                 })?;
                 if let Some(err) = v.get("error") {
@@ -379,6 +392,12 @@ impl Worker {
                 v.get("ok").cloned().ok_or_else(|| {
                     GymError::Protocol(format!("answer to `{cmd}` has neither `ok` nor `error`"))
                 })
+            }
+            Ok(Err(e @ LineError::TooLong { .. })) => {
+                self.kill();
+                Err(GymError::Protocol(format!(
+                    "answer to `{cmd}`: {e} (for a rendered frame: lower the env's render size); the worker was killed"
+                )))
             }
             Ok(Err(_)) | Err(RecvTimeoutError::Disconnected) => Err(self.exited(&cmd)),
             Err(RecvTimeoutError::Timeout) => {
