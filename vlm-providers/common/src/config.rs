@@ -74,6 +74,12 @@ impl HttpKeys<'_> {
         Ok(())
     }
 
+    /// Refuses an API key (the key `key`, e.g. `api_key_env`) over plain
+    /// `http://` to a host that is not loopback (see [`key_transport`]).
+    pub fn check_key_transport(&self, ctx: &BuildContext, key: &str) -> Result<()> {
+        key_transport(self.base_url).map_err(|m| ctx.config_error(key, m))
+    }
+
     /// The endpoint at `base_url` (trailing `/` dropped) followed by `path`.
     pub fn endpoint(
         &self,
@@ -83,6 +89,33 @@ impl HttpKeys<'_> {
         let url = format!("{}{path}", self.base_url.trim_end_matches('/'));
         JsonEndpoint::new(url, bearer, self.timeout_s, self.retry)
     }
+}
+
+/// `Err` with what to do when an API key would go to `base_url` over plain
+/// `http://` to a host other than this machine: anyone on the way could
+/// read it. Call it when a key is configured.
+pub fn key_transport(base_url: &str) -> std::result::Result<(), String> {
+    let url =
+        reqwest::Url::parse(base_url).map_err(|e| format!("`{base_url}` is not a URL: {e}"))?;
+    if url.scheme() == "http" && !is_loopback(&url) {
+        return Err(format!(
+            "an API key is set but `base_url` `{base_url}` is plain http to a host that is not loopback, so the key would cross the network readable; use https, or a loopback address (127.0.0.1, ::1, localhost) for a local server"
+        ));
+    }
+    Ok(())
+}
+
+/// Whether the URL's host is this machine: `localhost` or a loopback IP.
+fn is_loopback(url: &reqwest::Url) -> bool {
+    let Some(host) = url.host_str() else {
+        return false;
+    };
+    // The URL parser normalised IPs (`127.1` is `127.0.0.1`, IPv6 in brackets).
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host.eq_ignore_ascii_case("localhost")
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback())
 }
 
 /// Checks `max_images` (1 ..= `max`) and `image`; messages name the key.

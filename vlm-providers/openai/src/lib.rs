@@ -16,7 +16,9 @@ use vadf_api::{
     async_trait, BuildContext, ContentPart, Result, TokenUsage, VadfError, Vlm, VlmReply,
     VlmRequest,
 };
-use vadf_vlm_common::config::{default_backoff_ms, default_max_backoff_ms, default_max_retries};
+use vadf_vlm_common::config::{
+    default_backoff_ms, default_max_backoff_ms, default_max_retries, key_transport,
+};
 use vadf_vlm_common::{
     api_key_from_env, excerpt, preprocess, thin_images, HttpKeys, ImageOptions, JsonEndpoint,
     RetryPolicy, UsageCounter, UsageTotals, VlmCommonError,
@@ -112,6 +114,7 @@ fn validate(ctx: &BuildContext, table: &toml::Table) -> Result<()> {
 fn check_params(ctx: &BuildContext, p: &OpenAiParams) -> Result<()> {
     p.keys().check(ctx, "the served model")?;
     if let Some(var) = &p.api_key_env {
+        p.keys().check_key_transport(ctx, "api_key_env")?;
         api_key_from_env(var).map_err(|m| ctx.config_error("api_key_env", m))?;
     }
     Ok(())
@@ -143,9 +146,11 @@ impl OpenAiVlm {
     /// Builds the provider; reads the API key from `api_key_env` now.
     pub fn new(params: OpenAiParams) -> Result<Self> {
         let api_key = match &params.api_key_env {
-            Some(var) => Some(
-                api_key_from_env(var).map_err(|m| VadfError::invalid("openai.api_key_env", m))?,
-            ),
+            Some(var) => {
+                let bad = |m| VadfError::invalid("openai.api_key_env", m);
+                key_transport(&params.base_url).map_err(bad)?;
+                Some(api_key_from_env(var).map_err(bad)?)
+            }
             None => None,
         };
         let endpoint = params

@@ -223,11 +223,9 @@ fn malformed_envelope_is_an_error() {
     assert!(e2.contains("not JSON"), "{e2}");
 }
 
-#[test]
-fn registry_builds_and_validates() {
-    let reg = Registry::with_builtins().unwrap();
-    let ctx = vadf_api::BuildContext {
-        registry: &reg,
+fn context(reg: &Registry) -> vadf_api::BuildContext<'_> {
+    vadf_api::BuildContext {
+        registry: reg,
         policy: vadf_api::PolicyDims {
             state_dim: 2,
             action_dim: 2,
@@ -241,7 +239,13 @@ fn registry_builds_and_validates() {
         file: "test.toml".into(),
         key: "oracle.vlm".into(),
         seed: 0,
-    };
+    }
+}
+
+#[test]
+fn registry_builds_and_validates() {
+    let reg = Registry::with_builtins().unwrap();
+    let ctx = context(&reg);
     let t: toml::Table =
         toml::from_str("kind = \"openai\"\nmodel = \"m\"\nmax_images = 4").unwrap();
     let v = reg.build_vlm(&ctx, &t).unwrap();
@@ -298,4 +302,50 @@ fn oversized_reply_is_refused() {
     assert!(e.contains("more than 8388608 bytes"), "{e}");
     assert_eq!(d.requests().len(), 1, "not retried");
     assert_eq!(vlm.usage().failures, 1);
+}
+
+#[test]
+fn an_api_key_over_plain_http_to_another_host_is_refused() {
+    std::env::set_var("VADF_TEST_OPENAI_TRANSPORT_KEY", "sk-test-456");
+    let reg = Registry::with_builtins().unwrap();
+    let ctx = context(&reg);
+    let table = |url: &str| -> toml::Table {
+        toml::from_str(&format!(
+            "kind = \"openai\"\nmodel = \"m\"\nbase_url = \"{url}\"\napi_key_env = \"VADF_TEST_OPENAI_TRANSPORT_KEY\""
+        ))
+        .unwrap()
+    };
+    let e = reg
+        .validate(
+            &ctx,
+            vadf_api::PluginKind::Vlm,
+            &table("http://vlm.example.com/v1"),
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("oracle.vlm.api_key_env") && e.contains("use https") && e.contains("loopback"),
+        "{e}"
+    );
+    for ok in [
+        "https://vlm.example.com/v1",
+        "http://127.0.0.1:8000/v1",
+        "http://localhost:8000/v1",
+        "http://[::1]:8000/v1",
+    ] {
+        reg.validate(&ctx, vadf_api::PluginKind::Vlm, &table(ok))
+            .unwrap_or_else(|e| panic!("{ok}: {e}"));
+    }
+    // Without a key, plain http anywhere is the user's business.
+    let no_key: toml::Table = toml::from_str(
+        "kind = \"openai\"\nmodel = \"m\"\nbase_url = \"http://vlm.example.com/v1\"",
+    )
+    .unwrap();
+    reg.validate(&ctx, vadf_api::PluginKind::Vlm, &no_key)
+        .unwrap();
+    // The provider built directly refuses it too.
+    let mut p = params("http://10.1.2.3:8000/v1".into());
+    p.api_key_env = Some("VADF_TEST_OPENAI_TRANSPORT_KEY".into());
+    let e = OpenAiVlm::new(p).err().unwrap().to_string();
+    assert!(e.contains("use https"), "{e}");
 }

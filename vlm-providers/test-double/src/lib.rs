@@ -142,22 +142,37 @@ impl VlmTestDouble {
 
     /// Queues replies, answered in order.
     pub fn push(&self, replies: impl IntoIterator<Item = Scripted>) {
-        self.shared.lock().unwrap().script.extend(replies);
+        self.shared
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .script
+            .extend(replies);
     }
 
     /// The reply used once the queue is empty (without one: HTTP 500 "script exhausted").
     pub fn set_fallback(&self, reply: Scripted) {
-        self.shared.lock().unwrap().fallback = Some(reply);
+        self.shared
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .fallback = Some(reply);
     }
 
     /// Every request body received so far, in order.
     pub fn requests(&self) -> Vec<Value> {
-        self.shared.lock().unwrap().requests.clone()
+        self.shared
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .requests
+            .clone()
     }
 
     /// The headers of every request received so far (lower-case names).
     pub fn headers(&self) -> Vec<Vec<(String, String)>> {
-        self.shared.lock().unwrap().headers.clone()
+        self.shared
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .headers
+            .clone()
     }
 }
 
@@ -179,7 +194,7 @@ async fn handle(
 ) -> Response {
     let parsed: Value = serde_json::from_str(&body).unwrap_or(Value::String(body));
     let reply = {
-        let mut s = state.shared.lock().unwrap();
+        let mut s = state.shared.lock().unwrap_or_else(|p| p.into_inner());
         s.requests.push(parsed);
         s.headers.push(
             headers
