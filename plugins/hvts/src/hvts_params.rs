@@ -57,6 +57,11 @@ pub struct HvtsParams {
     /// Wait for each classification (deterministic; for fast local oracles).
     #[serde(default)]
     pub blocking: bool,
+    /// The robot's control rate, Hz: with `blocking`, a `deadline_ms` longer
+    /// than one control period (the longest a classification may stall
+    /// the loop) is refused.
+    #[serde(default)]
+    pub control_hz: Option<f64>,
 }
 
 fn d_every_m() -> usize {
@@ -104,7 +109,36 @@ pub fn parse_hvts(ctx: &BuildContext, table: &toml::Table) -> Result<HvtsParams>
     ctx.check_range("gap", t.gap, 0.0, 1.0)?;
     ctx.check_range("deadline_ms", t.deadline_ms, 1, 3_600_000)?;
     ctx.check_range("max_failures", t.max_failures, 1, 1_000_000)?;
+    check_blocking(ctx, &p)?;
     Ok(p)
+}
+
+/// A blocking classification stalls the control loop up to `deadline_ms`:
+/// with `control_hz` given, more than one control period is refused;
+/// without it, that cannot be checked and is warned about (once).
+fn check_blocking(ctx: &BuildContext, p: &HvtsParams) -> Result<()> {
+    let Some(hz) = p.control_hz else {
+        static WARNED: std::sync::Once = std::sync::Once::new();
+        if p.blocking {
+            WARNED.call_once(|| {
+                tracing::warn!(target: "vadf::hvts", "{}: `{}.blocking = true` stalls the control loop for each classification, up to deadline_ms = {} ms; fine for a simulator, but for a real robot set `control_hz` to its rate to have the stall checked, or use blocking = false", ctx.file.display(), ctx.key, p.deadline_ms);
+            });
+        }
+        return Ok(());
+    };
+    ctx.check_range("control_hz", hz, 1e-3, 1e4)?;
+    let period_ms = 1000.0 / hz;
+    if p.blocking && p.deadline_ms as f64 > period_ms {
+        return Err(ctx.config_error(
+            "deadline_ms",
+            format!(
+                "{} ms with `blocking = true` can stall the control loop for more than one control period ({period_ms:.1} ms at control_hz {hz}); lower deadline_ms to at most {} or set blocking = false (the classification then runs in the background)",
+                p.deadline_ms,
+                period_ms.floor() as u64
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// The ranges of an `hvts` config: given, or the paper's capped to the policy.
@@ -133,4 +167,36 @@ pub fn resolve_ranges(ctx: &BuildContext, p: &HvtsParams) -> Result<BudgetRanges
         ));
     }
     Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vadf_api::testing::fixtures;
+    use vadf_api::Registry;
+
+    fn parse(extra: &str) -> Result<HvtsParams> {
+        let reg = Registry::empty();
+        let ctx = fixtures::context(&reg, fixtures::dims(8, 3, 16)).with_key("scheduler");
+        let table: toml::Table = format!("table = \"t.toml\"\n{extra}").parse().unwrap();
+        parse_hvts(&ctx, &table)
+    }
+
+    #[test]
+    fn a_blocking_deadline_longer_than_a_control_period_is_refused() {
+        let e = parse("blocking = true\ncontrol_hz = 50.0\ndeadline_ms = 200")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("`scheduler.deadline_ms`")
+                && e.contains("20.0 ms at control_hz 50")
+                && e.contains("at most 20"),
+            "{e}"
+        );
+        parse("blocking = true\ncontrol_hz = 50.0\ndeadline_ms = 20").unwrap();
+        // In the background a long deadline does not stall the loop.
+        parse("blocking = false\ncontrol_hz = 50.0\ndeadline_ms = 200").unwrap();
+        let e = parse("control_hz = 0.0").unwrap_err().to_string();
+        assert!(e.contains("control_hz"), "{e}");
+    }
 }

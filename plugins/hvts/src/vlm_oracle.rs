@@ -114,7 +114,7 @@ impl VlmOracle {
 
     /// Tokens used by this oracle's calls so far.
     pub fn usage(&self) -> TokenUsage {
-        *self.usage.lock().unwrap()
+        *self.usage.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     async fn ask(&self, step: &str, parts: Vec<ContentPart>) -> Result<String> {
@@ -125,7 +125,7 @@ impl VlmOracle {
         };
         let reply = self.vlm.chat(&req).await?;
         if let Some(u) = reply.usage {
-            add_usage(&mut self.usage.lock().unwrap(), u);
+            add_usage(&mut self.usage.lock().unwrap_or_else(|p| p.into_inner()), u);
         }
         tracing::debug!(target: "vadf::hvts", "{step}: {} replied {}", self.vlm.describe(), preview(&reply.text));
         Ok(reply.text)
