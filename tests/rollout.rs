@@ -11,6 +11,8 @@ struct LineRobot {
     pos: f32,
     actions: Vec<f32>,
     stops: usize,
+    /// `act` panics from this step on (a built-in robot with a bug).
+    panic_at: Option<usize>,
 }
 
 impl LineRobot {
@@ -29,6 +31,7 @@ impl LineRobot {
             pos: 0.0,
             actions: vec![],
             stops: 0,
+            panic_at: None,
         }
     }
 }
@@ -52,6 +55,9 @@ impl RobotIo for LineRobot {
         Ok(self.observation())
     }
     fn act(&mut self, action: &[f32]) -> Result<StepOutcome> {
+        if Some(self.actions.len()) == self.panic_at {
+            panic!("scripted robot panic");
+        }
         self.actions.push(action[0]);
         self.pos += action[0];
         Ok(StepOutcome {
@@ -76,6 +82,18 @@ struct IndexPolicy {
     calls: usize,
 }
 
+/// A policy whose `predict` panics (a bug in a backbone, a tch shape assert).
+struct PanicPolicy;
+
+impl ChunkPolicy for PanicPolicy {
+    fn n_obs_steps(&self) -> usize {
+        1
+    }
+    fn predict(&mut self, _: &[Observation], _: Budget) -> vadf_runtime::Result<ActionChunk> {
+        panic!("scripted policy panic")
+    }
+}
+
 impl ChunkPolicy for IndexPolicy {
     fn n_obs_steps(&self) -> usize {
         2
@@ -88,7 +106,10 @@ impl ChunkPolicy for IndexPolicy {
         assert_eq!(history.len(), 2);
         self.calls += 1;
         if Some(self.calls) == self.fail_at {
-            return Err(vadf_runtime::RuntimeError::invalid("policy", "scripted failure"));
+            return Err(vadf_runtime::RuntimeError::invalid(
+                "policy",
+                "scripted failure",
+            ));
         }
         Ok(ActionChunk {
             actions: (0..self.horizon).map(|i| vec![i as f32]).collect(),
@@ -211,4 +232,45 @@ fn a_budget_that_does_not_fit_the_chunk_is_an_error() {
     assert!(e.to_string().contains("does not fit"), "{e}");
     assert_eq!(robot.stops, 1);
     assert!(robot.actions.is_empty());
+}
+
+fn four_of_five() -> Fixed {
+    Fixed(
+        Budget {
+            n_action_steps: 4,
+            n_denoise_steps: 5,
+        },
+        0,
+    )
+}
+
+#[test]
+fn a_panicking_policy_is_an_error_and_the_robot_is_stopped() {
+    let mut robot = LineRobot::new(100);
+    let e = run_episode(&mut robot, &mut PanicPolicy, &mut four_of_five(), 0, None).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        msg.contains("policy in `predict`") && msg.contains("scripted policy panic"),
+        "{msg}"
+    );
+    assert_eq!(robot.stops, 1, "safe_stop ran after the panic");
+}
+
+#[test]
+fn a_panicking_robot_is_an_error_and_is_stopped() {
+    let mut robot = LineRobot::new(100);
+    robot.panic_at = Some(3);
+    let mut policy = IndexPolicy {
+        horizon: 16,
+        fail_at: None,
+        calls: 0,
+    };
+    let e = run_episode(&mut robot, &mut policy, &mut four_of_five(), 0, None).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        msg.contains("robot `line` in `act`") && msg.contains("scripted robot panic"),
+        "{msg}"
+    );
+    assert_eq!(robot.actions.len(), 3, "the steps before the panic ran");
+    assert_eq!(robot.stops, 1, "safe_stop ran after the panic");
 }

@@ -5,12 +5,16 @@
 //! executes `n_action_steps` actions of it starting at index
 //! `n_obs_steps - 1`. The scheduler sees every observation and never blocks
 //! (HVTS runs its oracle in the background). The robot is brought to a safe
-//! stop on every exit path, errors included.
+//! stop on every exit path, errors and panics included: a panic in the
+//! policy, the robot or the scheduler is caught and comes back as
+//! [`vadf_api::VadfError::Panicked`] after the stop.
 use std::collections::VecDeque;
+use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
-use vadf_api::{ActionChunk, Budget, Observation, RobotIo, Scheduler};
+use vadf_api::error::panic_message;
+use vadf_api::{ActionChunk, Budget, Observation, RobotIo, Scheduler, VadfError};
 
 use crate::error::{Result, RuntimeError};
 
@@ -77,7 +81,8 @@ impl EpisodeRecord {
     }
 }
 
-/// Runs one episode. The robot is safe-stopped whatever happens.
+/// Runs one episode. The robot is safe-stopped whatever happens, a panic
+/// of the policy, the robot or the scheduler included.
 pub fn run_episode(
     robot: &mut dyn RobotIo,
     policy: &mut dyn ChunkPolicy,
@@ -85,16 +90,36 @@ pub fn run_episode(
     seed: u64,
     max_steps: Option<usize>,
 ) -> Result<EpisodeRecord> {
-    let result = episode_inner(robot, policy, scheduler, seed, max_steps);
-    let stopped = robot.safe_stop();
+    let name = robot.spec().name.clone();
+    let result = caught("the control loop", || {
+        episode_inner(robot, policy, scheduler, seed, max_steps)
+    });
+    let stopped = caught(&format!("robot `{name}` in `safe_stop`"), || {
+        robot.safe_stop()
+    });
     match (result, stopped) {
         (Ok(r), Ok(())) => Ok(r),
-        (Ok(_), Err(e)) => Err(e.into()),
+        (Ok(_), Err(e)) => Err(e),
         (Err(e), Ok(())) => Err(e),
         (Err(e), Err(stop)) => {
             tracing::error!(error = %stop, "safe stop failed after an episode error");
             Err(e)
         }
+    }
+}
+
+/// Runs `f`, turning a panic into [`VadfError::Panicked`] naming `what`.
+fn caught<T, E: Into<RuntimeError>>(
+    what: &str,
+    f: impl FnOnce() -> std::result::Result<T, E>,
+) -> Result<T> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(r) => r.map_err(Into::into),
+        Err(p) => Err(VadfError::Panicked {
+            plugin: what.to_string(),
+            message: panic_message(&*p),
+        }
+        .into()),
     }
 }
 
@@ -110,8 +135,11 @@ fn episode_inner(
         .unwrap_or(spec.max_steps)
         .min(spec.max_steps.max(1));
     let n_obs = policy.n_obs_steps();
+    let act_label = format!("robot `{}` in `act`", spec.name);
     scheduler.reset(seed)?;
-    let first = robot.reset(seed)?;
+    let first = caught(&format!("robot `{}` in `reset`", spec.name), || {
+        robot.reset(seed)
+    })?;
     scheduler.observe(0, &first)?;
     let mut history: VecDeque<Observation> = std::iter::repeat_n(first, n_obs).collect();
     let mut rec = EpisodeRecord {
@@ -129,7 +157,9 @@ fn episode_inner(
         let budget = plan.budget;
         let window: Vec<Observation> = history.iter().cloned().collect();
         let t0 = Instant::now();
-        let chunk = policy.predict(&window, budget)?;
+        let chunk = caught("the policy in `predict`", || {
+            policy.predict(&window, budget)
+        })?;
         let latency_ms = t0.elapsed().as_secs_f64() * 1e3;
         let start = n_obs - 1;
         if budget.n_action_steps == 0 || start + budget.n_action_steps > chunk.actions.len() {
@@ -152,7 +182,7 @@ fn episode_inner(
             note: plan.note,
         });
         for action in &chunk.actions[start..start + budget.n_action_steps] {
-            let out = robot.act(action)?;
+            let out = caught(&act_label, || robot.act(action))?;
             rec.steps += 1;
             rec.max_reward = rec.max_reward.max(out.reward);
             true_stage = out.true_stage;
