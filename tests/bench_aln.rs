@@ -70,6 +70,7 @@ fn opts(config: std::path::PathBuf, out: &Path, seeds: usize) -> AlnBenchOptions
         out: out.to_path_buf(),
         threads: Some(1),
         verbose: false,
+        allow: Default::default(),
     }
 }
 

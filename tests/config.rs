@@ -21,9 +21,19 @@ fn config(dir: &Path, body: &str) -> PathBuf {
     file
 }
 
+/// The config with its plugin library allowed and loaded (what `vadf train
+/// --allow-plugin LIB` composes).
+fn composed(file: &Path) -> vadf_runtime::Result<Composition> {
+    let mut comp = Composition::load(file)?;
+    let mut allow = vadf_runtime::AllowList::none();
+    allow.allow(&common::example_plugin())?;
+    comp.load_plugins(&allow)?;
+    Ok(comp)
+}
+
 fn error_of(dir: &Path, body: &str) -> String {
     let file = config(dir, body);
-    let r = Composition::load(&file).and_then(|c| c.validate().map(|_| ()));
+    let r = composed(&file).and_then(|c| c.validate());
     let msg = r.err().expect("config should be rejected").to_string();
     assert!(
         msg.contains(file.to_str().unwrap()),
@@ -39,7 +49,7 @@ fn valid_config_validates() {
         dir.path(),
         &format!("{POLICY}[backbone]\nkind = \"mlp-denoiser\"\nhidden = 32\n"),
     );
-    let checked = Composition::load(&file).unwrap().validate().unwrap();
+    let checked = composed(&file).unwrap().validate().unwrap();
     assert_eq!(
         checked,
         vec!["backbone: denoiser `mlp-denoiser`".to_string()]
@@ -145,10 +155,9 @@ fn not_toml_says_where() {
 #[test]
 fn vadf_validate_exits_nonzero_with_the_message() {
     let dir = tempfile::tempdir().unwrap();
-    let file = config(
-        dir.path(),
-        &format!("{POLICY}[backbone]\nkind = \"mlp-denoisr\"\n"),
-    );
+    // No plugin library: every kind must resolve.
+    let file = dir.path().join("typo.toml");
+    std::fs::write(&file, format!("{POLICY}[noise]\nkind = \"ddpn\"\n")).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_vadf"))
         .arg("validate")
         .arg(&file)
@@ -176,7 +185,14 @@ fn vadf_validate_exits_nonzero_with_the_message() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(String::from_utf8_lossy(&out.stdout).contains("valid"));
+    // The library is not loaded: its kind is reported as not checked.
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("valid"), "{stdout}");
+    assert!(
+        stdout.contains("--  plugins: ")
+            && stdout.contains("--  backbone: denoiser `mlp-denoiser`"),
+        "{stdout}"
+    );
 }
 
 #[test]

@@ -1,5 +1,7 @@
-//! Dynamic plugins end to end: the out-of-tree example cdylib loads through a
-//! config and trains; tampered libraries are refused naming the field; a
+//! Dynamic plugins end to end: a library a config names is loaded only once
+//! the user allowed it (`--allow-plugin`, the allow-list file); the
+//! out-of-tree example cdylib loads through a config and trains; tampered
+//! libraries are refused naming the field; a
 //! library registers all its plugins or none; a panicking plugin object is
 //! contained (a robot is safe-stopped); libraries stay mapped.
 mod common;
@@ -10,6 +12,7 @@ use vadf::Composition;
 use vadf_api::abi::{DEPENDENCIES_TEXT, LAYOUT};
 use vadf_api::tch::{nn, nn::OptimizerConfig, Kind, Tensor};
 use vadf_api::{ObsBatch, Origin, PluginKind, Registry, VadfError, VlmRequest};
+use vadf_runtime::AllowList;
 
 fn write_config(dir: &Path, lib: &Path) -> PathBuf {
     let file = dir.join("run.toml");
@@ -41,17 +44,40 @@ load = ["{}"]
     file
 }
 
+/// The config at `file` with `lib` allowed and its libraries loaded.
+fn compose_allowing(file: &Path, lib: &Path) -> vadf_runtime::Result<Composition> {
+    let mut comp = Composition::load(file)?;
+    let mut allow = AllowList::none();
+    allow.allow(lib)?;
+    comp.load_plugins(&allow)?;
+    Ok(comp)
+}
+
+/// Whether the library at `p` is mapped into this process.
+fn resident(p: &Path) -> bool {
+    use libloading::os::unix::{Library, RTLD_NOW};
+    // SAFETY: RTLD_NOLOAD only looks the library up; nothing runs.
+    unsafe { Library::open(Some(p), RTLD_NOW | libc::RTLD_NOLOAD) }.is_ok()
+}
+
+/// A copy of the tamper fixture of its own (other tests load the shared one).
+fn private_copy(dir: &Path, name: &str) -> PathBuf {
+    let lib = dir.join(name);
+    std::fs::copy(tamper(&[], &[]), &lib).unwrap();
+    lib
+}
+
 #[test]
 fn example_plugin_loads_from_config_and_trains() {
     let lib = common::example_plugin();
     let dir = tempfile::tempdir().unwrap();
     let file = write_config(dir.path(), &lib);
-    let comp = Composition::load(&file).expect("config with the example plugin loads");
+    let comp = compose_allowing(&file, &lib).expect("config with the example plugin loads");
     let r = comp
         .registry
         .get(PluginKind::Denoiser, "mlp-denoiser")
         .expect("plugin registered");
-    assert_eq!(r.origin, Origin::Library(lib.clone()));
+    assert_eq!(r.origin, Origin::Library(lib.canonicalize().unwrap()));
     comp.validate().expect("config validates");
 
     let ctx = comp.context("backbone").unwrap();
@@ -104,7 +130,7 @@ fn example_plugin_loads_from_config_and_trains() {
 fn plugin_shape_errors_cross_the_boundary() {
     let lib = common::example_plugin();
     let dir = tempfile::tempdir().unwrap();
-    let comp = Composition::load(&write_config(dir.path(), &lib)).unwrap();
+    let comp = compose_allowing(&write_config(dir.path(), &lib), &lib).unwrap();
     let ctx = comp.context("backbone").unwrap();
     let d = comp
         .registry
@@ -124,9 +150,9 @@ fn tamper(envs: &[(&str, &str)], features: &[&str]) -> PathBuf {
     // Tests run in parallel; every variant is built to the same path.
     static BUILD: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let _one_at_a_time = BUILD.lock().unwrap_or_else(|e| e.into_inner());
-    let manifest = common::root().join("tests/plugin-tamper/Cargo.toml");
-    let built = common::build_cdylib(&manifest, features, envs);
-    // Each variant overwrites the same artifact: keep a copy.
+    // Each variant overwrites the same artifact: keep a copy, made once per
+    // process (a loaded copy must never be overwritten: its mapped pages,
+    // panic messages included, would change under the process).
     let dir = std::env::temp_dir().join(format!("vadf-tamper-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let name = envs
@@ -139,7 +165,11 @@ fn tamper(envs: &[(&str, &str)], features: &[&str]) -> PathBuf {
         "lib{}.so",
         if name.is_empty() { "good" } else { &name }
     ));
-    std::fs::copy(&built, &dst).unwrap();
+    if !dst.exists() {
+        let manifest = common::root().join("tests/plugin-tamper/Cargo.toml");
+        let built = common::build_cdylib(&manifest, features, envs);
+        std::fs::copy(&built, &dst).unwrap();
+    }
     dst
 }
 
@@ -274,7 +304,11 @@ fn panicking_register_is_caught_and_the_process_goes_on() {
 fn a_refused_library_in_a_config_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
     let file = write_config(dir.path(), &dir.path().join("libmissing.so"));
-    let e = Composition::load(&file).err().expect("refused");
+    let mut comp = Composition::load(&file).unwrap();
+    let e = comp
+        .load_plugins(&AllowList::none())
+        .err()
+        .expect("refused");
     let msg = e.to_string();
     assert!(
         msg.contains("libmissing.so") && msg.contains("file"),
@@ -288,7 +322,7 @@ fn a_library_duplicating_a_builtin_registers_nothing() {
     let mut reg = Registry::with_builtins().unwrap();
     assert!(reg.get(PluginKind::Scheduler, "fixed").is_some());
     let before = reg.list().len();
-    let e = vadf::dynamic::load_library(&lib, &mut reg).unwrap_err();
+    let e = vadf_runtime::dynamic::load_library(&lib, &mut reg).unwrap_err();
     let VadfError::DuplicatePlugin {
         kind,
         name,
@@ -322,7 +356,7 @@ fn a_library_duplicating_a_builtin_registers_nothing() {
 fn a_panicking_robot_in_a_library_is_contained_and_safe_stopped() {
     let lib = tamper(&[], &[]);
     let dir = tempfile::tempdir().unwrap();
-    let comp = Composition::load(&write_config(dir.path(), &lib)).unwrap();
+    let comp = compose_allowing(&write_config(dir.path(), &lib), &lib).unwrap();
     let stop_file = dir.path().join("stopped");
     let table: vadf_api::toml::Table = vadf_api::toml::from_str(&format!(
         "kind = \"tamper-panicky-robot\"\nstop_file = {:?}",
@@ -355,7 +389,7 @@ fn a_panicking_robot_in_a_library_is_contained_and_safe_stopped() {
 fn a_panicking_vlm_future_in_a_library_is_an_error() {
     let lib = tamper(&[], &[]);
     let dir = tempfile::tempdir().unwrap();
-    let comp = Composition::load(&write_config(dir.path(), &lib)).unwrap();
+    let comp = compose_allowing(&write_config(dir.path(), &lib), &lib).unwrap();
     let table: vadf_api::toml::Table =
         vadf_api::toml::from_str("kind = \"tamper-panicky-vlm\"").unwrap();
     let vlm = comp
@@ -383,17 +417,170 @@ fn a_panicking_vlm_future_in_a_library_is_an_error() {
 
 #[test]
 fn a_loaded_library_stays_mapped() {
-    use libloading::os::unix::{Library, RTLD_NOW};
-    // A copy of its own: other tests load the fixture in this process.
     let dir = tempfile::tempdir().unwrap();
-    let lib = dir.path().join("libmapped.so");
-    std::fs::copy(tamper(&[], &[]), &lib).unwrap();
-    // SAFETY: RTLD_NOLOAD only looks the library up; nothing runs.
-    let resident =
-        |p: &Path| unsafe { Library::open(Some(p), RTLD_NOW | libc::RTLD_NOLOAD) }.is_ok();
+    let lib = private_copy(dir.path(), "libmapped.so");
     assert!(!resident(&lib), "not loaded yet");
     let mut reg = Registry::empty();
-    vadf::dynamic::load_library(&lib, &mut reg).unwrap();
+    vadf_runtime::dynamic::load_library(&lib, &mut reg).unwrap();
     drop(reg);
     assert!(resident(&lib), "unmapped after its registry went");
+}
+
+#[test]
+fn opening_and_validating_a_config_loads_no_library() {
+    let dir = tempfile::tempdir().unwrap();
+    let lib = private_copy(dir.path(), "libopened.so");
+    let comp = Composition::load(&write_config(dir.path(), &lib)).unwrap();
+    assert!(comp
+        .registry
+        .get(PluginKind::Denoiser, "mlp-denoiser")
+        .is_none());
+    let lines = comp.validate().expect("the rest of the config validates");
+    let skipped: Vec<_> = lines
+        .iter()
+        .filter_map(|l| l.strip_prefix(vadf_runtime::NOT_CHECKED))
+        .collect();
+    assert!(
+        skipped
+            .iter()
+            .any(|l| l.starts_with("plugins: ") && l.contains("libopened.so"))
+            && skipped
+                .iter()
+                .any(|l| l.starts_with("backbone: denoiser `mlp-denoiser`")),
+        "{lines:?}"
+    );
+    assert!(
+        !resident(&lib),
+        "opening or validating a config mapped its library"
+    );
+}
+
+#[test]
+fn a_library_not_allowed_is_refused_naming_it_and_how_to_allow_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let lib = private_copy(dir.path(), "libnotallowed.so");
+    let file = write_config(dir.path(), &lib);
+    let mut comp = Composition::load(&file).unwrap();
+    let mut other = AllowList::none();
+    other.allow(&common::example_plugin()).unwrap();
+    let e = vadf_api::VadfError::from(comp.load_plugins(&other).unwrap_err());
+    let VadfError::PluginRefused { library, field, .. } = &e else {
+        panic!("expected a refusal, got {e}")
+    };
+    assert_eq!(
+        (library, field.as_str()),
+        (&lib.canonicalize().unwrap(), "allow")
+    );
+    let msg = e.to_string();
+    assert!(
+        msg.contains(lib.to_str().unwrap())
+            && msg.contains(&format!("--allow-plugin {}", lib.display()))
+            && msg.contains(&format!("vadf plugins allow {}", lib.display()))
+            && msg.contains(file.to_str().unwrap()),
+        "{msg}"
+    );
+    assert!(!resident(&lib), "a refused library was mapped");
+    assert!(comp
+        .registry
+        .get(PluginKind::RobotIo, "tamper-panicky-robot")
+        .is_none());
+}
+
+/// Runs the `vadf` binary with its own (empty) user config dir.
+fn vadf(config_home: &Path, args: &[&std::ffi::OsStr]) -> (bool, String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_vadf"))
+        .args(args)
+        .env("XDG_CONFIG_HOME", config_home)
+        .env_remove("VADF_LOG")
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn the_cli_loads_a_library_only_when_allowed_by_flag_or_allow_list() {
+    let lib = common::example_plugin();
+    let dir = tempfile::tempdir().unwrap();
+    let home = dir.path().join("config-home");
+    let file = write_config(dir.path(), &lib);
+    let params = |extra: &[&std::ffi::OsStr]| {
+        let mut a: Vec<&std::ffi::OsStr> =
+            vec!["inspect".as_ref(), "params".as_ref(), file.as_ref()];
+        a.extend_from_slice(extra);
+        vadf(&home, &a)
+    };
+    let (ok, _, stderr) = params(&[]);
+    assert!(!ok, "loaded without an allow");
+    assert!(
+        stderr.starts_with("error: ")
+            && stderr.contains("libvadf_plugin_mlp_denoiser")
+            && stderr.contains("--allow-plugin")
+            && stderr.contains("vadf plugins allow"),
+        "{stderr}"
+    );
+    let (ok, stdout, stderr) = params(&["--allow-plugin".as_ref(), lib.as_ref()]);
+    assert!(ok && stdout.contains("parameters"), "{stderr}");
+
+    let (ok, stdout, stderr) = vadf(&home, &["plugins".as_ref(), "allow".as_ref(), lib.as_ref()]);
+    assert!(ok, "{stderr}");
+    let list = home.join("vadf/allowed-plugins");
+    assert!(stdout.contains(list.to_str().unwrap()), "{stdout}");
+    assert_eq!(
+        std::fs::read_to_string(&list).unwrap().trim(),
+        lib.canonicalize().unwrap().to_str().unwrap()
+    );
+    let (ok, stdout, stderr) = params(&[]);
+    assert!(
+        ok && stdout.contains("parameters"),
+        "allowed in the list: {stderr}"
+    );
+}
+
+#[test]
+fn vadf_validate_never_loads_a_library() {
+    // Loading this one fails (its register function panics), so a
+    // validate that loaded it could not succeed.
+    let lib = tamper(&[("TAMPER_PANIC", "1")], &[]);
+    let dir = tempfile::tempdir().unwrap();
+    let file = write_config(dir.path(), &lib);
+    let (ok, stdout, stderr) = vadf(dir.path(), &["validate".as_ref(), file.as_ref()]);
+    assert!(ok, "{stderr}");
+    assert!(
+        stdout.contains("--  plugins: ") && stdout.contains("not loaded"),
+        "{stdout}"
+    );
+    assert!(!stderr.contains("register panicked"), "{stderr}");
+}
+
+#[test]
+fn a_checkpoint_config_naming_a_library_is_not_loaded_without_an_allow() {
+    // `vadf inspect forward` composes the checkpoint's saved config.
+    let dir = tempfile::tempdir().unwrap();
+    let lib = tamper(&[("TAMPER_PANIC", "1")], &[]);
+    let ckpt = dir.path().join("ckpt");
+    std::fs::create_dir_all(&ckpt).unwrap();
+    std::fs::copy(write_config(dir.path(), &lib), ckpt.join("config.toml")).unwrap();
+    let (ok, _, stderr) = vadf(
+        dir.path(),
+        &[
+            "inspect".as_ref(),
+            "forward".as_ref(),
+            ckpt.as_ref(),
+            "--inputs".as_ref(),
+            dir.path().join("in.safetensors").as_ref(),
+            "--out".as_ref(),
+            dir.path().join("out.safetensors").as_ref(),
+        ],
+    );
+    assert!(!ok);
+    assert!(
+        stderr.contains("not allowed")
+            && stderr.contains("--allow-plugin")
+            && !stderr.contains("register panicked"),
+        "{stderr}"
+    );
 }

@@ -1,5 +1,6 @@
 //! Every run config in `examples/configs/` is checked as `vadf validate`
-//! checks it (`Composition::load` then `validate`: plugin libraries, kinds,
+//! checks it, its plugin libraries loaded as `vadf train --allow-plugin LIB`
+//! loads them (`Composition::load`, `load_plugins`, `validate`: plugin libraries, kinds,
 //! every component's parameters and ranges, `[train]`, `[eval]` and each
 //! variant), so a config that rots (a renamed or misspelt key, a plugin or
 //! option gone, a value out of range) fails CI.
@@ -189,11 +190,22 @@ fn mirrored(config: &Path, scratch: &Path) -> PathBuf {
     dst
 }
 
-/// What `vadf validate CONFIG` does.
+/// What `vadf validate CONFIG` does, with the config's plugin libraries
+/// (the stand-ins the test placed) allowed and loaded first.
 fn validate(path: &Path) -> vadf_api::Result<Composition> {
-    let comp = Composition::load(path)?;
+    let mut comp = Composition::load(path)?;
+    comp.load_plugins(&allow_placed(&comp)?)?;
     comp.validate()?;
     Ok(comp)
+}
+
+/// Every library the config names that exists (the test placed it).
+fn allow_placed(comp: &Composition) -> vadf_api::Result<vadf_runtime::AllowList> {
+    let mut allow = vadf_runtime::AllowList::none();
+    for lib in comp.libraries.iter().filter(|l| l.exists()) {
+        allow.allow(lib)?;
+    }
+    Ok(allow)
 }
 
 #[test]
@@ -269,7 +281,7 @@ fn every_example_config_validates() {
                 .get(PluginKind::Denoiser, "mlp-denoiser")
                 .expect("the library registered its denoiser");
             assert!(
-                matches!(&r.origin, Origin::Library(l) if l.starts_with(scratch.path())),
+                matches!(&r.origin, Origin::Library(l) if l.starts_with(scratch.path().canonicalize().unwrap())),
                 "{:?}",
                 r.origin
             );
@@ -321,7 +333,9 @@ fn a_missing_external_file_is_an_error_naming_it() {
         std::fs::copy(common::root().join(CONFIGS).join(n), &dst).unwrap();
         match ext {
             External::ExamplePlugin => {
-                let e = Composition::load(&dst)
+                let mut comp = Composition::load(&dst).unwrap();
+                let e = comp
+                    .load_plugins(&vadf_runtime::AllowList::none())
                     .err()
                     .expect("refused without the library");
                 let msg = vadf::error_chain(&e);

@@ -33,7 +33,7 @@ fn forward_error(ckpt: &Path, tmp: &Path) -> f64 {
     )
     .unwrap();
     let out = tmp.join("out.safetensors");
-    vadf::cli::inspect::forward(ckpt, &inputs, &out, Weights::Ema).unwrap();
+    vadf::cli::inspect::forward(ckpt, &inputs, &out, Weights::Ema, &Default::default()).unwrap();
     let got = get(&Tensor::read_safetensors(&out).unwrap(), "output");
     (got - get(&e, "output")).abs().max().double_value(&[])
 }
@@ -162,7 +162,7 @@ fn unexpected_tensor_is_named_in_the_source_spelling() {
     ));
     let f = tmp.path().join("sd.safetensors");
     Tensor::write_safetensors(&t, &f).unwrap();
-    let e = vadf::import::import_dp(
+    let e = vadf::cli::import::import_dp(
         &f,
         &fixtures().join("tiny.toml"),
         &tmp.path().join("ck"),

@@ -208,7 +208,7 @@ kind = "aln-reweight"
         toml::Value::String(std::path::absolute(&file).unwrap().display().to_string()),
     );
     assert_eq!(stored, original);
-    let p = Policy::load(&ck, Weights::Ema, 0).unwrap();
+    let p = Policy::load(&ck, Weights::Ema, 0, &Default::default()).unwrap();
     let obs = Observation {
         state: vec![1.0, 2.0],
         ..Default::default()

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use vadf_api::{BuildContext, PluginKind, PolicyDims, Registry};
 
+use crate::allow::AllowList;
 use crate::error::{Result, RuntimeError};
 
 /// The top level of a run config. Component tables stay raw TOML until the
@@ -50,7 +51,8 @@ pub struct RunConfig {
     pub plugins: PluginsSection,
 }
 
-/// `[plugins]`: dynamic libraries to load before anything is resolved.
+/// `[plugins]`: dynamic libraries to load before anything is resolved, each
+/// only once the user allowed it ([`crate::allow`]).
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PluginsSection {
@@ -78,7 +80,9 @@ pub const COMPONENTS: [(&str, PluginKind); 7] = [
     ("scheduler", PluginKind::Scheduler),
 ];
 
-/// A parsed config with its registry (built-ins plus the libraries it loads).
+/// A parsed config with its registry: the built-ins, plus the libraries of
+/// `[plugins] load` once [`Composition::load_plugins`] loaded them (opening
+/// a config never loads one).
 pub struct Composition {
     /// The config file.
     pub file: PathBuf,
@@ -88,10 +92,16 @@ pub struct Composition {
     pub config: RunConfig,
     /// Plugins available to this run.
     pub registry: Registry,
+    /// `[plugins] load`, resolved against the config's folder.
+    pub libraries: Vec<PathBuf>,
+    /// What [`Composition::load_plugins`] was given: a checkpoint's config
+    /// composed for this run loads its libraries under the same allow list.
+    pub allowed: AllowList,
+    loaded: bool,
 }
 
 impl Composition {
-    /// Reads, parses and loads the plugin libraries of a config file.
+    /// Reads and parses a config file; its plugin libraries are not loaded.
     pub fn load(file: &Path) -> Result<Self> {
         let source = std::fs::read_to_string(file).map_err(|e| RuntimeError::io(file, e))?;
         Self::from_str(file, &source)
@@ -127,15 +137,12 @@ impl Composition {
                     e.into_inner().to_string(),
                 )
             })?;
-        let mut registry = Registry::with_builtins()?;
-        for lib in &config.plugins.load {
-            let path = if lib.is_absolute() {
-                lib.clone()
-            } else {
-                file.parent().unwrap_or(Path::new(".")).join(lib)
-            };
-            crate::dynamic::load_library(&path, &mut registry)?;
-        }
+        let libraries = config
+            .plugins
+            .load
+            .iter()
+            .map(|lib| file.parent().unwrap_or(Path::new(".")).join(lib))
+            .collect();
         let file = config
             .source_file
             .clone()
@@ -144,10 +151,37 @@ impl Composition {
             file,
             source: source.to_string(),
             config,
-            registry,
+            registry: Registry::with_builtins()?,
+            libraries,
+            allowed: AllowList::none(),
+            loaded: false,
         };
         comp.check_policy()?;
         Ok(comp)
+    }
+
+    /// Loads the `[plugins] load` libraries that `allow` allows; the first
+    /// one it does not is refused, naming it and saying how to allow it.
+    /// Loading twice is a no-op.
+    pub fn load_plugins(&mut self, allow: &AllowList) -> Result<()> {
+        if self.loaded {
+            return Ok(());
+        }
+        for lib in &self.libraries {
+            crate::dynamic::load_allowed(lib, &mut self.registry, allow, &self.file)?;
+        }
+        self.allowed = allow.clone();
+        self.loaded = true;
+        Ok(())
+    }
+
+    /// The `[plugins] load` libraries not loaded (yet): their kinds are unknown.
+    pub fn unloaded_libraries(&self) -> &[PathBuf] {
+        if self.loaded {
+            &[]
+        } else {
+            &self.libraries
+        }
     }
 
     /// A build context for the component at `key`.

@@ -1,6 +1,8 @@
-//! Loading dynamic plugin libraries. Every header field is checked before
-//! anything in the library runs beyond its entry function; a refused library
-//! registers nothing, is reported, and the process carries on.
+//! Loading dynamic plugin libraries. A library a config names is loaded
+//! only when the user allowed it ([`load_allowed`], [`crate::allow`]).
+//! Every header field is checked before anything in the library runs beyond
+//! its entry function; a refused library registers nothing, is reported,
+//! and the process carries on.
 //!
 //! Libraries are never unloaded, structurally: the handle is leaked to a
 //! `&'static` and the library is opened with `RTLD_NODELETE`, so no
@@ -12,6 +14,7 @@
 //! outlive the objects that made them.
 use std::path::Path;
 
+use crate::allow::AllowList;
 use vadf_api::abi::{check_header, HeaderFields, PluginHeader, ENTRY_SYMBOL};
 use vadf_api::{Origin, PluginKind, Registrar, Registry, Result, VadfError};
 
@@ -24,7 +27,36 @@ pub struct LoadedLibrary {
     pub plugins: Vec<(PluginKind, &'static str)>,
 }
 
-/// Loads one plugin library into `registry`: all its plugins, or none.
+/// Loads the library at `path`, which `named_by` (a config file) asks for,
+/// if `allow` allows it; otherwise the refusal names the library and says
+/// how to allow it.
+pub fn load_allowed(
+    path: &Path,
+    registry: &mut Registry,
+    allow: &AllowList,
+    named_by: &Path,
+) -> Result<LoadedLibrary> {
+    let Ok(canonical) = crate::allow::canonical(path) else {
+        // No such file: load_library says so, and how to build one.
+        return load_library(path, registry);
+    };
+    if !allow.allows(&canonical) {
+        return Err(VadfError::PluginRefused {
+            library: canonical.clone(),
+            field: "allow".into(),
+            expected: allow.how_to_allow(&canonical),
+            found: format!(
+                "not allowed (named by `[plugins] load` in {})",
+                named_by.display()
+            ),
+        });
+    }
+    load_library(&canonical, registry)
+}
+
+/// Loads one plugin library into `registry`: all its plugins, or none. The
+/// caller decided it may be loaded (a config's libraries go through
+/// [`load_allowed`]).
 pub fn load_library(path: &Path, registry: &mut Registry) -> Result<LoadedLibrary> {
     let refuse = |field: &str, expected: &str, found: String| VadfError::PluginRefused {
         library: path.to_path_buf(),

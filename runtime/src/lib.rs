@@ -1,13 +1,14 @@
 //! # vadf-runtime
 //!
 //! The generic VADF runtime over the `vadf-api` traits: a run config composed
-//! into plugins ([`config`], [`dynamic`]), the trainer ([`trainer`], with
+//! into plugins ([`config`], [`dynamic`] libraries the user [`allow`]ed), the trainer ([`trainer`], with
 //! [`data`] windows and normalisers, [`ema`], [`checkpoint`]), inference
 //! ([`policy`], [`rollout`]) and evaluation ([`eval`]). Observations become
 //! tensors in one place, [`observation`]. It names no concrete plugin: what
 //! is registered is whatever the application links in.
 #![warn(missing_docs)]
 
+pub mod allow;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
@@ -23,5 +24,7 @@ pub mod train;
 pub mod trainer;
 mod validate;
 
+pub use allow::AllowList;
 pub use config::{Composition, RunConfig};
 pub use error::{error_chain, Result, RuntimeError};
+pub use validate::NOT_CHECKED;

@@ -6,6 +6,7 @@ use tch::{Device, Kind, Tensor};
 use vadf_api::rng::{seeded, Rng};
 use vadf_api::{ActionChunk, Budget, Denoiser, NoiseScheduler, ObsBatch, Observation, PolicyDims};
 
+use crate::allow::AllowList;
 use crate::checkpoint::{self, Normalizers, Weights};
 use crate::error::{Result, RuntimeError};
 use crate::observation::{ObsBatchBuilder, ObsStep};
@@ -76,11 +77,12 @@ impl Policy {
     }
 
     /// Loads a checkpoint directory on its own: rebuilds `[backbone]` and
-    /// `[noise]` from its `config.toml` (dynamic plugins it names included),
-    /// then [`Policy::from_checkpoint`].
-    pub fn load(dir: &Path, weights: Weights, seed: u64) -> Result<Self> {
+    /// `[noise]` from its `config.toml` (with the dynamic plugins it names
+    /// that `allow` allows), then [`Policy::from_checkpoint`].
+    pub fn load(dir: &Path, weights: Weights, seed: u64, allow: &AllowList) -> Result<Self> {
         let text = checkpoint::read_config(dir)?;
-        let comp = crate::Composition::from_str(&dir.join(checkpoint::files::CONFIG), &text)?;
+        let mut comp = crate::Composition::from_str(&dir.join(checkpoint::files::CONFIG), &text)?;
+        comp.load_plugins(allow)?;
         let reg = &comp.registry;
         let denoiser = reg.build_denoiser(
             &comp.context("backbone")?,

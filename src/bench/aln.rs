@@ -67,6 +67,8 @@ pub struct AlnBenchOptions {
     pub threads: Option<i32>,
     /// Print one line per finished run to stderr.
     pub verbose: bool,
+    /// Plugin libraries the config may load.
+    pub allow: vadf_runtime::AllowList,
 }
 
 fn show_opt(s: &Option<MeanStd>, digits: usize) -> String {
@@ -397,14 +399,20 @@ pub fn bench_aln(opts: &AlnBenchOptions) -> Result<AlnBenchReport> {
         tch::set_num_threads(n);
     }
     let t_all = Instant::now();
-    let base = Composition::load(&opts.config)?;
+    let mut base = Composition::load(&opts.config)?;
+    base.load_plugins(&opts.allow)?;
+    let arm_comp = |text: &str| -> Result<Composition> {
+        let mut c = Composition::from_str(&base.file, text)?;
+        c.load_plugins(&base.allowed)?;
+        Ok(c)
+    };
     let first_seed = base.config.seed;
     let seeds: Vec<u64> = (0..opts.seeds as u64).map(|i| first_seed + i).collect();
     // check both arms compose before the first (long) run
     let mut train_opts = None;
     for arm in ["uniform", "aln"] {
         let (text, _) = arm_source(&base.source, arm, first_seed, opts.steps)?;
-        let c = Composition::from_str(&base.file, &text)?;
+        let c = arm_comp(&text)?;
         c.validate()?;
         train_opts = Some(vadf_runtime::train::train_options(&c)?);
     }
@@ -425,7 +433,7 @@ pub fn bench_aln(opts: &AlnBenchOptions) -> Result<AlnBenchReport> {
         for ai in arm_order {
             let arm = ["uniform", "aln"][ai];
             let (text, k) = arm_source(&base.source, arm, seed, opts.steps)?;
-            let comp = Composition::from_str(&base.file, &text)?;
+            let comp = arm_comp(&text)?;
             let dir = opts.out.join("runs").join(arm).join(format!("seed-{seed}"));
             let (s, probe, entropy, wall) = train_run(&comp, &dir)?;
             let w = &s.trajectory_weights;

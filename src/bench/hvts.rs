@@ -166,12 +166,14 @@ pub fn verdicts(kinds: &[(String, String, String)], rows: &[ReportRow]) -> Vec<V
 
 /// Runs the benchmark: every variant of the config on `episodes` seeds
 /// (at least [`MIN_EPISODES`]), writing `bench-hvts.md`/`.json`, the
-/// evaluation files and plots into `out`.
+/// evaluation files and plots into `out`. The config's plugin libraries
+/// load if `allow` allows them.
 pub fn bench_hvts(
     config: &Path,
     checkpoint: &Path,
     episodes: usize,
     out: &Path,
+    allow: &vadf_runtime::AllowList,
 ) -> Result<HvtsBench> {
     if episodes < MIN_EPISODES {
         return Err(VadfError::invalid(
@@ -192,7 +194,8 @@ pub fn bench_hvts(
     let text = toml::to_string(&t).map_err(|e| VadfError::invalid("config", e.to_string()))?;
     // Parsed as if it were the original file, so relative paths (schedule
     // tables) resolve as they do for `vadf eval`.
-    let comp = Composition::from_str(config, &text)?;
+    let mut comp = Composition::from_str(config, &text)?;
+    comp.load_plugins(allow)?;
     comp.validate()?;
     let kinds = variant_kinds(&comp)?;
     let eval = report::evaluate_checkpoints(&comp, &[checkpoint.to_path_buf()], out)?;

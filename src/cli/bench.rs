@@ -36,6 +36,9 @@ pub enum Command {
         /// Also write the results as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        #[command(flatten)]
+        plugins: super::AllowPlugins,
     },
     /// Uniform vs ALN(+reweight) from the same seeds: steps to a target
     /// validation loss, validation loss at the step budget, ALN's step-time overhead.
@@ -57,6 +60,9 @@ pub enum Command {
         /// Output folder: report.json, report.md, val_loss.svg, runs/.
         #[arg(long, default_value = "runs/bench-aln")]
         out: PathBuf,
+        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        #[command(flatten)]
+        plugins: super::AllowPlugins,
     },
     /// Fixed vs HVTS with DDPM and DDIM on the same seeds: success, mean N_d,
     /// latency, speedup vs fixed DDPM, against the paper's 1.35× / 2.46×.
@@ -72,6 +78,9 @@ pub enum Command {
         /// Output folder.
         #[arg(long, default_value = "runs/bench-hvts")]
         out: PathBuf,
+        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        #[command(flatten)]
+        plugins: super::AllowPlugins,
     },
 }
 
@@ -93,9 +102,10 @@ pub fn run(c: Command) -> Result<()> {
             python,
             torch_script,
             json,
+            plugins,
         } => {
             let (shown, comp) = match &config {
-                Some(c) => (c.display().to_string(), Composition::load(c)?),
+                Some(c) => (c.display().to_string(), plugins.compose(c)?),
                 None => {
                     let name = Path::new("<built-in bench-dpc-pusht.toml>");
                     (
@@ -134,6 +144,7 @@ pub fn run(c: Command) -> Result<()> {
             target_loss,
             threads,
             out,
+            plugins,
         } => {
             let config = match config {
                 Some(c) => c,
@@ -147,6 +158,7 @@ pub fn run(c: Command) -> Result<()> {
                 out: out.clone(),
                 threads,
                 verbose: true,
+                allow: plugins.list()?,
             })?;
             print!("{}\n{}", r.table(), r.notes());
             println!("report: {}", out.join("report.md").display());
@@ -156,6 +168,7 @@ pub fn run(c: Command) -> Result<()> {
             checkpoint,
             episodes,
             out,
+            plugins,
         } => {
             let config = config.unwrap_or_else(|| PathBuf::from("runs/demo/config.toml"));
             let checkpoint =
@@ -169,7 +182,8 @@ pub fn run(c: Command) -> Result<()> {
                     ),
                 ));
             }
-            let b = bench::hvts::bench_hvts(&config, &checkpoint, episodes, &out)?;
+            let b =
+                bench::hvts::bench_hvts(&config, &checkpoint, episodes, &out, &plugins.list()?)?;
             print!("{}", b.markdown());
             println!("written: {}", out.join("bench-hvts.md").display());
         }

@@ -2,7 +2,6 @@
 use std::path::PathBuf;
 
 use vadf_api::Result;
-use vadf_runtime::Composition;
 
 use crate::report;
 
@@ -20,11 +19,14 @@ pub struct Args {
     /// Where to write eval.json and report.md (default: runs/<name>).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// `--allow-plugin PATH`: the plugin libraries it may load.
+    #[command(flatten)]
+    plugins: super::AllowPlugins,
 }
 
 /// Evaluates and prints the table.
 pub fn run(a: Args) -> Result<()> {
-    let mut comp = Composition::load(&a.config)?;
+    let mut comp = a.plugins.compose(&a.config)?;
     if let Some(n) = a.episodes {
         let eval = comp.config.eval.get_or_insert_with(toml::Table::new);
         eval.insert("episodes".into(), toml::Value::Integer(n as i64));

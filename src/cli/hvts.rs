@@ -18,6 +18,9 @@ pub enum Command {
         /// Demonstrations given to the oracle.
         #[arg(long, default_value_t = 10)]
         demos: usize,
+        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        #[command(flatten)]
+        plugins: super::AllowPlugins,
     },
     /// Print a schedule table file.
     Show {
@@ -33,8 +36,9 @@ pub fn run(c: Command) -> Result<()> {
             config,
             force,
             demos,
+            plugins,
         } => {
-            let comp = Composition::load(&config)?;
+            let comp = plugins.compose(&config)?;
             for (file, shown) in plan_all(&comp, demos, force)? {
                 println!("{}\n{shown}", file.display());
             }

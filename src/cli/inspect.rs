@@ -14,6 +14,9 @@ pub enum Command {
     Params {
         /// The TOML config.
         config: PathBuf,
+        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        #[command(flatten)]
+        plugins: super::AllowPlugins,
     },
     /// Run a checkpoint's network on inputs from a safetensors file
     /// (`sample`, `timestep`, and `obs` or `cond`); writes `output`.
@@ -29,14 +32,17 @@ pub enum Command {
         /// Use the raw model weights instead of the EMA weights.
         #[arg(long)]
         model_weights: bool,
+        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        #[command(flatten)]
+        plugins: super::AllowPlugins,
     },
 }
 
 /// Runs the subcommand.
 pub fn run(c: Command) -> Result<()> {
     match c {
-        Command::Params { config } => {
-            let comp = Composition::load(&config)?;
+        Command::Params { config, plugins } => {
+            let comp = plugins.compose(&config)?;
             let count = param_count(&comp)?;
             for (module, n) in &count.by_module {
                 println!("{module:<32} {:>14}", thousands(*n));
@@ -48,13 +54,14 @@ pub fn run(c: Command) -> Result<()> {
             inputs,
             out,
             model_weights,
+            plugins,
         } => {
             let w = if model_weights {
                 Weights::Model
             } else {
                 Weights::Ema
             };
-            forward(&checkpoint, &inputs, &out, w)?;
+            forward(&checkpoint, &inputs, &out, w, &plugins.list()?)?;
             println!("wrote {}", out.display());
         }
     }
@@ -135,15 +142,17 @@ pub fn forward(
     inputs: &std::path::Path,
     out: &std::path::Path,
     weights: Weights,
+    allow: &vadf_runtime::AllowList,
 ) -> Result<()> {
     use tch::{Kind, Tensor};
     use vadf_api::{ObsBatch, VadfError};
 
     let text = vadf_runtime::checkpoint::read_config(checkpoint)?;
-    let comp = Composition::from_str(
+    let mut comp = Composition::from_str(
         &checkpoint.join(vadf_runtime::checkpoint::files::CONFIG),
         &text,
     )?;
+    comp.load_plugins(allow)?;
     let table = comp.require("backbone", "`vadf inspect forward`")?;
     let ctx = comp.context("backbone")?;
     let mut denoiser = comp.registry.build_denoiser(&ctx, table)?;

@@ -1,7 +1,10 @@
 //! The `vadf` command line: one module per subcommand, each with its
 //! arguments and what it runs.
+use std::path::{Path, PathBuf};
+
 use clap::{Parser, Subcommand};
 use vadf_api::Result;
+use vadf_runtime::{AllowList, Composition};
 
 pub mod bench;
 pub mod demo;
@@ -13,6 +16,31 @@ pub mod plugins;
 pub mod sim;
 pub mod train;
 pub mod validate;
+
+/// `--allow-plugin PATH` of the subcommands that build plugins: a config's
+/// `[plugins] load` library is loaded only when allowed here or in the
+/// user's allow-list file (`vadf plugins allow PATH`).
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct AllowPlugins {
+    /// Allow loading this plugin library that the config's `[plugins] load`
+    /// names (repeatable); `vadf plugins allow PATH` allows one for good.
+    #[arg(long = "allow-plugin", value_name = "PATH")]
+    pub allow_plugin: Vec<PathBuf>,
+}
+
+impl AllowPlugins {
+    /// The user's allow-list file plus the `--allow-plugin` paths.
+    pub fn list(&self) -> Result<AllowList> {
+        AllowList::user_and(&self.allow_plugin)
+    }
+
+    /// Reads the config `file` and loads its plugin libraries, each only if allowed.
+    pub fn compose(&self, file: &Path) -> Result<Composition> {
+        let mut comp = Composition::load(file)?;
+        comp.load_plugins(&self.list()?)?;
+        Ok(comp)
+    }
+}
 
 /// `vadf`: the parsed command line.
 #[derive(Parser)]
@@ -28,7 +56,8 @@ pub struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// List the registered plugins (built-in and, with --config or --load, dynamic).
+    /// List the registered plugins (built-in and, with --config or --load,
+    /// dynamic), or allow a plugin library for good (`vadf plugins allow PATH`).
     Plugins(plugins::Args),
     /// The main job: expert demos, ALN training, HVTS planning, fixed vs HVTS
     /// evaluation with DDPM and DDIM, and a report, on the embedded simulator.

@@ -1,24 +1,54 @@
-//! `vadf plugins`: every registered plugin, by kind.
+//! `vadf plugins`: every registered plugin, by kind; `vadf plugins allow
+//! PATH` allows a plugin library for good.
 use std::path::PathBuf;
 
-use vadf_api::{Registry, Result};
-use vadf_runtime::{dynamic, Composition};
+use vadf_api::{Registry, Result, VadfError};
+use vadf_runtime::{allow, dynamic, AllowList};
 
 /// Arguments of `vadf plugins`.
 #[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
 pub struct Args {
-    /// Also load the `[plugins]` libraries of this config.
+    #[command(subcommand)]
+    what: Option<Command>,
+    /// Also load the `[plugins]` libraries of this config (each must be allowed).
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Also load this plugin library.
+    /// Also load this plugin library (naming it here allows it).
     #[arg(long)]
     load: Vec<PathBuf>,
+    /// `--allow-plugin PATH`: the plugin libraries it may load.
+    #[command(flatten)]
+    plugins: super::AllowPlugins,
 }
 
-/// Prints the registry as a table.
+/// `vadf plugins` subcommands.
+#[derive(clap::Subcommand)]
+enum Command {
+    /// Allow a plugin library for good: adds its canonical path to the
+    /// user's allow list ($XDG_CONFIG_HOME/vadf/allowed-plugins, else
+    /// ~/.config/vadf/allowed-plugins). Loading a library runs its code.
+    Allow {
+        /// The library (`lib<name>.so`).
+        path: PathBuf,
+    },
+}
+
+/// Prints the registry as a table, or allows a library.
 pub fn run(a: Args) -> Result<()> {
+    if let Some(Command::Allow { path }) = a.what {
+        let file = AllowList::user_file().ok_or_else(|| {
+            VadfError::invalid(
+                "plugin allow list",
+                "neither XDG_CONFIG_HOME nor HOME is set to an absolute path; set one",
+            )
+        })?;
+        let lib = allow::add_to_file(&file, &path)?;
+        println!("allowed {} (in {})", lib.display(), file.display());
+        return Ok(());
+    }
     let mut registry = match &a.config {
-        Some(c) => Composition::load(c)?.registry,
+        Some(c) => a.plugins.compose(c)?.registry,
         None => Registry::with_builtins()?,
     };
     for lib in &a.load {

@@ -22,6 +22,9 @@ pub struct Args {
     /// Train once per seed (comma-separated) into <run_dir>/seed-<s>.
     #[arg(long, value_delimiter = ',')]
     seeds: Vec<u64>,
+    /// `--allow-plugin PATH`: the plugin libraries it may load.
+    #[command(flatten)]
+    plugins: super::AllowPlugins,
 }
 
 /// Trains `comp` into `dir` and writes the training plots there (a plot
@@ -45,7 +48,7 @@ fn val(v: Option<f64>) -> String {
 
 /// Trains once, or once per seed.
 pub fn run(a: Args) -> Result<()> {
-    let comp = Composition::load(&a.config)?;
+    let comp = a.plugins.compose(&a.config)?;
     let dir = a
         .run_dir
         .unwrap_or_else(|| PathBuf::from("runs").join(&comp.config.name));
@@ -61,7 +64,7 @@ pub fn run(a: Args) -> Result<()> {
         return Ok(());
     }
     for seed in a.seeds {
-        let mut c = Composition::load(&a.config)?;
+        let mut c = a.plugins.compose(&a.config)?;
         c.config.seed = seed;
         let d = dir.join(format!("seed-{seed}"));
         let s = train_and_plot(&c, &d, a.resume.clone())?;

@@ -266,10 +266,13 @@ impl EvalRun<'_> {
                 handles
                     .into_iter()
                     .map(|h| {
-                        h.join().unwrap_or_else(|_| {
+                        h.join().unwrap_or_else(|p| {
                             Err(RuntimeError::invalid(
                                 "evaluation",
-                                "an evaluation worker panicked",
+                                format!(
+                                    "an evaluation worker panicked: {}",
+                                    vadf_api::error::panic_message(&*p)
+                                ),
                             ))
                         })
                     })
@@ -308,7 +311,9 @@ pub fn evaluate(
     let opts = eval_options(comp)?;
     let variants = resolve(comp, &opts)?;
     let ckpt_text = checkpoint::read_config(checkpoint)?;
-    let ckpt_comp = Composition::from_str(&checkpoint.join(checkpoint::files::CONFIG), &ckpt_text)?;
+    let mut ckpt_comp =
+        Composition::from_str(&checkpoint.join(checkpoint::files::CONFIG), &ckpt_text)?;
+    ckpt_comp.load_plugins(&comp.allowed)?;
     let workers = opts.workers.min(opts.episodes);
     let mut robots = (0..workers)
         .map(|_| {
