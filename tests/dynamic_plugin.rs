@@ -288,7 +288,7 @@ fn a_library_duplicating_a_builtin_registers_nothing() {
     let mut reg = Registry::with_builtins().unwrap();
     assert!(reg.get(PluginKind::Scheduler, "fixed").is_some());
     let before = reg.list().len();
-    let e = vadf::dynamic::load_library(&lib, &mut reg).unwrap_err();
+    let e = vadf_runtime::dynamic::load_library(&lib, &mut reg).unwrap_err();
     let VadfError::DuplicatePlugin {
         kind,
         name,
@@ -393,7 +393,7 @@ fn a_loaded_library_stays_mapped() {
         |p: &Path| unsafe { Library::open(Some(p), RTLD_NOW | libc::RTLD_NOLOAD) }.is_ok();
     assert!(!resident(&lib), "not loaded yet");
     let mut reg = Registry::empty();
-    vadf::dynamic::load_library(&lib, &mut reg).unwrap();
+    vadf_runtime::dynamic::load_library(&lib, &mut reg).unwrap();
     drop(reg);
     assert!(resident(&lib), "unmapped after its registry went");
 }

@@ -162,7 +162,7 @@ fn unexpected_tensor_is_named_in_the_source_spelling() {
     ));
     let f = tmp.path().join("sd.safetensors");
     Tensor::write_safetensors(&t, &f).unwrap();
-    let e = vadf::import::import_dp(
+    let e = vadf::cli::import::import_dp(
         &f,
         &fixtures().join("tiny.toml"),
         &tmp.path().join("ck"),

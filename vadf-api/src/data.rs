@@ -132,8 +132,6 @@ impl EpisodeBuffer {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
-
     use crate::testing::fixtures::counting_episodes as buffer;
 
     #[test]

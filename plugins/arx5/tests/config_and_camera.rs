@@ -1,5 +1,5 @@
 //! Registration, config validation and the replay camera.
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use vadf_api::testing::fixtures;
 use vadf_api::{BuildContext, PluginKind, Registry, RobotIo};

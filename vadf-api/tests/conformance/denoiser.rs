@@ -2,7 +2,7 @@
 use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use vadf_api::guard::GuardedDenoiser;
+use vadf_api::guard::Guarded;
 use vadf_api::tch::nn::{self, Module, VarStore};
 use vadf_api::tch::{Device, Kind, Tensor};
 use vadf_api::testing::conformance::denoiser::check;
@@ -164,9 +164,9 @@ fn unchecked_shapes_fail_as_panics() {
 fn a_guard_is_no_substitute_for_shape_checks() {
     let d = dims(3, 2, 4);
     let r = check(&d, || {
-        Ok(Box::new(GuardedDenoiser::new(
-            "linear",
-            linear(&d, Some(Flaw::NoShapeChecks)),
+        Ok(Box::new(Guarded::<dyn Denoiser>::new(
+            "linear".into(),
+            Box::new(linear(&d, Some(Flaw::NoShapeChecks))),
         )) as Box<dyn Denoiser>)
     });
     fails_with(r, "caught by a guard");

@@ -3,7 +3,7 @@
 use vadf_api::testing::conformance::{stage_oracle::check, ConformanceFailure};
 use vadf_api::testing::fixtures::episodes;
 use vadf_api::{
-    async_trait, BudgetRanges, DemoTrace, Result, StageBelief, StageBudget, StageOracle,
+    async_trait, BudgetRanges, DemoTrace, OracleData, Result, StageBelief, StageBudget, StageOracle,
     StageQuery, StageTemplate, TaskContext, VadfError,
 };
 
@@ -22,6 +22,19 @@ struct Segments(Option<Flaw>);
 
 fn mean0(states: &[Vec<f32>]) -> f32 {
     states.iter().map(|s| s[0]).sum::<f32>() / states.len().max(1) as f32
+}
+
+/// The segment mean this oracle wrote into the stage's signature.
+fn centre(s: &StageTemplate) -> Result<f32> {
+    s.signature
+        .as_ref()
+        .and_then(|d| d.as_str().parse().ok())
+        .ok_or_else(|| {
+            VadfError::invalid(
+                "stage signature",
+                format!("stage `{}` was not made by this oracle", s.name),
+            )
+        })
 }
 
 #[async_trait]
@@ -51,7 +64,7 @@ impl StageOracle for Segments {
                     format!("stage_{i}")
                 },
                 description: format!("segment {i}"),
-                signature: vec![mean0(seg)],
+                signature: Some(OracleData::new(mean0(seg).to_string())),
             })
             .collect())
     }
@@ -96,8 +109,8 @@ impl StageOracle for Segments {
         let x = mean0(&query.states);
         let mut ranked: Vec<(String, f32)> = stages
             .iter()
-            .map(|s| (s.name.clone(), (-(s.signature[0] - x).abs()).exp()))
-            .collect();
+            .map(|s| Ok((s.name.clone(), (-(centre(s)? - x).abs()).exp())))
+            .collect::<Result<_>>()?;
         let total: f32 = ranked.iter().map(|r| r.1).sum();
         ranked.iter_mut().for_each(|r| r.1 /= total);
         ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
