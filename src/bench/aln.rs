@@ -32,6 +32,8 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
+use plotters::coord::types::RangedCoordf64;
+use plotters::coord::Shift;
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 use vadf_api::rng::Rng;
@@ -377,8 +379,36 @@ fn train_run(
     Ok((summary, p, entropy, wall))
 }
 
+/// The arms, in report order.
+const ARMS: [&str; 2] = ["uniform", "aln"];
+
 /// Runs the bench: both arms × `seeds`, alternating, then the report files.
 pub fn bench_aln(opts: &AlnBenchOptions) -> Result<AlnBenchReport> {
+    check_options(opts)?;
+    let t_all = Instant::now();
+    let base = Composition::load(&opts.config)?;
+    let first_seed = base.config.seed;
+    let seeds: Vec<u64> = (0..opts.seeds as u64).map(|i| first_seed + i).collect();
+    let train_opts = bench_train_options(&base, opts.steps)?;
+    let threads = tch::get_num_threads();
+    let ArmRuns { runs, kinds } = run_arms(&base, &seeds, opts)?;
+    let mut report = summarise(
+        &opts.config,
+        &train_opts,
+        seeds,
+        threads,
+        opts.target_loss,
+        runs,
+        kinds,
+    );
+    report.wall_s = t_all.elapsed().as_secs_f64();
+    write_report(&opts.out, &report)?;
+    Ok(report)
+}
+
+/// Refuses options the bench cannot run with, and sets torch's intra-op
+/// threads when given.
+fn check_options(opts: &AlnBenchOptions) -> Result<()> {
     if opts.seeds == 0 {
         return Err(VadfError::invalid("--seeds", "must be at least 1"));
     }
@@ -396,14 +426,19 @@ pub fn bench_aln(opts: &AlnBenchOptions) -> Result<AlnBenchReport> {
         }
         tch::set_num_threads(n);
     }
-    let t_all = Instant::now();
-    let base = Composition::load(&opts.config)?;
-    let first_seed = base.config.seed;
-    let seeds: Vec<u64> = (0..opts.seeds as u64).map(|i| first_seed + i).collect();
-    // check both arms compose before the first (long) run
+    Ok(())
+}
+
+/// Checks that both arms compose before the first (long) run, and returns
+/// the training options (the ALN arm's; both arms share them), which must
+/// hold out validation episodes.
+fn bench_train_options(
+    base: &Composition,
+    steps: Option<usize>,
+) -> Result<vadf_runtime::trainer::TrainOptions> {
     let mut train_opts = None;
-    for arm in ["uniform", "aln"] {
-        let (text, _) = arm_source(&base.source, arm, first_seed, opts.steps)?;
+    for arm in ARMS {
+        let (text, _) = arm_source(&base.source, arm, base.config.seed, steps)?;
         let c = Composition::from_str(&base.file, &text)?;
         c.validate()?;
         train_opts = Some(vadf_runtime::train::train_options(&c)?);
@@ -416,70 +451,95 @@ pub fn bench_aln(opts: &AlnBenchOptions) -> Result<AlnBenchReport> {
             message: "the bench compares validation losses; set val_ratio > 0".into(),
         });
     }
-    let threads = tch::get_num_threads();
+    Ok(train_opts)
+}
+
+/// The runs of both arms (`[uniform, aln]`, each in seed order) and the
+/// arms' sampler kinds.
+struct ArmRuns {
+    runs: [Vec<RunResult>; 2],
+    kinds: [(String, String); 2],
+}
+
+/// Trains every seed on both arms, alternating which arm goes first (seed 0:
+/// uniform then aln, seed 1: aln then uniform, …).
+fn run_arms(base: &Composition, seeds: &[u64], opts: &AlnBenchOptions) -> Result<ArmRuns> {
     let mut runs: [Vec<RunResult>; 2] = [Vec::new(), Vec::new()];
     let mut kinds: [(String, String); 2] = Default::default();
     let mut order = 0;
     for (si, &seed) in seeds.iter().enumerate() {
         let arm_order: [usize; 2] = if si % 2 == 0 { [0, 1] } else { [1, 0] };
         for ai in arm_order {
-            let arm = ["uniform", "aln"][ai];
-            let (text, k) = arm_source(&base.source, arm, seed, opts.steps)?;
-            let comp = Composition::from_str(&base.file, &text)?;
-            let dir = opts.out.join("runs").join(arm).join(format!("seed-{seed}"));
-            let (s, probe, entropy, wall) = train_run(&comp, &dir)?;
-            let w = &s.trajectory_weights;
-            let wr = (k.1 != "uniform" && !w.is_empty()).then(|| {
-                (
-                    w.iter().copied().fold(f32::INFINITY, f32::min),
-                    w.iter().copied().fold(f32::NEG_INFINITY, f32::max),
-                )
-            });
-            let r = RunResult {
-                seed,
-                order,
-                val_losses: s.val_losses.clone(),
-                final_val_loss: s.final_val_loss.unwrap_or(f64::NAN),
-                steps_to_target: None,
-                timed_steps: probe.step_ms.len(),
-                median_step_ms: median(&probe.step_ms),
-                median_sampler_ms: median(&probe.sampler_ms),
-                mean_sampler_ms: probe.sampler_ms.iter().sum::<f64>()
-                    / probe.sampler_ms.len().max(1) as f64,
-                final_sampler_entropy: entropy,
-                trajectory_weight_range: wr,
-                val_episodes: s.val_episodes.clone(),
-                wall_s: wall.as_secs_f64(),
-                dir: dir.clone(),
-            };
+            let arm = ARMS[ai];
+            let (r, k) = one_run(base, opts, arm, seed, order)?;
             if opts.verbose {
-                eprintln!(
-                    "[{}/{}] {arm:<7} seed {seed}: val {:.5}, step {:.2} ms (samplers {:.3} ms), {:.0} s",
-                    order + 1,
-                    2 * seeds.len(),
-                    r.final_val_loss,
-                    r.median_step_ms,
-                    r.mean_sampler_ms,
-                    r.wall_s
-                );
+                print_run(&r, arm, 2 * seeds.len());
             }
             order += 1;
             runs[ai].push(r);
             kinds[ai] = k;
         }
     }
-    let mut report = summarise(
-        &opts.config,
-        &train_opts,
-        seeds,
-        threads,
-        opts.target_loss,
-        runs,
-        kinds,
+    Ok(ArmRuns { runs, kinds })
+}
+
+/// Trains `arm` with `seed` (the `order`-th run of the bench) into
+/// `<out>/runs/<arm>/seed-<seed>/`; returns its result (steps to target left
+/// to [`summarise`]) and the arm's sampler kinds.
+fn one_run(
+    base: &Composition,
+    opts: &AlnBenchOptions,
+    arm: &str,
+    seed: u64,
+    order: usize,
+) -> Result<(RunResult, (String, String))> {
+    let (text, k) = arm_source(&base.source, arm, seed, opts.steps)?;
+    let comp = Composition::from_str(&base.file, &text)?;
+    let dir = opts.out.join("runs").join(arm).join(format!("seed-{seed}"));
+    let (s, probe, entropy, wall) = train_run(&comp, &dir)?;
+    let r = RunResult {
+        seed,
+        order,
+        val_losses: s.val_losses.clone(),
+        final_val_loss: s.final_val_loss.unwrap_or(f64::NAN),
+        steps_to_target: None,
+        timed_steps: probe.step_ms.len(),
+        median_step_ms: median(&probe.step_ms),
+        median_sampler_ms: median(&probe.sampler_ms),
+        mean_sampler_ms: probe.sampler_ms.iter().sum::<f64>()
+            / probe.sampler_ms.len().max(1) as f64,
+        final_sampler_entropy: entropy,
+        trajectory_weight_range: weight_range(&k.1, &s.trajectory_weights),
+        val_episodes: s.val_episodes.clone(),
+        wall_s: wall.as_secs_f64(),
+        dir: dir.clone(),
+    };
+    Ok((r, k))
+}
+
+/// Min / max trajectory weight of a re-weighting episode sampler (`None` for
+/// `uniform`, whose weights are window shares, and for no weights).
+fn weight_range(episode_sampler: &str, w: &[f32]) -> Option<(f32, f32)> {
+    (episode_sampler != "uniform" && !w.is_empty()).then(|| {
+        (
+            w.iter().copied().fold(f32::INFINITY, f32::min),
+            w.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+        )
+    })
+}
+
+/// Prints a finished run's line to stderr (`total`: runs in the bench).
+fn print_run(r: &RunResult, arm: &str, total: usize) {
+    eprintln!(
+        "[{}/{}] {arm:<7} seed {}: val {:.5}, step {:.2} ms (samplers {:.3} ms), {:.0} s",
+        r.order + 1,
+        total,
+        r.seed,
+        r.final_val_loss,
+        r.median_step_ms,
+        r.mean_sampler_ms,
+        r.wall_s
     );
-    report.wall_s = t_all.elapsed().as_secs_f64();
-    write_report(&opts.out, &report)?;
-    Ok(report)
 }
 
 /// The report from the runs of both arms (`[uniform, aln]`, seed order):
@@ -494,89 +554,28 @@ pub fn summarise(
     mut runs: [Vec<RunResult>; 2],
     kinds: [(String, String); 2],
 ) -> AlnBenchReport {
-    let finals = |rs: &[RunResult]| -> Vec<f64> {
-        rs.iter()
-            .map(|r| r.final_val_loss)
-            .filter(|x| x.is_finite())
-            .collect()
-    };
-    let (target_loss, target_rule) = match target {
-        Some(t) => (t, "given (--target-loss)".to_string()),
-        None => {
-            let m = MeanStd::nonempty(&finals(&runs[0]))
-                .map(|s| s.mean)
-                .unwrap_or(f64::NAN);
-            (
-                m * DEFAULT_TARGET_FACTOR,
-                format!("uniform arm's final mean validation loss × {DEFAULT_TARGET_FACTOR}"),
-            )
-        }
-    };
+    let (target_loss, target_rule) = target_of(target, &runs[0]);
     for rs in runs.iter_mut() {
         for r in rs.iter_mut() {
             r.steps_to_target = steps_to_target(&r.val_losses, target_loss);
         }
     }
-    let names = ["uniform", "aln"];
     let arms: Vec<ArmResult> = runs
         .iter()
         .zip(kinds)
-        .zip(names)
-        .map(|((rs, k), name)| {
-            let reached: Vec<f64> = rs
-                .iter()
-                .filter_map(|r| r.steps_to_target.map(|s| s as f64))
-                .collect();
-            ArmResult {
-                name: name.into(),
-                samplers: k,
-                final_val: MeanStd::nonempty(&finals(rs)),
-                steps_to_target: MeanStd::nonempty(&reached),
-                reached: reached.len(),
-                step_ms: MeanStd::nonempty(
-                    &rs.iter().map(|r| r.median_step_ms).collect::<Vec<_>>(),
-                ),
-                sampler_ms: MeanStd::nonempty(
-                    &rs.iter().map(|r| r.mean_sampler_ms).collect::<Vec<_>>(),
-                ),
-                runs: rs.clone(),
-            }
-        })
+        .zip(ARMS)
+        .map(|((rs, k), name)| arm_result(name, k, rs))
         .collect();
-    let pairs: Vec<(&RunResult, &RunResult)> = runs[0]
-        .iter()
-        .filter_map(|u| runs[1].iter().find(|a| a.seed == u.seed).map(|a| (u, a)))
-        .collect();
-    let diff = |f: &dyn Fn(&RunResult, &RunResult) -> Option<f64>| {
-        let v: Vec<f64> = pairs
-            .iter()
-            .filter_map(|(u, a)| f(u, a))
-            .filter(|x| x.is_finite())
-            .collect();
-        MeanStd::nonempty(&v)
-    };
-    let paired_final_val_diff = diff(&|u, a| Some(a.final_val_loss - u.final_val_loss));
-    let paired_steps_diff = diff(&|u, a| match (u.steps_to_target, a.steps_to_target) {
+    let pairs = SeedPairs::new(&runs);
+    let paired_final_val_diff = pairs.diff(|u, a| Some(a.final_val_loss - u.final_val_loss));
+    let paired_steps_diff = pairs.diff(|u, a| match (u.steps_to_target, a.steps_to_target) {
         (Some(x), Some(y)) => Some(y as f64 - x as f64),
         _ => None,
     });
-    let overhead = Overhead {
-        step_ratio: diff(&|u, a| Some(a.median_step_ms / u.median_step_ms - 1.0)),
-        sampler_direct: diff(&|u, a| {
-            Some((a.mean_sampler_ms - u.mean_sampler_ms) / u.median_step_ms)
-        }),
-        aln_sampler_share: MeanStd::nonempty(
-            &runs[1]
-                .iter()
-                .map(|a| a.mean_sampler_ms / a.median_step_ms)
-                .filter(|x| x.is_finite())
-                .collect::<Vec<_>>(),
-        ),
-        target: OVERHEAD_TARGET,
-    };
+    let overhead = overhead(&pairs, &runs[1]);
     let curves = runs
         .iter()
-        .zip(names)
+        .zip(ARMS)
         .map(|(rs, name)| (name.to_string(), mean_curve(rs)))
         .collect();
     AlnBenchReport {
@@ -594,6 +593,92 @@ pub fn summarise(
         overhead,
         curves,
         wall_s: 0.0,
+    }
+}
+
+/// The finite final validation losses of runs.
+fn final_losses(rs: &[RunResult]) -> Vec<f64> {
+    rs.iter()
+        .map(|r| r.final_val_loss)
+        .filter(|x| x.is_finite())
+        .collect()
+}
+
+/// The target loss and where it came from: the given one, else the uniform
+/// arm's final mean × [`DEFAULT_TARGET_FACTOR`].
+fn target_of(target: Option<f64>, uniform: &[RunResult]) -> (f64, String) {
+    match target {
+        Some(t) => (t, "given (--target-loss)".to_string()),
+        None => {
+            let m = MeanStd::nonempty(&final_losses(uniform))
+                .map(|s| s.mean)
+                .unwrap_or(f64::NAN);
+            (
+                m * DEFAULT_TARGET_FACTOR,
+                format!("uniform arm's final mean validation loss × {DEFAULT_TARGET_FACTOR}"),
+            )
+        }
+    }
+}
+
+/// One arm's summary over its runs (steps to target already set).
+fn arm_result(name: &str, samplers: (String, String), rs: &[RunResult]) -> ArmResult {
+    let reached: Vec<f64> = rs
+        .iter()
+        .filter_map(|r| r.steps_to_target.map(|s| s as f64))
+        .collect();
+    ArmResult {
+        name: name.into(),
+        samplers,
+        final_val: MeanStd::nonempty(&final_losses(rs)),
+        steps_to_target: MeanStd::nonempty(&reached),
+        reached: reached.len(),
+        step_ms: MeanStd::nonempty(&rs.iter().map(|r| r.median_step_ms).collect::<Vec<_>>()),
+        sampler_ms: MeanStd::nonempty(&rs.iter().map(|r| r.mean_sampler_ms).collect::<Vec<_>>()),
+        runs: rs.to_vec(),
+    }
+}
+
+/// `(uniform, aln)` runs of the same seed, in uniform's seed order.
+struct SeedPairs<'a>(Vec<(&'a RunResult, &'a RunResult)>);
+
+impl<'a> SeedPairs<'a> {
+    /// Pairs the runs of `[uniform, aln]` by seed.
+    fn new(runs: &'a [Vec<RunResult>; 2]) -> Self {
+        SeedPairs(
+            runs[0]
+                .iter()
+                .filter_map(|u| runs[1].iter().find(|a| a.seed == u.seed).map(|a| (u, a)))
+                .collect(),
+        )
+    }
+
+    /// Mean ± std of `f(uniform, aln)` over the pairs where it is finite.
+    fn diff(&self, f: impl Fn(&RunResult, &RunResult) -> Option<f64>) -> Option<MeanStd> {
+        let v: Vec<f64> = self
+            .0
+            .iter()
+            .filter_map(|(u, a)| f(u, a))
+            .filter(|x| x.is_finite())
+            .collect();
+        MeanStd::nonempty(&v)
+    }
+}
+
+/// ALN's per-step overhead: end to end and direct per seed pair, and the
+/// share of its step spent in its samplers per `aln` run.
+fn overhead(pairs: &SeedPairs, aln: &[RunResult]) -> Overhead {
+    Overhead {
+        step_ratio: pairs.diff(|u, a| Some(a.median_step_ms / u.median_step_ms - 1.0)),
+        sampler_direct: pairs
+            .diff(|u, a| Some((a.mean_sampler_ms - u.mean_sampler_ms) / u.median_step_ms)),
+        aln_sampler_share: MeanStd::nonempty(
+            &aln.iter()
+                .map(|a| a.mean_sampler_ms / a.median_step_ms)
+                .filter(|x| x.is_finite())
+                .collect::<Vec<_>>(),
+        ),
+        target: OVERHEAD_TARGET,
     }
 }
 
@@ -734,30 +819,79 @@ pub fn write_report(out: &Path, report: &AlnBenchReport) -> Result<Vec<PathBuf>>
     Ok(vec![js, md, svg])
 }
 
+/// Draws `val_loss.svg` ([`draw_curves`]); errors name the file.
 fn curve_plot(path: &Path, r: &AlnBenchReport) -> Result<()> {
-    let e = |err: &dyn std::fmt::Display| {
-        VadfError::invalid(format!("plot {}", path.display()), err.to_string())
-    };
-    let colours = [BLUE, RED];
-    let light = [RGBColor(170, 190, 230), RGBColor(235, 170, 170)];
-    let all: Vec<f64> = r
-        .arms
-        .iter()
-        .flat_map(|a| a.runs.iter().flat_map(|x| x.val_losses.iter().map(|p| p.1)))
-        .filter(|v| v.is_finite() && *v > 0.0)
-        .collect();
-    let (lo, hi) = all
-        .iter()
-        .fold((f64::INFINITY, 0f64), |(a, b), &v| (a.min(v), b.max(v)));
-    let (lo, hi) = if hi > lo && lo.is_finite() {
-        (lo * 0.9, hi * 1.1)
-    } else {
-        (1e-3, 1.0)
-    };
-    let x1 = r.steps.max(1) as f64;
+    draw_curves(path, r)
+        .map_err(|err| VadfError::invalid(format!("plot {}", path.display()), err.to_string()))
+}
+
+/// A drawing operation's result on the SVG backend.
+type PlotResult<T> = std::result::Result<T, DrawingAreaErrorKind<std::io::Error>>;
+
+/// The validation-loss chart: steps × log loss.
+type LossChart<'c, 'a> =
+    ChartContext<'c, SVGBackend<'a>, Cartesian2d<RangedCoordf64, LogCoord<f64>>>;
+
+/// The plot's ranges: steps `0..x1`, loss `lo..hi`.
+#[derive(Debug, Clone, Copy)]
+struct Axes {
+    x1: f64,
+    lo: f64,
+    hi: f64,
+}
+
+impl Axes {
+    /// Every run's finite positive losses with a 10 % margin (else
+    /// `1e-3..1`), and steps up to the budget.
+    fn of(r: &AlnBenchReport) -> Self {
+        let all: Vec<f64> = r
+            .arms
+            .iter()
+            .flat_map(|a| a.runs.iter().flat_map(|x| x.val_losses.iter().map(|p| p.1)))
+            .filter(|v| v.is_finite() && *v > 0.0)
+            .collect();
+        let (lo, hi) = all
+            .iter()
+            .fold((f64::INFINITY, 0f64), |(a, b), &v| (a.min(v), b.max(v)));
+        let (lo, hi) = if hi > lo && lo.is_finite() {
+            (lo * 0.9, hi * 1.1)
+        } else {
+            (1e-3, 1.0)
+        };
+        Axes {
+            x1: r.steps.max(1) as f64,
+            lo,
+            hi,
+        }
+    }
+}
+
+/// Draws the plot into `path`: each seed's curve (thin), each arm's mean,
+/// the target and the legend.
+fn draw_curves(path: &Path, r: &AlnBenchReport) -> PlotResult<()> {
+    let axes = Axes::of(r);
     let root = SVGBackend::new(path, (900, 500)).into_drawing_area();
-    root.fill(&WHITE).map_err(|x| e(&x))?;
-    let mut chart = ChartBuilder::on(&root)
+    root.fill(&WHITE)?;
+    let mut chart = loss_chart(&root, r, axes)?;
+    draw_seed_curves(&mut chart, r, axes)?;
+    draw_mean_curves(&mut chart, r, axes)?;
+    draw_target(&mut chart, r, axes)?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+/// The chart on `root`: caption, axes and their mesh.
+fn loss_chart<'c, 'a>(
+    root: &DrawingArea<SVGBackend<'a>, Shift>,
+    r: &AlnBenchReport,
+    axes: Axes,
+) -> PlotResult<LossChart<'c, 'a>> {
+    let mut chart = ChartBuilder::on(root)
         .caption(
             format!(
                 "validation loss, mean over {} seeds (thin: each seed)",
@@ -768,55 +902,59 @@ fn curve_plot(path: &Path, r: &AlnBenchReport) -> Result<()> {
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(70)
-        .build_cartesian_2d(0f64..x1, (lo..hi).log_scale())
-        .map_err(|x| e(&x))?;
+        .build_cartesian_2d(0f64..axes.x1, (axes.lo..axes.hi).log_scale())?;
     chart
         .configure_mesh()
         .x_desc("step")
         .y_desc("val loss (log)")
-        .draw()
-        .map_err(|x| e(&x))?;
+        .draw()?;
+    Ok(chart)
+}
+
+/// Each run's validation curve, in its arm's light colour.
+fn draw_seed_curves(chart: &mut LossChart, r: &AlnBenchReport, axes: Axes) -> PlotResult<()> {
+    let light = [RGBColor(170, 190, 230), RGBColor(235, 170, 170)];
     for (i, a) in r.arms.iter().enumerate() {
         for run in &a.runs {
             let pts: Vec<(f64, f64)> = run
                 .val_losses
                 .iter()
-                .map(|&(s, v)| (s as f64, v.max(lo)))
+                .map(|&(s, v)| (s as f64, v.max(axes.lo)))
                 .collect();
-            chart
-                .draw_series(LineSeries::new(pts, light[i % 2]))
-                .map_err(|x| e(&x))?;
+            chart.draw_series(LineSeries::new(pts, light[i % 2]))?;
         }
     }
+    Ok(())
+}
+
+/// Each arm's mean curve (thick, in the legend).
+fn draw_mean_curves(chart: &mut LossChart, r: &AlnBenchReport, axes: Axes) -> PlotResult<()> {
+    let colours = [BLUE, RED];
     for (i, (name, curve)) in r.curves.iter().enumerate() {
         let c = colours[i % 2];
         let pts: Vec<(f64, f64)> = curve
             .iter()
-            .map(|&(s, m, _)| (s as f64, m.max(lo)))
+            .map(|&(s, m, _)| (s as f64, m.max(axes.lo)))
             .collect();
         chart
-            .draw_series(LineSeries::new(pts, c.stroke_width(2)))
-            .map_err(|x| e(&x))?
+            .draw_series(LineSeries::new(pts, c.stroke_width(2)))?
             .label(name.clone())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c));
     }
-    if r.target_loss.is_finite() && r.target_loss > lo && r.target_loss < hi {
+    Ok(())
+}
+
+/// The target loss as a horizontal line, where it lies inside the loss range.
+fn draw_target(chart: &mut LossChart, r: &AlnBenchReport, axes: Axes) -> PlotResult<()> {
+    if r.target_loss.is_finite() && r.target_loss > axes.lo && r.target_loss < axes.hi {
         chart
             .draw_series(LineSeries::new(
-                vec![(0.0, r.target_loss), (x1, r.target_loss)],
+                vec![(0.0, r.target_loss), (axes.x1, r.target_loss)],
                 BLACK.mix(0.5),
-            ))
-            .map_err(|x| e(&x))?
+            ))?
             .label("target")
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.5)));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(|x| e(&x))?;
-    root.present().map_err(|x| e(&x))?;
     Ok(())
 }
 

@@ -1,6 +1,8 @@
 //! `vadf bench denoiser`: forward and chunk latency of a backbone, against
 //! PyTorch eager on the same weights, measured side by side in one run.
 
+use std::path::Path;
+
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 use vadf_api::{Denoiser, NoiseScheduler, ObsBatch, Result};
@@ -8,6 +10,7 @@ use vadf_api::{Denoiser, NoiseScheduler, ObsBatch, Result};
 use vadf_runtime::Composition;
 
 use super::stats::median_ms;
+use crate::cli::inspect::sorted_variables;
 
 /// One timed case of the denoiser benchmark.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -201,16 +204,13 @@ pub fn bench_denoiser(
             "the PyTorch reference transcribes DP's ConditionalUnet1D only; backbone `{backbone}` has none"
         ))
     } else {
-        torch_side_times(
-            comp,
-            denoiser.as_ref(),
-            &noise_tables,
-            iters,
-            threads,
+        let side = TorchSide {
             python,
             script,
-        )
-        .map(|(about, ms)| {
+            iters,
+            threads,
+        };
+        torch_side_times(comp, denoiser.as_ref(), &noise_tables, &side).map(|(about, ms)| {
             for t in timings.iter_mut() {
                 t.torch_ms = ms.get(&t.case).copied();
             }
@@ -227,37 +227,55 @@ pub fn bench_denoiser(
 
 type TorchTimes = (String, std::collections::HashMap<String, f64>);
 
-#[allow(clippy::too_many_arguments)]
+/// How to run the PyTorch side: the interpreter, the script (`None`: the
+/// built-in one), the iteration counts and the intra-op threads.
+struct TorchSide<'a> {
+    python: &'a Path,
+    script: Option<&'a Path>,
+    iters: BenchIters,
+    threads: i32,
+}
+
+/// Times PyTorch eager on the denoiser's weights: writes them and a spec
+/// into a temporary folder, runs the script, and reads its milliseconds per
+/// case. Any failure is the reason the comparison is skipped.
 fn torch_side_times(
     comp: &Composition,
     denoiser: &dyn Denoiser,
     noise_tables: &[toml::Table],
-    iters: BenchIters,
-    threads: i32,
-    python: &std::path::Path,
-    script: Option<&std::path::Path>,
+    side: &TorchSide,
 ) -> std::result::Result<TorchTimes, String> {
-    if let Some(s) = script.filter(|s| !s.is_file()) {
+    if let Some(s) = side.script.filter(|s| !s.is_file()) {
         return Err(format!("{} not found", s.display()));
     }
-    let p = &comp.config.policy;
-    let bb = comp.config.backbone.clone().unwrap_or_default();
-    let mut bbj = serde_json::to_value(&bb).map_err(|e| e.to_string())?;
-    if let Some(o) = bbj.as_object_mut() {
-        o.remove("kind");
-    }
-    let bbc: vadf_dp_unet::DpUnetConfig =
-        serde_json::from_value(bbj).map_err(|e| format!("[backbone]: {e}"))?;
+    let bbc = crate::cli::import::dp_unet_config(comp).map_err(|e| format!("[backbone]: {e}"))?;
     let dir = tempfile_dir().map_err(|e| format!("temp dir: {e}"))?;
-    let script = match script {
+    let script = match side.script {
         Some(s) => s.to_path_buf(),
         None => write_torch_scripts(&dir).map_err(|e| format!("writing the PyTorch side: {e}"))?,
     };
-    let script = script.as_path();
     let weights = dir.join("weights.safetensors");
-    let mut vars: Vec<(String, Tensor)> = denoiser.var_store().variables().into_iter().collect();
-    vars.sort_by(|a, b| a.0.cmp(&b.0));
-    Tensor::write_safetensors(&vars, &weights).map_err(|e| format!("writing weights: {e}"))?;
+    Tensor::write_safetensors(&sorted_variables(denoiser), &weights)
+        .map_err(|e| format!("writing weights: {e}"))?;
+    let spec = torch_spec(comp, &bbc, &weights, noise_tables, side);
+    let spec_path = dir.join("spec.json");
+    std::fs::write(&spec_path, spec.to_string()).map_err(|e| format!("writing spec: {e}"))?;
+    let stdout = run_torch_side(side.python, &script, &spec_path, &dir)?;
+    parse_torch_output(&stdout, &script)
+}
+
+/// The spec the PyTorch side reads: the weights, DP's `ConditionalUnet1D`
+/// options, the shapes, the threads and the cases (chunk cases with their
+/// `[noise]` tables).
+fn torch_spec(
+    comp: &Composition,
+    bbc: &vadf_dp_unet::DpUnetConfig,
+    weights: &Path,
+    noise_tables: &[toml::Table],
+    side: &TorchSide,
+) -> serde_json::Value {
+    let p = &comp.config.policy;
+    let iters = side.iters;
     let forward: Vec<serde_json::Value> = FORWARD_BATCHES
         .iter()
         .map(|b| serde_json::json!({"case": format!("forward b={b}"), "batch": b, "iters": iters.forward, "warmup": 3}))
@@ -269,7 +287,7 @@ fn torch_side_times(
             serde_json::json!({"case": case, "scheduler": kind, "n_d": n_d, "iters": iters.chunk, "warmup": 1, "noise": t})
         })
         .collect();
-    let spec = serde_json::json!({
+    serde_json::json!({
         "weights": weights,
         "unet": {
             "input_dim": p.action_dim,
@@ -281,17 +299,25 @@ fn torch_side_times(
             "cond_predict_scale": bbc.cond_predict_scale,
         },
         "horizon": p.horizon, "action_dim": p.action_dim, "state_dim": p.state_dim,
-        "n_obs_steps": p.n_obs_steps, "threads": threads,
+        "n_obs_steps": p.n_obs_steps, "threads": side.threads,
         "forward": forward, "chunks": chunks,
-    });
-    let spec_path = dir.join("spec.json");
-    std::fs::write(&spec_path, spec.to_string()).map_err(|e| format!("writing spec: {e}"))?;
+    })
+}
+
+/// Runs `python script spec`, removes the temporary folder `dir` whatever
+/// happened, and returns the script's stdout (a failed run: its last stderr line).
+fn run_torch_side(
+    python: &Path,
+    script: &Path,
+    spec: &Path,
+    dir: &Path,
+) -> std::result::Result<Vec<u8>, String> {
     let out = std::process::Command::new(python)
         .arg(script)
-        .arg(&spec_path)
+        .arg(spec)
         .output()
         .map_err(|e| format!("cannot run {}: {e}", python.display()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(dir);
     let out = out?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
@@ -303,7 +329,13 @@ fn torch_side_times(
             out.status
         ));
     }
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout)
+    Ok(out.stdout)
+}
+
+/// The PyTorch side's output: milliseconds per case, and a line about it
+/// (torch version, threads, schedulers).
+fn parse_torch_output(stdout: &[u8], script: &Path) -> std::result::Result<TorchTimes, String> {
+    let v: serde_json::Value = serde_json::from_slice(stdout)
         .map_err(|e| format!("unreadable output of {}: {e}", script.display()))?;
     let mut ms = std::collections::HashMap::new();
     for c in v["cases"].as_array().into_iter().flatten() {

@@ -94,35 +94,15 @@ pub fn run(c: Command) -> Result<()> {
             torch_script,
             json,
         } => {
-            let (shown, comp) = match &config {
-                Some(c) => (c.display().to_string(), Composition::load(c)?),
-                None => {
-                    let name = Path::new("<built-in bench-dpc-pusht.toml>");
-                    (
-                        "bench-dpc-pusht.toml (built in)".into(),
-                        Composition::from_str(name, BENCH_DPC_PUSHT)?,
-                    )
-                }
-            };
-            let python = python.unwrap_or_else(|| match std::env::var_os("VADF_VENV") {
-                Some(v) => PathBuf::from(v).join("bin/python3"),
-                None => PathBuf::from("python3"),
-            });
+            let (shown, comp) = denoiser_config(config.as_deref())?;
+            let python = python.unwrap_or_else(default_python);
             let iters = bench::denoiser::BenchIters {
                 forward: iters,
                 chunk: chunk_iters,
             };
             let b =
                 bench::denoiser::bench_denoiser(&comp, iters, &python, torch_script.as_deref())?;
-            println!(
-                "{shown} ({}), {} threads, iters {} forward / {} chunk",
-                b.backbone, b.threads, iters.forward, iters.chunk
-            );
-            print!("{}", b.table());
-            match &b.torch {
-                Ok(about) => println!("ratio = rust / torch; {about}"),
-                Err(why) => println!("PyTorch comparison skipped: {why}"),
-            }
+            print_denoiser(&shown, &b, iters);
             if let Some(p) = json {
                 crate::report::write_json(&p, &b)?;
             }
@@ -158,21 +138,67 @@ pub fn run(c: Command) -> Result<()> {
             out,
         } => {
             let config = config.unwrap_or_else(|| PathBuf::from("runs/demo/config.toml"));
-            let checkpoint =
-                checkpoint.unwrap_or_else(|| PathBuf::from("runs/demo/train/checkpoints/last"));
-            if !checkpoint.is_dir() {
-                return Err(VadfError::invalid(
-                    "--checkpoint",
-                    format!(
-                        "{} is not a checkpoint directory; run `vadf demo` first or pass --checkpoint",
-                        checkpoint.display()
-                    ),
-                ));
-            }
+            let checkpoint = hvts_checkpoint(checkpoint)?;
             let b = bench::hvts::bench_hvts(&config, &checkpoint, episodes, &out)?;
             print!("{}", b.markdown());
             println!("written: {}", out.join("bench-hvts.md").display());
         }
     }
     Ok(())
+}
+
+/// The denoiser bench's config (the given file, else the built-in Push-T
+/// DP-C), composed, and how the output names it.
+fn denoiser_config(config: Option<&Path>) -> Result<(String, Composition)> {
+    Ok(match config {
+        Some(c) => (c.display().to_string(), Composition::load(c)?),
+        None => {
+            let name = Path::new("<built-in bench-dpc-pusht.toml>");
+            (
+                "bench-dpc-pusht.toml (built in)".into(),
+                Composition::from_str(name, BENCH_DPC_PUSHT)?,
+            )
+        }
+    })
+}
+
+/// The Python of the PyTorch side: `$VADF_VENV/bin/python3`, else `python3`.
+fn default_python() -> PathBuf {
+    match std::env::var_os("VADF_VENV") {
+        Some(v) => PathBuf::from(v).join("bin/python3"),
+        None => PathBuf::from("python3"),
+    }
+}
+
+/// Prints the denoiser bench: a header line, the table, the PyTorch note.
+fn print_denoiser(
+    shown: &str,
+    b: &bench::denoiser::DenoiserBench,
+    iters: bench::denoiser::BenchIters,
+) {
+    println!(
+        "{shown} ({}), {} threads, iters {} forward / {} chunk",
+        b.backbone, b.threads, iters.forward, iters.chunk
+    );
+    print!("{}", b.table());
+    match &b.torch {
+        Ok(about) => println!("ratio = rust / torch; {about}"),
+        Err(why) => println!("PyTorch comparison skipped: {why}"),
+    }
+}
+
+/// The HVTS bench's checkpoint (default: what `vadf demo` trains), which must be a directory.
+fn hvts_checkpoint(checkpoint: Option<PathBuf>) -> Result<PathBuf> {
+    let checkpoint =
+        checkpoint.unwrap_or_else(|| PathBuf::from("runs/demo/train/checkpoints/last"));
+    if !checkpoint.is_dir() {
+        return Err(VadfError::invalid(
+            "--checkpoint",
+            format!(
+                "{} is not a checkpoint directory; run `vadf demo` first or pass --checkpoint",
+                checkpoint.display()
+            ),
+        ));
+    }
+    Ok(checkpoint)
 }

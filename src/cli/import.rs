@@ -26,11 +26,11 @@ use std::path::Path;
 use std::path::PathBuf;
 
 use tch::Tensor;
-use vadf_api::{Result, VadfError};
+use vadf_api::{PolicyDims, Result, VadfError};
+use vadf_dp_unet::names::{dp_normalizer_name, lerobot_buffer_name, Format, NameMap};
 use vadf_runtime::checkpoint::{self, CheckpointData, Normalizers};
 use vadf_runtime::data::LinearNormalizer;
 use vadf_runtime::Composition;
-use vadf_dp_unet::names::{dp_normalizer_name, lerobot_buffer_name, Format, NameMap};
 
 /// `vadf import` sources.
 #[derive(clap::Subcommand)]
@@ -126,27 +126,60 @@ fn to_vec(name: &str, t: &Tensor, dim: usize, file: &str) -> Result<Vec<f32>> {
         .map_err(|e| VadfError::invalid(format!("{file}: `{name}`"), format!("unreadable: {e}")))
 }
 
-/// Builds the config's backbone, copies `model` (DP names) into it with every
-/// variable required, and writes the checkpoint. `source_name` maps a DP name
-/// to the name the source file uses (for error messages).
+/// The vadf config an import is for: composed, and its text (written as `config.toml`).
+struct ImportConfig {
+    comp: Composition,
+    text: String,
+}
+
+/// A source file's tensors: all of them, the network's under dp-unet names,
+/// and the name map between the two namings.
+struct Network {
+    /// The file, as messages name it.
+    file: String,
+    all: Vec<(String, Tensor)>,
+    model: Vec<(String, Tensor)>,
+    names: NameMap,
+}
+
+/// A source file's tensors by name, with the file's name for messages.
+struct Lookup<'a> {
+    map: HashMap<&'a str, &'a Tensor>,
+    file: &'a str,
+}
+
+impl Network {
+    /// The tensors of the file by name.
+    fn lookup(&self) -> Lookup<'_> {
+        Lookup {
+            map: tensor_map(&self.all),
+            file: &self.file,
+        }
+    }
+}
+
+/// The normalisers an import writes, where they came from (for the report),
+/// and the source tensors they were read from (not reported as unused).
+struct Normalisation {
+    normalizers: Normalizers,
+    source: String,
+    used: Vec<String>,
+}
+
+/// Builds the config's backbone, copies the network (DP names) into it with
+/// every variable required, and writes the checkpoint. Errors name tensors
+/// the way the source file does.
 fn write_import(
-    comp: &Composition,
-    config_text: &str,
-    model: &[(String, Tensor)],
-    source_name: &dyn Fn(&str) -> String,
-    file: &str,
+    cfg: &ImportConfig,
+    net: &Network,
     normalizers: Normalizers,
     out: &Path,
 ) -> Result<(usize, i64)> {
-    let table = comp.require("backbone", "`vadf import`")?;
-    let ctx = comp.context("backbone")?;
-    let mut denoiser = comp.registry.build_denoiser(&ctx, table)?;
-    checkpoint::load_strict(denoiser.var_store_mut(), model, file, source_name)?;
-    let ema: Vec<(String, Tensor)> = {
-        let mut v: Vec<(String, Tensor)> = denoiser.var_store().variables().into_iter().collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
-    };
+    let mut denoiser = super::inspect::build_backbone(&cfg.comp, "`vadf import`")?;
+    checkpoint::load_strict(denoiser.var_store_mut(), &net.model, &net.file, &|n| {
+        net.names.source_name(n)
+    })?;
+    let ema = super::inspect::sorted_variables(denoiser.as_ref());
     let parameters: i64 = ema.iter().map(|(_, t)| t.numel() as i64).sum();
     let tensors = ema.len();
     checkpoint::write_checkpoint(
@@ -155,11 +188,35 @@ fn write_import(
             model: denoiser.var_store(),
             ema: Some(ema),
             normalizers: &normalizers,
-            config: config_text,
+            config: &cfg.text,
             trainer: None,
         },
     )?;
     Ok((tensors, parameters))
+}
+
+/// Writes the checkpoint ([`write_import`]) and reports it: unused are the
+/// source's non-network tensors the normalisers did not use, sorted.
+fn finish_import(
+    cfg: &ImportConfig,
+    net: Network,
+    norm: Normalisation,
+    out: &Path,
+) -> Result<ImportReport> {
+    let (tensors, parameters) = write_import(cfg, &net, norm.normalizers, out)?;
+    let mut unused: Vec<String> = net
+        .names
+        .other
+        .into_iter()
+        .filter(|n| !norm.used.contains(n))
+        .collect();
+    unused.sort();
+    Ok(ImportReport {
+        tensors,
+        parameters,
+        unused,
+        normalizer_source: norm.source,
+    })
 }
 
 /// The network's tensors of `all` under their dp-unet names, and the name map.
@@ -179,10 +236,24 @@ fn network(
     Ok((model, names))
 }
 
-fn load_config(config: &Path) -> Result<(Composition, String)> {
+/// Reads a source file's tensors and picks the network's out of them ([`network`]).
+fn read_network(path: &Path, format: Format) -> Result<Network> {
+    let file = path.display().to_string();
+    let all = checkpoint::read_tensors(path)?;
+    let (model, names) = network(format, &all, &file)?;
+    Ok(Network {
+        file,
+        all,
+        model,
+        names,
+    })
+}
+
+/// Reads and composes the vadf config.
+fn load_config(config: &Path) -> Result<ImportConfig> {
     let text = std::fs::read_to_string(config).map_err(|e| VadfError::io(config, e))?;
     let comp = Composition::from_str(config, &text)?;
-    Ok((comp, text))
+    Ok(ImportConfig { comp, text })
 }
 
 /// Imports a Diffusion Policy policy `state_dict` (safetensors) into `out`.
@@ -195,42 +266,49 @@ pub fn import_dp(
     out: &Path,
     obs_key: &str,
 ) -> Result<ImportReport> {
-    let (comp, text) = load_config(config)?;
-    let file = state_dict.display().to_string();
-    let all = checkpoint::read_tensors(state_dict)?;
-    let (model, names) = network(Format::DpPolicy, &all, &file)?;
-    let p = &comp.config.policy;
-    let map = tensor_map(&all);
-    let norm = |key: &str, dim: usize| -> Result<LinearNormalizer> {
-        let get = |what: &str| -> Result<Vec<f32>> {
-            let name = dp_normalizer_name(key, what);
-            let t = map.get(name.as_str()).ok_or_else(|| {
-                VadfError::invalid(
-                    &file,
-                    format!(
-                        "tensor `{name}` (shape [{dim}]) is missing: DP's LinearNormalizer \
-                         parameters are needed{}",
-                        if key == obs_key {
-                            " (another observation key? pass --obs-key)"
-                        } else {
-                            ""
-                        }
-                    ),
-                )
-            })?;
-            to_vec(&name, t, dim, &file)
-        };
-        Ok(LinearNormalizer {
-            scale: get("scale")?,
-            offset: get("offset")?,
-        })
+    let cfg = load_config(config)?;
+    let net = read_network(state_dict, Format::DpPolicy)?;
+    let norm = dp_normalisation(&net, &cfg.comp.config.policy, obs_key)?;
+    finish_import(&cfg, net, norm, out)
+}
+
+/// DP's `LinearNormalizer` of `key`: `normalizer.params_dict.<key>.{scale,offset}`,
+/// `[dim]` each (`obs_key` is the observation's key, for the hint of a missing one).
+fn dp_normalizer(l: &Lookup, key: &str, dim: usize, obs_key: &str) -> Result<LinearNormalizer> {
+    let get = |what: &str| -> Result<Vec<f32>> {
+        let name = dp_normalizer_name(key, what);
+        let t = l.map.get(name.as_str()).ok_or_else(|| {
+            VadfError::invalid(
+                l.file,
+                format!(
+                    "tensor `{name}` (shape [{dim}]) is missing: DP's LinearNormalizer \
+                     parameters are needed{}",
+                    if key == obs_key {
+                        " (another observation key? pass --obs-key)"
+                    } else {
+                        ""
+                    }
+                ),
+            )
+        })?;
+        to_vec(&name, t, dim, l.file)
     };
+    Ok(LinearNormalizer {
+        scale: get("scale")?,
+        offset: get("offset")?,
+    })
+}
+
+/// The normalisers of a DP state_dict: `obs_key`'s and `action`'s
+/// `LinearNormalizer` parameters ([`dp_normalizer`]).
+fn dp_normalisation(net: &Network, p: &PolicyDims, obs_key: &str) -> Result<Normalisation> {
+    let l = net.lookup();
     let normalizers = Normalizers {
-        obs: norm(obs_key, p.state_dim)?,
-        action: norm("action", p.action_dim)?,
+        obs: dp_normalizer(&l, obs_key, p.state_dim, obs_key)?,
+        action: dp_normalizer(&l, "action", p.action_dim, obs_key)?,
         dims: p.clone(),
     };
-    let used_norm: Vec<String> = ["scale", "offset"]
+    let used = ["scale", "offset"]
         .iter()
         .flat_map(|w| {
             [
@@ -239,40 +317,19 @@ pub fn import_dp(
             ]
         })
         .collect();
-    let (tensors, parameters) = write_import(
-        &comp,
-        &text,
-        &model,
-        &|n| names.source_name(n),
-        &file,
+    Ok(Normalisation {
         normalizers,
-        out,
-    )?;
-    let mut unused: Vec<String> = names
-        .other
-        .into_iter()
-        .filter(|n| !used_norm.contains(n))
-        .collect();
-    unused.sort();
-    Ok(ImportReport {
-        tensors,
-        parameters,
-        unused,
-        normalizer_source: format!("normalizer.params_dict.{{{obs_key},action}}.{{scale,offset}}"),
+        source: format!("normalizer.params_dict.{{{obs_key},action}}.{{scale,offset}}"),
+        used,
     })
 }
 
 /// A LeRobot `Normalize` buffer as a [`LinearNormalizer`]: MIN_MAX
 /// (`(x - min) / (max - min + 1e-8) * 2 - 1`) or MEAN_STD
 /// (`(x - mean) / (std + 1e-8)`), whichever the buffer holds.
-fn lerobot_norm(
-    map: &HashMap<&str, &Tensor>,
-    base: &str,
-    dim: usize,
-    file: &str,
-) -> Result<Option<LinearNormalizer>> {
-    let get = |w: &str| map.get(format!("{base}.{w}").as_str()).copied();
-    let v = |w: &str, t: &Tensor| to_vec(&format!("{base}.{w}"), t, dim, file);
+fn lerobot_norm(l: &Lookup, base: &str, dim: usize) -> Result<Option<LinearNormalizer>> {
+    let get = |w: &str| l.map.get(format!("{base}.{w}").as_str()).copied();
+    let v = |w: &str, t: &Tensor| to_vec(&format!("{base}.{w}"), t, dim, l.file);
     if let (Some(lo), Some(hi)) = (get("min"), get("max")) {
         let (lo, hi) = (v("min", lo)?, v("max", hi)?);
         let scale: Vec<f32> = lo
@@ -324,6 +381,48 @@ fn params_json(table: Option<&vadf_api::toml::Table>) -> serde_json::Value {
     serde_json::to_value(t).unwrap_or(serde_json::Value::Null)
 }
 
+/// The config's `[backbone]` table (its `kind` aside) as a `dp-unet` config.
+pub(crate) fn dp_unet_config(comp: &Composition) -> serde_json::Result<vadf_dp_unet::DpUnetConfig> {
+    serde_json::from_value(params_json(comp.config.backbone.as_ref()))
+}
+
+/// The LeRobot feature concatenated after `observation.state`.
+const ENV_STATE: &str = "observation.environment_state";
+
+/// A LeRobot checkpoint's `config.json`.
+struct LeRobotConfig {
+    path: PathBuf,
+    json: serde_json::Value,
+}
+
+impl LeRobotConfig {
+    /// Reads and parses `path`.
+    fn read(path: PathBuf) -> Result<Self> {
+        let s = std::fs::read_to_string(&path).map_err(|e| VadfError::io(&path, e))?;
+        let json = serde_json::from_str(&s).map_err(|e| {
+            VadfError::invalid(path.display().to_string(), format!("not JSON: {e}"))
+        })?;
+        Ok(LeRobotConfig { path, json })
+    }
+
+    /// A top-level key's value.
+    fn get(&self, key: &str) -> Option<&serde_json::Value> {
+        self.json.get(key)
+    }
+
+    /// The first dimension of an input feature's shape (`input_features`, or
+    /// older LeRobot's `input_shapes`).
+    fn feature_dim(&self, feature: &str) -> Option<usize> {
+        for key in ["input_features", "input_shapes"] {
+            if let Some(f) = self.get(key).and_then(|v| v.get(feature)) {
+                let shape = f.get("shape").unwrap_or(f);
+                return shape.get(0).and_then(|d| d.as_u64()).map(|d| d as usize);
+            }
+        }
+        None
+    }
+}
+
 /// Imports a LeRobot diffusion checkpoint directory into `out`.
 ///
 /// Only state-based LeRobot policies fit the `dp-unet` backbone: image
@@ -339,42 +438,56 @@ pub fn import_lerobot(
     out: &Path,
     identity_if_missing: bool,
 ) -> Result<ImportReport> {
-    let (comp, text) = load_config(config)?;
-    let weights = dir.join("model.safetensors");
-    let file = weights.display().to_string();
-    let cfg_path = dir.join("config.json");
-    let lr_cfg: serde_json::Value = {
-        let s = std::fs::read_to_string(&cfg_path).map_err(|e| VadfError::io(&cfg_path, e))?;
-        serde_json::from_str(&s).map_err(|e| {
-            VadfError::invalid(cfg_path.display().to_string(), format!("not JSON: {e}"))
-        })?
-    };
-    let all = checkpoint::read_tensors(&weights)?;
-    let (model, names) = network(Format::LeRobot, &all, &file)?;
+    let cfg = load_config(config)?;
+    let lr = LeRobotConfig::read(dir.join("config.json"))?;
+    let net = read_network(&dir.join("model.safetensors"), Format::LeRobot)?;
+    check_lerobot_config(&cfg.comp, &lr, config)?;
+    let p = &cfg.comp.config.policy;
+    let norm = lerobot_normalisation(&net, &lr, p, identity_if_missing)?;
+    finish_import(&cfg, net, norm, out)
+}
 
-    // config.json against the config
-    let p = &comp.config.policy;
+/// `config.json`'s network and scheduler options against the config's
+/// (`config` names it): one error lists every difference.
+fn check_lerobot_config(comp: &Composition, lr: &LeRobotConfig, config: &Path) -> Result<()> {
     let mut errors = Vec::new();
-    let bb: vadf_dp_unet::DpUnetConfig =
-        serde_json::from_value(params_json(comp.config.backbone.as_ref()))
-            .map_err(|e| VadfError::invalid("[backbone]", format!("not a dp-unet table: {e}")))?;
-    check_same(
-        "horizon",
-        p.horizon.into(),
-        lr_cfg.get("horizon"),
-        &mut errors,
-    );
+    network_mismatches(comp, lr, &mut errors)?;
+    noise_mismatches(comp, lr, &mut errors);
+    if !errors.is_empty() {
+        return Err(VadfError::invalid(
+            lr.path.display().to_string(),
+            format!(
+                "the LeRobot policy was trained with other settings than {} gives; make them \
+                 equal: {}",
+                config.display(),
+                errors.join("; ")
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Differences of the policy's horizons and the `[backbone]` table from `config.json`.
+fn network_mismatches(
+    comp: &Composition,
+    lr: &LeRobotConfig,
+    errors: &mut Vec<String>,
+) -> Result<()> {
+    let p = &comp.config.policy;
+    let bb = dp_unet_config(comp)
+        .map_err(|e| VadfError::invalid("[backbone]", format!("not a dp-unet table: {e}")))?;
+    check_same("horizon", p.horizon.into(), lr.get("horizon"), errors);
     check_same(
         "n_obs_steps",
         p.n_obs_steps.into(),
-        lr_cfg.get("n_obs_steps"),
-        &mut errors,
+        lr.get("n_obs_steps"),
+        errors,
     );
     check_same(
         "[backbone] down_dims",
         serde_json::to_value(&bb.down_dims).unwrap_or_default(),
-        lr_cfg.get("down_dims"),
-        &mut errors,
+        lr.get("down_dims"),
+        errors,
     );
     for (ours, theirs, v) in [
         ("kernel_size", "kernel_size", bb.kernel_size as i64),
@@ -388,16 +501,21 @@ pub fn import_lerobot(
         check_same(
             &format!("[backbone] {ours}"),
             v.into(),
-            lr_cfg.get(theirs),
-            &mut errors,
+            lr.get(theirs),
+            errors,
         );
     }
     check_same(
         "[backbone] cond_predict_scale (LeRobot use_film_scale_modulation)",
         bb.cond_predict_scale.into(),
-        lr_cfg.get("use_film_scale_modulation"),
-        &mut errors,
+        lr.get("use_film_scale_modulation"),
+        errors,
     );
+    Ok(())
+}
+
+/// Differences of the `[noise]` table (or the DDPM defaults) from `config.json`.
+fn noise_mismatches(comp: &Composition, lr: &LeRobotConfig, errors: &mut Vec<String>) {
     let noise = params_json(comp.config.noise.as_ref());
     let noise_kind = comp
         .config
@@ -407,7 +525,7 @@ pub fn import_lerobot(
         .and_then(|k| k.as_str())
         .unwrap_or("")
         .to_string();
-    if let Some(t) = lr_cfg.get("noise_scheduler_type").and_then(|v| v.as_str()) {
+    if let Some(t) = lr.get("noise_scheduler_type").and_then(|v| v.as_str()) {
         if !noise_kind.is_empty() && !t.eq_ignore_ascii_case(&noise_kind) {
             errors.push(format!(
                 "[noise] kind: config \"{noise_kind}\", config.json noise_scheduler_type \"{t}\" \
@@ -431,50 +549,73 @@ pub fn import_lerobot(
             .or_else(|| noise_defaults.get(key))
             .cloned()
             .unwrap_or_default();
-        check_same(
-            &format!("[noise] {key}"),
-            ours,
-            lr_cfg.get(key),
-            &mut errors,
-        );
+        check_same(&format!("[noise] {key}"), ours, lr.get(key), errors);
     }
-    if !errors.is_empty() {
+}
+
+/// The normalisers of a LeRobot checkpoint from its `Normalize` buffers;
+/// missing buffers are an error unless `identity_if_missing` (then identity).
+fn lerobot_normalisation(
+    net: &Network,
+    lr: &LeRobotConfig,
+    p: &PolicyDims,
+    identity_if_missing: bool,
+) -> Result<Normalisation> {
+    let l = net.lookup();
+    let dims = observation_dims(lr, &l, p)?;
+    let mut missing = Vec::new();
+    let obs = obs_normalizer(&l, dims, &mut missing)?;
+    let action = action_normalizer(&l, p.action_dim, &mut missing)?;
+    if !missing.is_empty() && !identity_if_missing {
         return Err(VadfError::invalid(
-            cfg_path.display().to_string(),
+            l.file,
             format!(
-                "the LeRobot policy was trained with other settings than {} gives; make them \
-                 equal: {}",
-                config.display(),
-                errors.join("; ")
+                "normaliser buffers missing: {} (newer LeRobot versions keep them outside \
+                 model.safetensors); pass --identity-normalizer to import with identity \
+                 normalisers, and normalise observations / actions yourself",
+                missing.join(", ")
             ),
         ));
     }
-
-    // normalisers
-    let map = tensor_map(&all);
-    let state_dim_of = |feature: &str| -> Option<usize> {
-        for key in ["input_features", "input_shapes"] {
-            if let Some(f) = lr_cfg.get(key).and_then(|v| v.get(feature)) {
-                let shape = f.get("shape").unwrap_or(f);
-                return shape.get(0).and_then(|d| d.as_u64()).map(|d| d as usize);
-            }
-        }
-        None
+    let source = if missing.is_empty() {
+        "LeRobot Normalize buffers".to_string()
+    } else {
+        format!("identity (missing: {})", missing.join(", "))
     };
-    let env = "observation.environment_state";
-    let env_dim = state_dim_of(env)
-        .or_else(|| {
-            map.get(format!("{}.min", lerobot_buffer_name("normalize_inputs", env)).as_str())
-                .map(|t| t.numel())
-        })
-        .or_else(|| {
-            map.get(format!("{}.mean", lerobot_buffer_name("normalize_inputs", env)).as_str())
-                .map(|t| t.numel())
-        });
-    let state_dim = state_dim_of("observation.state").unwrap_or(p.state_dim - env_dim.unwrap_or(0));
+    Ok(Normalisation {
+        normalizers: Normalizers {
+            obs,
+            action,
+            dims: p.clone(),
+        },
+        source,
+        used: Vec::new(),
+    })
+}
+
+/// The dimensions of `observation.state` and (where present)
+/// `observation.environment_state`, from `config.json`'s features or the
+/// buffers' sizes; their sum must be the config's `state_dim`.
+fn observation_dims(
+    lr: &LeRobotConfig,
+    l: &Lookup,
+    p: &PolicyDims,
+) -> Result<(usize, Option<usize>)> {
+    let buffer_numel = |w: &str| {
+        l.map
+            .get(format!("{}.{w}", lerobot_buffer_name("normalize_inputs", ENV_STATE)).as_str())
+            .map(|t| t.numel())
+    };
+    let env_dim = lr
+        .feature_dim(ENV_STATE)
+        .or_else(|| buffer_numel("min"))
+        .or_else(|| buffer_numel("mean"));
+    let state_dim = lr
+        .feature_dim("observation.state")
+        .unwrap_or(p.state_dim - env_dim.unwrap_or(0));
     if state_dim + env_dim.unwrap_or(0) != p.state_dim {
         return Err(VadfError::shape(
-            format!("{}: observation features", cfg_path.display()),
+            format!("{}: observation features", lr.path.display()),
             format!("state_dim = {} (the config's [policy])", p.state_dim),
             format!(
                 "observation.state {state_dim}{}",
@@ -484,75 +625,43 @@ pub fn import_lerobot(
             ),
         ));
     }
-    let mut missing = Vec::new();
-    let mut obs_parts = Vec::new();
-    for (feature, dim) in [("observation.state", Some(state_dim)), (env, env_dim)] {
+    Ok((state_dim, env_dim))
+}
+
+/// The observation normaliser: each present feature's buffer (identity where
+/// it has none, recorded in `missing`), concatenated.
+fn obs_normalizer(
+    l: &Lookup,
+    (state_dim, env_dim): (usize, Option<usize>),
+    missing: &mut Vec<String>,
+) -> Result<LinearNormalizer> {
+    let mut parts = Vec::new();
+    for (feature, dim) in [("observation.state", Some(state_dim)), (ENV_STATE, env_dim)] {
         let Some(dim) = dim else { continue };
         let base = lerobot_buffer_name("normalize_inputs", feature);
-        match lerobot_norm(&map, &base, dim, &file)? {
-            Some(n) => obs_parts.push(n),
+        match lerobot_norm(l, &base, dim)? {
+            Some(n) => parts.push(n),
             None => {
                 missing.push(format!("{base}.{{min,max}} or .{{mean,std}}"));
-                obs_parts.push(LinearNormalizer::identity(dim));
+                parts.push(LinearNormalizer::identity(dim));
             }
         }
     }
-    let action = match lerobot_norm(
-        &map,
-        &lerobot_buffer_name("unnormalize_outputs", "action"),
-        p.action_dim,
-        &file,
-    )? {
-        Some(n) => n,
-        None => match lerobot_norm(
-            &map,
-            &lerobot_buffer_name("normalize_targets", "action"),
-            p.action_dim,
-            &file,
-        )? {
-            Some(n) => n,
-            None => {
-                missing.push("unnormalize_outputs.buffer_action.{min,max} or .{mean,std}".into());
-                LinearNormalizer::identity(p.action_dim)
-            }
-        },
-    };
-    if !missing.is_empty() && !identity_if_missing {
-        return Err(VadfError::invalid(
-            &file,
-            format!(
-                "normaliser buffers missing: {} (newer LeRobot versions keep them outside \
-                 model.safetensors); pass --identity-normalizer to import with identity \
-                 normalisers, and normalise observations / actions yourself",
-                missing.join(", ")
-            ),
-        ));
+    Ok(concat(parts))
+}
+
+/// The action normaliser: `unnormalize_outputs`' buffer, else
+/// `normalize_targets`', else identity (recorded in `missing`).
+fn action_normalizer(
+    l: &Lookup,
+    dim: usize,
+    missing: &mut Vec<String>,
+) -> Result<LinearNormalizer> {
+    for module in ["unnormalize_outputs", "normalize_targets"] {
+        if let Some(n) = lerobot_norm(l, &lerobot_buffer_name(module, "action"), dim)? {
+            return Ok(n);
+        }
     }
-    let normalizer_source = if missing.is_empty() {
-        "LeRobot Normalize buffers".to_string()
-    } else {
-        format!("identity (missing: {})", missing.join(", "))
-    };
-    let normalizers = Normalizers {
-        obs: concat(obs_parts),
-        action,
-        dims: p.clone(),
-    };
-    let (tensors, parameters) = write_import(
-        &comp,
-        &text,
-        &model,
-        &|n| names.source_name(n),
-        &file,
-        normalizers,
-        out,
-    )?;
-    let mut unused = names.other;
-    unused.sort();
-    Ok(ImportReport {
-        tensors,
-        parameters,
-        unused,
-        normalizer_source,
-    })
+    missing.push("unnormalize_outputs.buffer_action.{min,max} or .{mean,std}".into());
+    Ok(LinearNormalizer::identity(dim))
 }

@@ -1,9 +1,10 @@
 //! `vadf inspect`: look inside a configured model.
 use std::collections::BTreeMap;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use vadf_api::Result;
+use tch::{Kind, Tensor};
+use vadf_api::{Denoiser, ObsBatch, PolicyDims, Result, VadfError};
 use vadf_runtime::checkpoint::Weights;
 use vadf_runtime::Composition;
 
@@ -113,14 +114,19 @@ pub fn thousands(n: i64) -> String {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn thousands_groups_digits() {
-        assert_eq!(super::thousands(65783298), "65,783,298");
-        assert_eq!(super::thousands(999), "999");
-        assert_eq!(super::thousands(1000), "1,000");
-    }
+/// Builds the config's backbone (`what` names who needs it, for the error
+/// of a config without one).
+pub(crate) fn build_backbone(comp: &Composition, what: &str) -> Result<Box<dyn Denoiser>> {
+    let table = comp.require("backbone", what)?;
+    let ctx = comp.context("backbone")?;
+    comp.registry.build_denoiser(&ctx, table)
+}
+
+/// A denoiser's variables, sorted by name.
+pub(crate) fn sorted_variables(denoiser: &dyn Denoiser) -> Vec<(String, Tensor)> {
+    let mut v: Vec<(String, Tensor)> = denoiser.var_store().variables().into_iter().collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
 }
 
 /// Runs a checkpoint's network on given inputs: the tool to verify a weight
@@ -130,45 +136,82 @@ mod tests {
 /// `timestep` `[B]` (int64) and either `obs` `[B, n_obs_steps, state_dim]`
 /// (already normalised, as the network sees it) or `cond` (the backbone's
 /// condition). Writes `output` (and `cond`) to `out`.
-pub fn forward(
-    checkpoint: &std::path::Path,
-    inputs: &std::path::Path,
-    out: &std::path::Path,
-    weights: Weights,
-) -> Result<()> {
-    use tch::{Kind, Tensor};
-    use vadf_api::{ObsBatch, VadfError};
+pub fn forward(checkpoint: &Path, inputs: &Path, out: &Path, weights: Weights) -> Result<()> {
+    let (comp, denoiser) = checkpoint_backbone(checkpoint, weights)?;
+    let inputs = InputFile::read(inputs)?;
+    let p = &comp.config.policy;
+    let (sample, timestep) = sample_and_timestep(&inputs, p)?;
+    let _g = tch::no_grad_guard();
+    let cond = condition(denoiser.as_ref(), &inputs, p, sample.size()[0])?;
+    let output = denoiser.predict(
+        &sample.to_kind(Kind::Float),
+        &timestep.to_kind(Kind::Int64),
+        &cond,
+        false,
+    )?;
+    write_output(out, &output, &cond)
+}
 
+/// A checkpoint's config and its backbone with the checkpoint's `weights` loaded.
+fn checkpoint_backbone(
+    checkpoint: &Path,
+    weights: Weights,
+) -> Result<(Composition, Box<dyn Denoiser>)> {
     let text = vadf_runtime::checkpoint::read_config(checkpoint)?;
     let comp = Composition::from_str(
         &checkpoint.join(vadf_runtime::checkpoint::files::CONFIG),
         &text,
     )?;
-    let table = comp.require("backbone", "`vadf inspect forward`")?;
-    let ctx = comp.context("backbone")?;
-    let mut denoiser = comp.registry.build_denoiser(&ctx, table)?;
+    let mut denoiser = build_backbone(&comp, "`vadf inspect forward`")?;
     vadf_runtime::checkpoint::load_weights(checkpoint, denoiser.var_store_mut(), weights)?;
-    let tensors = vadf_runtime::checkpoint::read_tensors(inputs)?;
-    let get = |name: &str| {
-        tensors
+    Ok((comp, denoiser))
+}
+
+/// The inputs file of `vadf inspect forward`: its tensors, by name.
+struct InputFile<'a> {
+    path: &'a Path,
+    tensors: Vec<(String, Tensor)>,
+}
+
+impl<'a> InputFile<'a> {
+    /// Reads the safetensors file at `path`.
+    fn read(path: &'a Path) -> Result<Self> {
+        let tensors = vadf_runtime::checkpoint::read_tensors(path)?;
+        Ok(InputFile { path, tensors })
+    }
+
+    /// The tensor called `name`, if there is one.
+    fn get(&self, name: &str) -> Option<Tensor> {
+        self.tensors
             .iter()
             .find(|(n, _)| n == name)
             .map(|(_, t)| t.shallow_clone())
-    };
-    let names = || {
-        tensors
+    }
+
+    /// The tensor called `name`, which the file must have.
+    fn require(&self, name: &str) -> Result<Tensor> {
+        self.get(name)
+            .ok_or_else(|| self.error(&format!("no tensor `{name}`")))
+    }
+
+    /// An error about the file: `message`, then the tensors it has.
+    fn error(&self, message: &str) -> VadfError {
+        let names = self
+            .tensors
             .iter()
             .map(|(n, _)| n.as_str())
             .collect::<Vec<_>>()
-            .join(", ")
-    };
-    let p = &comp.config.policy;
-    let sample = get("sample").ok_or_else(|| {
+            .join(", ");
         VadfError::invalid(
-            inputs.display().to_string(),
-            format!("no tensor `sample` (has: {})", names()),
+            self.path.display().to_string(),
+            format!("{message} (has: {names})"),
         )
-    })?;
+    }
+}
+
+/// The inputs' `sample` (`[B, horizon, action_dim]`, no NaN) and `timestep` (`[B]`).
+fn sample_and_timestep(inputs: &InputFile, p: &PolicyDims) -> Result<(Tensor, Tensor)> {
+    let sample = inputs.require("sample")?;
     let want = [p.horizon as i64, p.action_dim as i64];
     if sample.dim() != 3 || sample.size()[1..] != want {
         return Err(VadfError::shape(
@@ -178,12 +221,7 @@ pub fn forward(
         ));
     }
     let b = sample.size()[0];
-    let timestep = get("timestep").ok_or_else(|| {
-        VadfError::invalid(
-            inputs.display().to_string(),
-            format!("no tensor `timestep` (has: {})", names()),
-        )
-    })?;
+    let timestep = inputs.require("timestep")?;
     if timestep.size() != [b] {
         return Err(VadfError::shape(
             "timestep",
@@ -191,14 +229,22 @@ pub fn forward(
             format!("{:?}", timestep.size()),
         ));
     }
-    for (name, t) in [("sample", &sample)] {
-        if t.isnan().any().int64_value(&[]) != 0 {
-            return Err(VadfError::invalid(name, "contains NaN"));
-        }
+    if sample.isnan().any().int64_value(&[]) != 0 {
+        return Err(VadfError::invalid("sample", "contains NaN"));
     }
-    let _g = tch::no_grad_guard();
-    let cond = match (get("cond"), get("obs")) {
-        (Some(c), _) => c,
+    Ok((sample, timestep))
+}
+
+/// The backbone's condition for a batch of `b`: the inputs' `cond`, else their
+/// `obs` (`[B, n_obs_steps, state_dim]`) encoded.
+fn condition(
+    denoiser: &dyn Denoiser,
+    inputs: &InputFile,
+    p: &PolicyDims,
+    b: i64,
+) -> Result<Tensor> {
+    match (inputs.get("cond"), inputs.get("obs")) {
+        (Some(c), _) => Ok(c),
         (None, Some(obs)) => {
             let want = [b, p.n_obs_steps as i64, p.state_dim as i64];
             if obs.size() != want {
@@ -215,24 +261,27 @@ pub fn forward(
                     points: None,
                 },
                 false,
-            )?
+            )
         }
-        (None, None) => {
-            return Err(VadfError::invalid(
-                inputs.display().to_string(),
-                format!("needs `obs` or `cond` (has: {})", names()),
-            ))
-        }
-    };
-    let output = denoiser.predict(
-        &sample.to_kind(Kind::Float),
-        &timestep.to_kind(Kind::Int64),
-        &cond,
-        false,
-    )?;
+        (None, None) => Err(inputs.error("needs `obs` or `cond`")),
+    }
+}
+
+/// Writes `output` and `cond` to the safetensors file `out`.
+fn write_output(out: &Path, output: &Tensor, cond: &Tensor) -> Result<()> {
     // predict's output may be a strided view (the U-Net's final transpose)
     let (output, cond) = (output.contiguous(), cond.contiguous());
     Tensor::write_safetensors(&[("output", &output), ("cond", &cond)], out)
         .map_err(|e| VadfError::invalid(out.display().to_string(), format!("cannot write: {e}")))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn thousands_groups_digits() {
+        assert_eq!(super::thousands(65783298), "65,783,298");
+        assert_eq!(super::thousands(999), "999");
+        assert_eq!(super::thousands(1000), "1,000");
+    }
 }
