@@ -23,8 +23,12 @@ use parquet::schema::types::Type;
 use serde::Deserialize;
 use vadf_api::{BuildContext, Dataset, EpisodeBuffer};
 
+use crate::guard::{
+    check_max_bytes, contained, default_max_bytes, inside, product, to_usize, Budget,
+    MAX_TEMPLATE_WIDTH,
+};
 use crate::zarr::check_dims;
-use crate::{io_err, DataError, KeySpec};
+use crate::{io_err, DataError, KeySpec, DEFAULT_MAX_BYTES};
 
 /// Which features make up a step.
 #[derive(Debug, Clone, PartialEq)]
@@ -59,6 +63,9 @@ pub struct LerobotParams {
     /// Check the loaded widths against `policy.state_dim` / `policy.action_dim` (default true).
     #[serde(default = "yes")]
     pub check_dims: bool,
+    /// Memory cap in bytes on what the metadata and parquet files declare (default 8 GiB).
+    #[serde(default = "default_max_bytes")]
+    pub max_bytes: u64,
 }
 
 fn default_state() -> Vec<KeySpec> {
@@ -77,6 +84,7 @@ pub struct LerobotDataset {
     path: PathBuf,
     keys: LerobotKeys,
     expect: Option<(usize, usize)>,
+    max_bytes: u64,
 }
 
 impl LerobotDataset {
@@ -90,7 +98,14 @@ impl LerobotDataset {
             path: path.into(),
             keys,
             expect,
+            max_bytes: DEFAULT_MAX_BYTES,
         }
+    }
+
+    /// The same dataset with memory cap `max_bytes` (default [`DEFAULT_MAX_BYTES`]).
+    pub fn with_max_bytes(mut self, max_bytes: u64) -> Self {
+        self.max_bytes = max_bytes;
+        self
     }
 }
 
@@ -106,7 +121,7 @@ impl Dataset for LerobotDataset {
     }
 
     fn load(&self) -> vadf_api::Result<EpisodeBuffer> {
-        let b = read_lerobot(&self.path, &self.keys)?;
+        let b = read_lerobot(&self.path, &self.keys, self.max_bytes)?;
         check_dims(&self.path, &b, self.expect)?;
         Ok(b)
     }
@@ -118,14 +133,13 @@ fn build(ctx: &BuildContext, table: &toml::Table) -> vadf_api::Result<Box<dyn Da
     let expect = p
         .check_dims
         .then_some((ctx.policy.state_dim, ctx.policy.action_dim));
-    Ok(Box::new(LerobotDataset::new(
-        ctx.resolve_path(&p.path),
-        LerobotKeys {
-            state: p.state_keys,
-            action: p.action_key,
-        },
-        expect,
-    )))
+    let keys = LerobotKeys {
+        state: p.state_keys,
+        action: p.action_key,
+    };
+    Ok(Box::new(
+        LerobotDataset::new(ctx.resolve_path(&p.path), keys, expect).with_max_bytes(p.max_bytes),
+    ))
 }
 
 fn check_params(ctx: &BuildContext, p: &LerobotParams) -> vadf_api::Result<()> {
@@ -134,6 +148,9 @@ fn check_params(ctx: &BuildContext, p: &LerobotParams) -> vadf_api::Result<()> {
             "state_keys",
             "empty; name at least one feature, e.g. [\"observation.state\"]",
         ));
+    }
+    if let Some(m) = check_max_bytes(p.max_bytes) {
+        return Err(ctx.config_error("max_bytes", m));
     }
     Ok(())
 }
@@ -187,6 +204,21 @@ fn layout(path: &Path, key: &str, message: impl Into<String>) -> DataError {
     }
 }
 
+/// `(zero-padded, width)` of a Python int format spec `""`, `Nd`, `0Nd` (`d` optional),
+/// N at most [`MAX_TEMPLATE_WIDTH`]; `None` for anything else.
+fn int_spec(spec: &str) -> Option<(bool, usize)> {
+    let digits = spec.strip_suffix('d').unwrap_or(spec);
+    if digits.len() > 4 || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    let width = if digits.is_empty() {
+        0
+    } else {
+        digits.parse().ok()?
+    };
+    (width <= MAX_TEMPLATE_WIDTH).then_some((digits.starts_with('0'), width))
+}
+
 /// Fills a Python format template such as
 /// `data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet`.
 fn format_template(t: &str, vars: &[(&str, i64)]) -> Result<String, String> {
@@ -205,12 +237,13 @@ fn format_template(t: &str, vars: &[(&str, i64)]) -> Result<String, String> {
             .find(|(n, _)| *n == name)
             .map(|(_, v)| *v)
             .ok_or_else(|| format!("unknown field `{name}` in `{t}`"))?;
-        let width: usize = spec
-            .trim_end_matches('d')
-            .trim_start_matches('0')
-            .parse()
-            .unwrap_or(0);
-        if spec.starts_with('0') {
+        let (zero, width) = int_spec(spec).ok_or_else(|| {
+            format!(
+                "`{{{field}}}` in `{t}`: expected `{{{name}}}`, `{{{name}:Nd}}` or `{{{name}:0Nd}}` \
+                 with a width N of at most {MAX_TEMPLATE_WIDTH}"
+            )
+        })?;
+        if zero {
             out.push_str(&format!("{v:0width$}"));
         } else {
             out.push_str(&format!("{v:width$}"));
@@ -251,8 +284,8 @@ fn int(f: &Field) -> Option<i64> {
         Field::Long(v) => v,
         Field::Int(v) => v as i64,
         Field::Short(v) => v as i64,
-        Field::ULong(v) => v as i64,
-        Field::UInt(v) => v as i64,
+        Field::ULong(v) => i64::try_from(v).ok()?,
+        Field::UInt(v) => i64::from(v),
         _ => return None,
     })
 }
@@ -279,18 +312,60 @@ fn type_name(f: &Field) -> String {
     }
 }
 
-/// Reads the frame rows of one parquet file: `episode_index` per row and the columns.
-fn read_file(
+/// Checks what the footer of `file` (of `len` bytes) declares: every column
+/// chunk inside the file and within the cap, and the rows kept (an
+/// `episode_index` and `row_values` floats each) charged to the budget.
+fn check_parquet(
     file: &Path,
-    columns: &mut [Column],
-    episode_index: &mut Vec<i64>,
+    reader: &SerializedFileReader<File>,
+    len: u64,
+    row_values: usize,
+    budget: &Budget,
 ) -> Result<(), DataError> {
-    let perr = |e: &dyn std::fmt::Display| DataError::Parquet {
+    let perr = |message: String| DataError::Parquet {
         path: file.to_path_buf(),
-        message: e.to_string(),
+        message,
     };
-    let f = File::open(file).map_err(io_err(file))?;
-    let reader = SerializedFileReader::new(f).map_err(|e| perr(&e))?;
+    for (g, rg) in reader.metadata().row_groups().iter().enumerate() {
+        for c in rg.columns() {
+            let start = c.dictionary_page_offset().unwrap_or(c.data_page_offset());
+            let (start, size, full) = (
+                u64::try_from(start),
+                u64::try_from(c.compressed_size()),
+                u64::try_from(c.uncompressed_size()),
+            );
+            let (Ok(start), Ok(size), Ok(full)) = (start, size, full) else {
+                return Err(perr(format!(
+                    "row group {g}, column `{}`: negative offset or size in the footer (corrupt file)",
+                    c.column_path()
+                )));
+            };
+            if start.checked_add(size).is_none_or(|end| end > len) {
+                return Err(perr(format!(
+                    "row group {g}, column `{}` declares bytes {start}..+{size}, past the end of the {len}-byte file (truncated or forged)",
+                    c.column_path()
+                )));
+            }
+            let what = format!("row group {g}, column `{}`", c.column_path());
+            budget.check(file, &what, full)?;
+        }
+    }
+    let rows = u64::try_from(reader.metadata().file_metadata().num_rows())
+        .map_err(|_| perr("negative row count in the footer (corrupt file)".into()))?;
+    let kept = (row_values as u64)
+        .checked_mul(4)
+        .and_then(|b| b.checked_add(8))
+        .and_then(|b| b.checked_mul(rows))
+        .unwrap_or(u64::MAX);
+    budget.charge(file, &format!("{rows} rows"), kept)
+}
+
+/// The schema of `episode_index` and the `columns` in the parquet file `file`.
+fn projection(
+    file: &Path,
+    reader: &SerializedFileReader<File>,
+    columns: &[Column],
+) -> Result<Type, DataError> {
     let schema = reader.metadata().file_metadata().schema();
     let mut want: Vec<&str> = vec!["episode_index"];
     want.extend(columns.iter().map(|c| c.key.key.as_str()));
@@ -314,10 +389,32 @@ fn read_file(
             fields.push(f.clone());
         }
     }
-    let projection = Type::group_type_builder(schema.name())
+    Type::group_type_builder(schema.name())
         .with_fields(fields)
         .build()
-        .map_err(|e| perr(&e))?;
+        .map_err(|e| DataError::Parquet {
+            path: file.to_path_buf(),
+            message: e.to_string(),
+        })
+}
+
+/// Reads the frame rows of one parquet file: `episode_index` per row and the columns.
+fn read_file(
+    file: &Path,
+    columns: &mut [Column],
+    episode_index: &mut Vec<i64>,
+    budget: &Budget,
+) -> Result<(), DataError> {
+    let perr = |e: &dyn std::fmt::Display| DataError::Parquet {
+        path: file.to_path_buf(),
+        message: e.to_string(),
+    };
+    let f = File::open(file).map_err(io_err(file))?;
+    let len = f.metadata().map_err(io_err(file))?.len();
+    let reader = SerializedFileReader::new(f).map_err(|e| perr(&e))?;
+    let row_values = columns.iter().map(|c| c.cols.len()).sum();
+    check_parquet(file, &reader, len, row_values, budget)?;
+    let projection = projection(file, &reader, columns)?;
     let rows = reader
         .get_row_iter(Some(projection))
         .map_err(|e| perr(&e))?;
@@ -378,7 +475,8 @@ fn read_file(
     Ok(())
 }
 
-fn sorted_parquet_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+/// The parquet files in the chunk folders of `dir`, sorted; each must resolve inside `root`.
+fn sorted_parquet_files(root: &Path, dir: &Path) -> Result<Vec<PathBuf>, DataError> {
     let mut out = Vec::new();
     let rd = std::fs::read_dir(dir).map_err(io_err(dir))?;
     for chunk in rd {
@@ -389,6 +487,7 @@ fn sorted_parquet_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
         for f in std::fs::read_dir(&chunk).map_err(io_err(&chunk))? {
             let f = f.map_err(io_err(&chunk))?.path();
             if f.extension().is_some_and(|e| e == "parquet") {
+                contained(root, &f)?;
                 out.push(f);
             }
         }
@@ -398,9 +497,9 @@ fn sorted_parquet_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
 }
 
 /// Episode lengths from the v3.0 episode metadata parquet files.
-fn v3_lengths(root: &Path) -> Result<BTreeMap<i64, i64>, DataError> {
+fn v3_lengths(root: &Path, budget: &Budget) -> Result<BTreeMap<i64, i64>, DataError> {
     let dir = root.join("meta/episodes");
-    let files = sorted_parquet_files(&dir)?;
+    let files = sorted_parquet_files(root, &dir)?;
     if files.is_empty() {
         return Err(layout(
             &dir,
@@ -417,7 +516,7 @@ fn v3_lengths(root: &Path) -> Result<BTreeMap<i64, i64>, DataError> {
             values: Vec::new(),
         }];
         let mut eps = Vec::new();
-        read_file(&file, &mut cols, &mut eps)?;
+        read_file(&file, &mut cols, &mut eps, budget)?;
         for (e, l) in eps.into_iter().zip(&cols[0].values) {
             out.insert(e, *l as i64);
         }
@@ -425,12 +524,21 @@ fn v3_lengths(root: &Path) -> Result<BTreeMap<i64, i64>, DataError> {
     Ok(out)
 }
 
-/// Reads a LeRobot dataset (v2.0, v2.1 or v3.0) into an [`EpisodeBuffer`].
-pub fn read_lerobot(root: &Path, keys: &LerobotKeys) -> Result<EpisodeBuffer, DataError> {
+/// A metadata text file, refused when larger than the cap.
+fn read_text(path: &Path, budget: &Budget) -> Result<String, DataError> {
+    let len = std::fs::metadata(path).map_err(io_err(path))?.len();
+    budget.check(path, "the file", len)?;
+    std::fs::read_to_string(path).map_err(io_err(path))
+}
+
+fn read_info(root: &Path, budget: &Budget) -> Result<(PathBuf, Info, bool), DataError> {
     let info_path = root.join("meta/info.json");
-    let text = std::fs::read_to_string(&info_path).map_err(|e| DataError::Open {
-        path: info_path.clone(),
-        message: format!("{e}; a LeRobot dataset root holds meta/info.json"),
+    let text = read_text(&info_path, budget).map_err(|e| match e {
+        DataError::Io { source, .. } => DataError::Open {
+            path: info_path.clone(),
+            message: format!("{source}; a LeRobot dataset root holds meta/info.json"),
+        },
+        other => other,
     })?;
     let info: Info = serde_json::from_str(&text).map_err(|e| DataError::Open {
         path: info_path.clone(),
@@ -448,8 +556,16 @@ pub fn read_lerobot(root: &Path, keys: &LerobotKeys) -> Result<EpisodeBuffer, Da
             })
         }
     };
+    Ok((info_path, info, v3))
+}
 
-    // Columns, with widths from the declared feature shapes.
+/// The columns of `keys` (state features, then the action), widths from the declared shapes.
+fn feature_columns(
+    info_path: &Path,
+    info: &Info,
+    keys: &LerobotKeys,
+    budget: &Budget,
+) -> Result<Vec<Column>, DataError> {
     let mut specs: Vec<&KeySpec> = keys.state.iter().collect();
     specs.push(&keys.action);
     let mut columns = Vec::new();
@@ -458,7 +574,7 @@ pub fn read_lerobot(root: &Path, keys: &LerobotKeys) -> Result<EpisodeBuffer, Da
             .features
             .get(&k.key)
             .ok_or_else(|| DataError::MissingKey {
-                path: info_path.clone(),
+                path: info_path.to_path_buf(),
                 key: k.key.clone(),
                 available: info.features.keys().cloned().collect::<Vec<_>>().join(", "),
             })?;
@@ -467,14 +583,17 @@ pub fn read_lerobot(root: &Path, keys: &LerobotKeys) -> Result<EpisodeBuffer, Da
             || ft.dtype.starts_with("uint");
         if !numeric {
             return Err(DataError::Dtype {
-                path: info_path.clone(),
+                path: info_path.to_path_buf(),
                 key: k.key.clone(),
                 found: ft.dtype.clone(),
                 expected: "a numeric feature (float32, float64, int...); image/video features are not loaded".into(),
             });
         }
-        let width = ft.shape.iter().product::<u64>().max(1) as usize;
-        let cols = k.range(width).map_err(|m| layout(&info_path, &k.key, m))?;
+        let row_bytes = product(info_path, &k.key, &ft.shape, 4)?;
+        let what = format!("one row of feature `{}` (shape {:?})", k.key, ft.shape);
+        budget.check(info_path, &what, row_bytes)?;
+        let width = to_usize(info_path, &k.key, row_bytes / 4)?;
+        let cols = k.range(width).map_err(|m| layout(info_path, &k.key, m))?;
         columns.push(Column {
             key: k.clone(),
             width,
@@ -482,87 +601,104 @@ pub fn read_lerobot(root: &Path, keys: &LerobotKeys) -> Result<EpisodeBuffer, Da
             values: Vec::new(),
         });
     }
+    Ok(columns)
+}
 
-    // Files and declared episode lengths.
-    let (files, declared): (Vec<PathBuf>, BTreeMap<i64, i64>) = if v3 {
-        let files = sorted_parquet_files(&root.join("data"))?;
-        (files, v3_lengths(root)?)
-    } else {
-        let ep_path = root.join("meta/episodes.jsonl");
-        let text = std::fs::read_to_string(&ep_path).map_err(io_err(&ep_path))?;
-        let template = info.data_path.clone().unwrap_or_else(|| {
-            "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet".into()
-        });
-        let mut files = Vec::new();
-        let mut declared = BTreeMap::new();
-        for (i, line) in text
-            .lines()
-            .enumerate()
-            .filter(|(_, l)| !l.trim().is_empty())
-        {
-            let e: EpisodeLine = serde_json::from_str(line)
-                .map_err(|er| layout(&ep_path, &format!("line {}", i + 1), er.to_string()))?;
-            let chunk = e.episode_index / info.chunks_size.max(1) as i64;
-            let rel = format_template(
-                &template,
-                &[("episode_chunk", chunk), ("episode_index", e.episode_index)],
+/// v2.x: the episode files from `data_path` and `meta/episodes.jsonl`, with the declared lengths.
+fn v2_files(
+    root: &Path,
+    info_path: &Path,
+    info: &Info,
+    budget: &Budget,
+) -> Result<(Vec<PathBuf>, BTreeMap<i64, i64>), DataError> {
+    let chunks_size = i64::try_from(info.chunks_size)
+        .ok()
+        .filter(|&c| c > 0)
+        .ok_or_else(|| {
+            layout(
+                info_path,
+                "chunks_size",
+                format!(
+                    "{}: expected a positive number of episodes per chunk (LeRobot writes 1000)",
+                    info.chunks_size
+                ),
             )
-            .map_err(|m| layout(&info_path, "data_path", m))?;
-            files.push(root.join(rel));
-            declared.insert(e.episode_index, e.length);
+        })?;
+    let ep_path = root.join("meta/episodes.jsonl");
+    let text = read_text(&ep_path, budget)?;
+    let template = info
+        .data_path
+        .as_deref()
+        .unwrap_or("data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet");
+    let mut files = Vec::new();
+    let mut declared = BTreeMap::new();
+    for (i, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let at = format!("line {}", i + 1);
+        let e: EpisodeLine =
+            serde_json::from_str(line).map_err(|er| layout(&ep_path, &at, er.to_string()))?;
+        if e.episode_index < 0 {
+            return Err(layout(
+                &ep_path,
+                &at,
+                format!("episode_index {} is negative", e.episode_index),
+            ));
         }
-        (files, declared)
-    };
-    if files.is_empty() {
-        return Err(layout(root, "data", "no parquet data files found"));
+        let chunk = e.episode_index / chunks_size;
+        let rel = format_template(
+            template,
+            &[("episode_chunk", chunk), ("episode_index", e.episode_index)],
+        )
+        .map_err(|m| layout(info_path, "data_path", m))?;
+        files.push(inside(root, &rel, "data_path")?);
+        declared.insert(e.episode_index, e.length);
     }
+    Ok((files, declared))
+}
 
-    let mut episode_index = Vec::new();
-    for f in &files {
-        read_file(f, &mut columns, &mut episode_index)?;
-    }
-
-    // Episode boundaries: runs of equal episode_index.
-    let mut episode_ends = Vec::new();
+/// Episode ends from runs of equal `episode_index`, checked against the `declared` lengths.
+fn episode_ends(
+    root: &Path,
+    episode_index: &[i64],
+    declared: &BTreeMap<i64, i64>,
+) -> Result<Vec<usize>, DataError> {
+    let bad = |m: String| layout(root, "episode_index", m);
+    let mut ends = Vec::new();
     let mut seen = std::collections::BTreeSet::new();
     let mut order = Vec::new();
     for (t, &e) in episode_index.iter().enumerate() {
-        let new_run = t == 0 || episode_index[t - 1] != e;
-        if new_run {
+        if t == 0 || episode_index[t - 1] != e {
             if t > 0 {
-                episode_ends.push(t);
+                ends.push(t);
             }
             if !seen.insert(e) {
-                return Err(layout(
-                    root,
-                    "episode_index",
-                    format!("rows of episode {e} are not contiguous (row {t} returns to it)"),
-                ));
+                return Err(bad(format!(
+                    "rows of episode {e} are not contiguous (row {t} returns to it)"
+                )));
             }
             order.push(e);
         }
     }
     if !episode_index.is_empty() {
-        episode_ends.push(episode_index.len());
+        ends.push(episode_index.len());
     }
     for (i, &e) in order.iter().enumerate() {
-        let start = if i == 0 { 0 } else { episode_ends[i - 1] };
-        let len = (episode_ends[i] - start) as i64;
+        let start = if i == 0 { 0 } else { ends[i - 1] };
+        let len = (ends[i] - start) as i64;
         match declared.get(&e) {
             Some(&d) if d == len => {}
             Some(&d) => {
-                return Err(layout(
-                    root,
-                    "episode_index",
-                    format!("episode {e} has {len} rows in the data files, the episode metadata says length {d}"),
-                ))
+                return Err(bad(format!(
+                "episode {e} has {len} rows in the data files, the episode metadata says length {d}"
+            )))
             }
             None => {
-                return Err(layout(
-                    root,
-                    "episode_index",
-                    format!("episode {e} is in the data files but not in the episode metadata"),
-                ))
+                return Err(bad(format!(
+                    "episode {e} is in the data files but not in the episode metadata"
+                )))
             }
         }
     }
@@ -572,15 +708,41 @@ pub fn read_lerobot(root: &Path, keys: &LerobotKeys) -> Result<EpisodeBuffer, Da
             .filter(|k| !seen.contains(k))
             .map(|k| k.to_string())
             .collect();
-        return Err(layout(
-            root,
-            "episode_index",
-            format!(
-                "episodes {} are in the episode metadata but have no rows",
-                missing.join(", ")
-            ),
-        ));
+        return Err(bad(format!(
+            "episodes {} are in the episode metadata but have no rows",
+            missing.join(", ")
+        )));
     }
+    Ok(ends)
+}
+
+/// Reads a LeRobot dataset (v2.0, v2.1 or v3.0) into an [`EpisodeBuffer`].
+///
+/// What its files declare (metadata sizes, feature rows, parquet column chunks
+/// and rows kept) may not pass `max_bytes`; paths from the metadata must stay
+/// inside `root`.
+pub fn read_lerobot(
+    root: &Path,
+    keys: &LerobotKeys,
+    max_bytes: u64,
+) -> Result<EpisodeBuffer, DataError> {
+    let budget = Budget::new(max_bytes);
+    let (info_path, info, v3) = read_info(root, &budget)?;
+    let mut columns = feature_columns(&info_path, &info, keys, &budget)?;
+    let (files, declared) = if v3 {
+        let files = sorted_parquet_files(root, &root.join("data"))?;
+        (files, v3_lengths(root, &budget)?)
+    } else {
+        v2_files(root, &info_path, &info, &budget)?
+    };
+    if files.is_empty() {
+        return Err(layout(root, "data", "no parquet data files found"));
+    }
+    let mut episode_index = Vec::new();
+    for f in &files {
+        read_file(f, &mut columns, &mut episode_index, &budget)?;
+    }
+    let episode_ends = episode_ends(root, &episode_index, &declared)?;
 
     let n = episode_index.len();
     let action_col = columns.pop().expect("action column pushed last");

@@ -24,10 +24,13 @@ use rc_zip as _;
 
 use std::path::PathBuf;
 
+mod guard;
 mod keys;
 pub mod lerobot;
 pub mod zarr;
+mod zarr_check;
 
+pub use guard::DEFAULT_MAX_BYTES;
 pub use keys::KeySpec;
 pub use lerobot::{read_lerobot, LerobotDataset, LerobotKeys, LerobotParams};
 pub use zarr::{
@@ -76,6 +79,20 @@ pub enum DataError {
         key: String,
         /// What disagrees with what.
         message: String,
+    },
+    /// A file declares more bytes than the memory cap (`[dataset] max_bytes`) allows.
+    #[error("{path}: {what} {}", guard::over_cap_message(*.declared, *.total, *.cap))]
+    OverCap {
+        /// The file (or store) declaring the size.
+        path: PathBuf,
+        /// The array, chunk, entry or column declaring it.
+        what: String,
+        /// Bytes it declares.
+        declared: u64,
+        /// Bytes of the dataset with it.
+        total: u64,
+        /// The cap, `max_bytes`.
+        cap: u64,
     },
     /// The zarr library failed (corrupt or truncated chunk, bad metadata).
     #[error("{path}: zarr array `{key}`: {message}")]

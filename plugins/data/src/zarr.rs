@@ -28,7 +28,9 @@ use zarrs::storage::{
     ReadableListableStorage, ReadableListableStorageTraits, StoreKey, StorePrefix,
 };
 
-use crate::{io_err, DataError, KeySpec};
+use crate::guard::{check_max_bytes, default_max_bytes, product, to_usize, Budget};
+use crate::zarr_check::{check_array, check_zip};
+use crate::{io_err, DataError, KeySpec, DEFAULT_MAX_BYTES};
 
 /// Which arrays make up a step.
 #[derive(Debug, Clone, PartialEq)]
@@ -70,6 +72,9 @@ pub struct ZarrParams {
     /// Check the loaded widths against `policy.state_dim` / `policy.action_dim` (default true).
     #[serde(default = "yes")]
     pub check_dims: bool,
+    /// Memory cap in bytes on what the arrays read may declare in total (default 8 GiB).
+    #[serde(default = "default_max_bytes")]
+    pub max_bytes: u64,
 }
 
 fn default_obs() -> Vec<KeySpec> {
@@ -99,6 +104,7 @@ pub struct ZarrDataset {
     keys: ZarrKeys,
     /// `(state_dim, action_dim)` the policy expects, when checked.
     expect: Option<(usize, usize)>,
+    max_bytes: u64,
 }
 
 impl ZarrDataset {
@@ -108,7 +114,14 @@ impl ZarrDataset {
             path: path.into(),
             keys,
             expect,
+            max_bytes: DEFAULT_MAX_BYTES,
         }
+    }
+
+    /// The same dataset with memory cap `max_bytes` (default [`DEFAULT_MAX_BYTES`]).
+    pub fn with_max_bytes(mut self, max_bytes: u64) -> Self {
+        self.max_bytes = max_bytes;
+        self
     }
 }
 
@@ -129,7 +142,7 @@ impl Dataset for ZarrDataset {
     }
 
     fn load(&self) -> vadf_api::Result<EpisodeBuffer> {
-        let b = read_replay_zarr(&self.path, &self.keys)?;
+        let b = read_replay_zarr(&self.path, &self.keys, self.max_bytes)?;
         check_dims(&self.path, &b, self.expect)?;
         Ok(b)
     }
@@ -162,11 +175,9 @@ fn build(ctx: &BuildContext, table: &toml::Table) -> vadf_api::Result<Box<dyn Da
     let expect = p
         .check_dims
         .then_some((ctx.policy.state_dim, ctx.policy.action_dim));
-    Ok(Box::new(ZarrDataset::new(
-        ctx.resolve_path(&p.path),
-        p.keys(),
-        expect,
-    )))
+    Ok(Box::new(
+        ZarrDataset::new(ctx.resolve_path(&p.path), p.keys(), expect).with_max_bytes(p.max_bytes),
+    ))
 }
 
 fn check_params(ctx: &BuildContext, p: &ZarrParams) -> vadf_api::Result<()> {
@@ -175,6 +186,9 @@ fn check_params(ctx: &BuildContext, p: &ZarrParams) -> vadf_api::Result<()> {
             "obs_keys",
             "empty; name at least one array under data/, e.g. [\"state\"]",
         ));
+    }
+    if let Some(m) = check_max_bytes(p.max_bytes) {
+        return Err(ctx.config_error("max_bytes", m));
     }
     Ok(())
 }
@@ -197,7 +211,7 @@ vadf_api::inventory::submit! {
 
 type Store = dyn ReadableListableStorageTraits;
 
-fn open_store(path: &Path) -> Result<ReadableListableStorage, DataError> {
+fn open_store(path: &Path, budget: &Budget) -> Result<ReadableListableStorage, DataError> {
     let open_err = |message: String| DataError::Open {
         path: path.to_path_buf(),
         message,
@@ -219,6 +233,7 @@ fn open_store(path: &Path) -> Result<ReadableListableStorage, DataError> {
         .file_name()
         .and_then(|n| n.to_str())
         .ok_or_else(|| open_err("file name is not UTF-8".into()))?;
+    check_zip(path, budget)?;
     let fs = Arc::new(FilesystemStore::new(parent).map_err(|e| open_err(e.to_string()))?);
     let key = StoreKey::new(name).map_err(|e| open_err(e.to_string()))?;
     let zip = zarrs_zip::ZipStorageAdapter::new(fs, key).map_err(|e| {
@@ -253,6 +268,7 @@ fn children(store: &Store, group: &str) -> Vec<String> {
 struct Source<'a> {
     path: &'a Path,
     store: ReadableListableStorage,
+    budget: Budget,
 }
 
 impl Source<'_> {
@@ -284,6 +300,11 @@ impl Source<'_> {
             });
         }
         Array::open(self.store.clone(), &format!("/{key}")).map_err(|e| self.zerr(&key, e))
+    }
+
+    /// Checks array `key` of element type `num` before reading it ([`check_array`]).
+    fn check(&self, key: &str, a: &Array<Store>, num: Num) -> Result<(), DataError> {
+        check_array(&*self.store, self.path, key, a, num.size(), &self.budget)
     }
 }
 
@@ -332,6 +353,16 @@ impl Num {
 
     fn is_int(self) -> bool {
         !matches!(self, Num::F32 | Num::F64)
+    }
+
+    /// Bytes per element.
+    fn size(self) -> u64 {
+        match self {
+            Num::I8 | Num::U8 => 1,
+            Num::I16 | Num::U16 => 2,
+            Num::F32 | Num::I32 | Num::U32 => 4,
+            Num::F64 | Num::I64 | Num::U64 => 8,
+        }
     }
 }
 
@@ -405,7 +436,7 @@ fn read_rows(src: &Source, spec: &KeySpec, n_steps: usize) -> Result<(usize, Vec
         expected: "a numeric type (float32/64, int or uint of 8..64 bits)".into(),
     })?;
     let shape = a.shape().to_vec();
-    if shape.is_empty() || shape[0] as usize != n_steps {
+    if shape.first() != Some(&(n_steps as u64)) {
         return Err(DataError::Inconsistent {
             path: src.path.to_path_buf(),
             key,
@@ -414,7 +445,8 @@ fn read_rows(src: &Source, spec: &KeySpec, n_steps: usize) -> Result<(usize, Vec
             ),
         });
     }
-    let width: usize = shape[1..].iter().product::<u64>() as usize;
+    src.check(&key, &a, num)?;
+    let width = to_usize(src.path, &key, product(src.path, &key, &shape[1..], 1)?)?;
     let cols = spec.range(width).map_err(|m| DataError::Inconsistent {
         path: src.path.to_path_buf(),
         key: key.clone(),
@@ -424,9 +456,9 @@ fn read_rows(src: &Source, spec: &KeySpec, n_steps: usize) -> Result<(usize, Vec
     let step = block_rows(&a);
     let mut r = 0u64;
     while r < n_steps as u64 {
-        let e = (r + step).min(n_steps as u64);
+        let e = r.saturating_add(step).min(n_steps as u64);
         let block = read_block(src, &key, &a, num, r..e)?;
-        for row in block.chunks_exact(width.max(1)) {
+        for row in block.chunks_exact(width) {
             out.extend_from_slice(&row[cols.clone()]);
         }
         r = e;
@@ -438,7 +470,7 @@ fn read_frames(src: &Source, name: &str, n_steps: usize) -> Result<Vec<RgbFrame>
     let a = src.open("data", name)?;
     let key = format!("data/{name}");
     let shape = a.shape().to_vec();
-    if shape.len() != 4 || shape[3] != 3 || shape[0] as usize != n_steps {
+    if shape.len() != 4 || shape[3] != 3 || shape[0] != n_steps as u64 {
         return Err(DataError::Inconsistent {
             path: src.path.to_path_buf(),
             key,
@@ -454,13 +486,21 @@ fn read_frames(src: &Source, name: &str, n_steps: usize) -> Result<Vec<RgbFrame>
             expected: "uint8, or float32/float64 in [0, 255] (DP's img)".into(),
         });
     };
-    let (h, w) = (shape[1] as u32, shape[2] as u32);
-    let per = (h * w * 3) as usize;
+    src.check(&key, &a, num)?;
+    let side = |v: u64| {
+        u32::try_from(v).map_err(|_| DataError::Inconsistent {
+            path: src.path.to_path_buf(),
+            key: key.clone(),
+            message: format!("shape {shape:?}: an image side of {v} pixels is beyond u32"),
+        })
+    };
+    let (h, w) = (side(shape[1])?, side(shape[2])?);
+    let per = to_usize(src.path, &key, product(src.path, &key, &shape[1..], 1)?)?;
     let mut frames = Vec::with_capacity(n_steps);
     let step = block_rows(&a);
     let mut r = 0u64;
     while r < n_steps as u64 {
-        let e = (r + step).min(n_steps as u64);
+        let e = r.saturating_add(step).min(n_steps as u64);
         let sub = subset(r..e, &shape[1..]);
         let bytes: Vec<u8> = if num == Num::U8 {
             a.retrieve_array_subset::<Vec<u8>>(&sub)
@@ -483,7 +523,7 @@ fn read_episode_ends(src: &Source) -> Result<Vec<usize>, DataError> {
     let key = "meta/episode_ends";
     let a = src.open("meta", "episode_ends")?;
     let num = Num::of(&a).filter(|n| n.is_int());
-    let Some(_) = num else {
+    let Some(num) = num else {
         return Err(DataError::Dtype {
             path: src.path.to_path_buf(),
             key: key.into(),
@@ -498,16 +538,20 @@ fn read_episode_ends(src: &Source) -> Result<Vec<usize>, DataError> {
             message: format!("shape {:?}: expected one axis [n_episodes]", a.shape()),
         });
     }
+    src.check(key, &a, num)?;
     let sub = subset(0..a.shape()[0], &[]);
-    let ends: Vec<i64> = match Num::of(&a) {
-        Some(Num::I64) => a.retrieve_array_subset::<Vec<i64>>(&sub),
-        Some(Num::I32) => a
+    let ends: Vec<i64> = match num {
+        Num::I64 => a.retrieve_array_subset::<Vec<i64>>(&sub),
+        Num::I32 => a
             .retrieve_array_subset::<Vec<i32>>(&sub)
             .map(|v| v.into_iter().map(i64::from).collect()),
-        Some(Num::U64) => a
-            .retrieve_array_subset::<Vec<u64>>(&sub)
-            .map(|v| v.into_iter().map(|x| x as i64).collect()),
-        Some(Num::U32) => a
+        // beyond i64::MAX: -1, refused below as not increasing
+        Num::U64 => a.retrieve_array_subset::<Vec<u64>>(&sub).map(|v| {
+            v.into_iter()
+                .map(|x| i64::try_from(x).unwrap_or(-1))
+                .collect()
+        }),
+        Num::U32 => a
             .retrieve_array_subset::<Vec<u32>>(&sub)
             .map(|v| v.into_iter().map(i64::from).collect()),
         _ => {
@@ -533,7 +577,9 @@ fn read_episode_ends(src: &Source) -> Result<Vec<usize>, DataError> {
         }
         prev = e;
     }
-    Ok(ends.into_iter().map(|e| e as usize).collect())
+    ends.into_iter()
+        .map(|e| to_usize(src.path, key, e.unsigned_abs()))
+        .collect()
 }
 
 /// Reads a DP replay buffer (directory or `.zip`) into an [`EpisodeBuffer`].
@@ -541,10 +587,19 @@ fn read_episode_ends(src: &Source) -> Result<Vec<usize>, DataError> {
 /// Every array must have `episode_ends.last()` steps on its first axis; the
 /// state row of a step is the concatenation of `keys.obs` (each flattened per
 /// step and sliced).
-pub fn read_replay_zarr(path: &Path, keys: &ZarrKeys) -> Result<EpisodeBuffer, DataError> {
+///
+/// What the arrays read declare (shape × element size, summed) may not pass
+/// `max_bytes`; every array is checked against its stored chunks first.
+pub fn read_replay_zarr(
+    path: &Path,
+    keys: &ZarrKeys,
+    max_bytes: u64,
+) -> Result<EpisodeBuffer, DataError> {
+    let budget = Budget::new(max_bytes);
     let src = Source {
         path,
-        store: open_store(path)?,
+        store: open_store(path, &budget)?,
+        budget,
     };
     let episode_ends = read_episode_ends(&src)?;
     let n = episode_ends.last().copied().unwrap_or(0);

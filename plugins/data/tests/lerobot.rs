@@ -5,7 +5,7 @@ use std::path::Path;
 
 use common::{chain, copy_dir, expected, fixtures, rows};
 use vadf_api::EpisodeBuffer;
-use vadf_data::{read_lerobot, DataError, KeySpec, LerobotKeys};
+use vadf_data::{read_lerobot, DataError, KeySpec, LerobotKeys, DEFAULT_MAX_BYTES};
 
 fn keys() -> LerobotKeys {
     LerobotKeys {
@@ -46,23 +46,28 @@ fn check(b: &EpisodeBuffer) {
 
 #[test]
 fn reads_v21() {
-    check(&read_lerobot(&fixtures().join("lerobot_v21"), &keys()).unwrap());
+    check(&read_lerobot(&fixtures().join("lerobot_v21"), &keys(), DEFAULT_MAX_BYTES).unwrap());
 }
 
 #[test]
 fn reads_v30_many_episodes_per_file() {
-    check(&read_lerobot(&fixtures().join("lerobot_v30"), &keys()).unwrap());
+    check(&read_lerobot(&fixtures().join("lerobot_v30"), &keys(), DEFAULT_MAX_BYTES).unwrap());
 }
 
 #[test]
 fn slices_and_defaults() {
-    let b = read_lerobot(&fixtures().join("lerobot_v30"), &LerobotKeys::default()).unwrap();
+    let b = read_lerobot(
+        &fixtures().join("lerobot_v30"),
+        &LerobotKeys::default(),
+        DEFAULT_MAX_BYTES,
+    )
+    .unwrap();
     assert_eq!(b.state_dim, 2);
     let k = LerobotKeys {
         state: vec![KeySpec::parse("observation.environment_state[1:3]").unwrap()],
         action: KeySpec::parse("action[-1]").unwrap(),
     };
-    let b = read_lerobot(&fixtures().join("lerobot_v21"), &k).unwrap();
+    let b = read_lerobot(&fixtures().join("lerobot_v21"), &k, DEFAULT_MAX_BYTES).unwrap();
     let env = rows(&expected()["lerobot"]["observation.environment_state"]);
     let act = rows(&expected()["lerobot"]["action"]);
     assert_eq!((b.state_dim, b.action_dim), (2, 1));
@@ -71,7 +76,7 @@ fn slices_and_defaults() {
 }
 
 fn err(root: &Path, k: &LerobotKeys) -> (DataError, String) {
-    let e = read_lerobot(root, k).unwrap_err();
+    let e = read_lerobot(root, k, DEFAULT_MAX_BYTES).unwrap_err();
     let s = chain(&e);
     (e, s)
 }

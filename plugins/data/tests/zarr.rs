@@ -10,6 +10,7 @@ use vadf_api::testing::fixtures;
 use vadf_api::{Dataset, EpisodeBuffer, RgbFrame};
 use vadf_data::{
     read_replay_zarr, write_replay_zarr, DataError, KeySpec, ReplayKeys, ZarrDataset, ZarrKeys,
+    DEFAULT_MAX_BYTES,
 };
 
 fn pusht_keys() -> ZarrKeys {
@@ -61,20 +62,30 @@ fn check_against_expected(b: &EpisodeBuffer) {
 
 #[test]
 fn reads_dp_replay_buffer_directory() {
-    let b = read_replay_zarr(&fixtures().join("replay.zarr"), &pusht_keys()).unwrap();
+    let b = read_replay_zarr(
+        &fixtures().join("replay.zarr"),
+        &pusht_keys(),
+        DEFAULT_MAX_BYTES,
+    )
+    .unwrap();
     check_against_expected(&b);
 }
 
 #[test]
 fn reads_dp_replay_buffer_zip() {
-    let b = read_replay_zarr(&fixtures().join("replay.zarr.zip"), &pusht_keys()).unwrap();
+    let b = read_replay_zarr(
+        &fixtures().join("replay.zarr.zip"),
+        &pusht_keys(),
+        DEFAULT_MAX_BYTES,
+    )
+    .unwrap();
     check_against_expected(&b);
 }
 
 #[test]
 fn default_keys_and_column_table() {
     let p = fixtures().join("replay.zarr");
-    let b = read_replay_zarr(&p, &ZarrKeys::default()).unwrap();
+    let b = read_replay_zarr(&p, &ZarrKeys::default(), DEFAULT_MAX_BYTES).unwrap();
     assert_eq!(b.state_dim, 5);
     assert!(b.frames.is_none());
     let st = rows(&expected()["zarr"]["state"]);
@@ -90,7 +101,7 @@ fn default_keys_and_column_table() {
         obs: t.k,
         ..ZarrKeys::default()
     };
-    let b = read_replay_zarr(&p, &keys).unwrap();
+    let b = read_replay_zarr(&p, &keys, DEFAULT_MAX_BYTES).unwrap();
     let kp = rows(&expected()["zarr"]["keypoint"]);
     assert_eq!(b.state_dim, 5);
     let mut want = st[3][2..5].to_vec();
@@ -155,7 +166,7 @@ image_key = "img""#,
 }
 
 fn err_of(path: &Path, keys: &ZarrKeys) -> String {
-    let e = read_replay_zarr(path, keys).unwrap_err();
+    let e = read_replay_zarr(path, keys, DEFAULT_MAX_BYTES).unwrap_err();
     chain(&e)
 }
 
@@ -201,7 +212,7 @@ fn truncated_chunk_is_an_error() {
     let msg = err_of(&p, &pusht_keys());
     assert!(msg.contains("data/state"), "{msg}");
     assert!(matches!(
-        read_replay_zarr(&p, &pusht_keys()).unwrap_err(),
+        read_replay_zarr(&p, &pusht_keys(), DEFAULT_MAX_BYTES).unwrap_err(),
         DataError::Zarr { .. }
     ));
 }
@@ -301,7 +312,10 @@ fn writer_round_trips_and_replaces_atomically() {
     // Replacing an existing store leaves only the new one, no temp dirs.
     let b2 = demo_buffer(false);
     write_replay_zarr(&b2, &p, &ReplayKeys::default()).unwrap();
-    assert_eq!(read_replay_zarr(&p, &ZarrKeys::default()).unwrap(), b2);
+    assert_eq!(
+        read_replay_zarr(&p, &ZarrKeys::default(), DEFAULT_MAX_BYTES).unwrap(),
+        b2
+    );
     assert!(!p.join("data/img").exists());
     let names: Vec<String> = std::fs::read_dir(tmp.path())
         .unwrap()
@@ -405,6 +419,6 @@ with zipfile.ZipFile(dst, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         .status()
         .expect("python3 on PATH");
     assert!(st.success());
-    let b = read_replay_zarr(&z, &pusht_keys()).unwrap();
+    let b = read_replay_zarr(&z, &pusht_keys(), DEFAULT_MAX_BYTES).unwrap();
     check_against_expected(&b);
 }
