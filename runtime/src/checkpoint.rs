@@ -460,4 +460,35 @@ mod tests {
             "{e}"
         );
     }
+
+    /// Forged safetensors headers are errors (safetensors validates the header
+    /// length, ≤ 100 MB and inside the file, and that the tensors end at EOF);
+    /// nothing is allocated from what the header declares.
+    #[test]
+    fn forged_safetensors_headers_are_errors() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("forged.safetensors");
+        let with_header = |len: u64, json: &str| {
+            let mut b = len.to_le_bytes().to_vec();
+            b.extend_from_slice(json.as_bytes());
+            b.extend_from_slice(&[0u8; 16]);
+            b
+        };
+        let huge_tensor =
+            r#"{"w":{"dtype":"F32","shape":[1099511627776],"data_offsets":[0,4398046511104]}}"#;
+        let past_eof = r#"{"w":{"dtype":"F32","shape":[8],"data_offsets":[0,32]}}"#;
+        for bytes in [
+            with_header(u64::MAX, "{}"),
+            with_header(1 << 40, "{}"),
+            with_header(huge_tensor.len() as u64, huge_tensor),
+            with_header(past_eof.len() as u64, past_eof),
+        ] {
+            fs::write(&p, &bytes).unwrap();
+            let e = read_tensors(&p).unwrap_err().to_string();
+            assert!(
+                e.contains("forged.safetensors") && e.contains("corrupt"),
+                "{e}"
+            );
+        }
+    }
 }
