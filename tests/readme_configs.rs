@@ -62,6 +62,51 @@ fn toml_blocks(text: &str) -> Vec<(usize, String)> {
     blocks
 }
 
+/// A Cargo manifest snippet (a plugin crate's `[dev-dependencies]`...), not a config.
+fn is_cargo_manifest(t: &toml::Table) -> bool {
+    ["package", "dependencies", "dev-dependencies", "features", "workspace"]
+        .iter()
+        .any(|k| t.contains_key(*k))
+}
+
+/// Plugins linked only with a cargo feature this test binary may lack.
+fn is_feature_gated(readme: &Path) -> bool {
+    readme.starts_with("vlm-providers/qwen-local") && !cfg!(feature = "qwen-local")
+}
+
+/// Validates `config` written into a scratch folder. The files a snippet
+/// names (`path = "models/eps_net.pt"`) are the reader's own: each one
+/// validation reports missing is created empty there and validation runs
+/// again, so every other check still applies.
+fn validate_in_scratch(config: &toml::Table) -> Result<(), String> {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("readme.toml");
+    let text = toml::to_string(config).unwrap();
+    for _ in 0..8 {
+        let result = Composition::from_str(&file, &text)
+            .map_err(vadf_api::VadfError::from)
+            .and_then(|c| c.validate().map_err(Into::into));
+        let Err(e) = result else { return Ok(()) };
+        let msg = vadf::error_chain(&e);
+        match missing_file(&msg, dir.path()) {
+            Some(p) => {
+                std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+                std::fs::write(&p, b"").unwrap();
+            }
+            None => return Err(msg),
+        }
+    }
+    Err("more than 8 missing files".into())
+}
+
+/// The file inside `dir` that `msg` says does not exist.
+fn missing_file(msg: &str, dir: &Path) -> Option<PathBuf> {
+    let start = msg.find(dir.to_str()?)?;
+    let end = start + msg[start..].find(" does not exist")?;
+    let p = PathBuf::from(&msg[start..end]);
+    (!p.exists()).then_some(p)
+}
+
 #[test]
 fn every_toml_block_in_every_readme_is_a_valid_config() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -72,21 +117,24 @@ fn every_toml_block_in_every_readme_is_a_valid_config() {
     let (mut checked, mut failures) = (0, Vec::new());
     for file in &files {
         let text = std::fs::read_to_string(file).unwrap();
+        let rel = file.strip_prefix(root).unwrap();
         for (line, block) in toml_blocks(&text) {
-            let at = format!("{}:{line}", file.strip_prefix(root).unwrap().display());
-            let fragment: toml::Table = match toml::from_str(&block) {
+            let at = format!("{}:{line}", rel.display());
+            let mut fragment: toml::Table = match toml::from_str(&block) {
                 Ok(t) => t,
                 Err(e) => {
                     failures.push(format!("{at}: not TOML: {e}"));
                     continue;
                 }
             };
-            let merged = toml::to_string(&inherit(&base, &fragment)).unwrap();
-            let result = Composition::from_str(&file.with_file_name("readme.toml"), &merged)
-                .map_err(vadf_api::VadfError::from)
-                .and_then(|c| c.validate().map_err(Into::into));
-            if let Err(e) = result {
-                failures.push(format!("{at}: {}", vadf::error_chain(&e)));
+            if is_cargo_manifest(&fragment) || is_feature_gated(rel) {
+                continue;
+            }
+            // `[plugins] load` names a library on the reader's machine;
+            // tests/dynamic_plugin.rs loads real ones.
+            fragment.remove("plugins");
+            if let Err(e) = validate_in_scratch(&inherit(&base, &fragment)) {
+                failures.push(format!("{at}: {e}"));
             }
             checked += 1;
         }

@@ -230,6 +230,7 @@ fn training_lowers_the_validation_loss_and_writes_metrics() {
             }
         }
     }
+    vadf::report::plots::write_plots(tmp.path(), &s).unwrap();
     for f in [
         "loss.svg",
         "pi_heatmap.svg",
