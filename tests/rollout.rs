@@ -25,6 +25,7 @@ impl LineRobot {
                 action_high: vec![1.0],
                 max_steps,
                 frame_size: None,
+                physical: false,
             },
             pos: 0.0,
             actions: vec![],
@@ -88,7 +89,10 @@ impl ChunkPolicy for IndexPolicy {
         assert_eq!(history.len(), 2);
         self.calls += 1;
         if Some(self.calls) == self.fail_at {
-            return Err(vadf_runtime::RuntimeError::invalid("policy", "scripted failure"));
+            return Err(vadf_runtime::RuntimeError::invalid(
+                "policy",
+                "scripted failure",
+            ));
         }
         Ok(ActionChunk {
             actions: (0..self.horizon).map(|i| vec![i as f32]).collect(),

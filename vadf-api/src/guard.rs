@@ -16,10 +16,9 @@ use crate::error::panic_message;
 use crate::rng::Rng;
 use crate::{
     BudgetRanges, ChunkPlan, ComponentState, Dataset, DemoTrace, Denoiser, EpisodeBuffer,
-    EpisodeSampler, NoiseScheduler, ObsBatch, Observation, PredictionType, Result,
-    RobotIo, RobotSpec, Scheduler, StageBelief, StageBudget, StageOracle, StageQuery,
-    StageTemplate, StepOutcome, TaskContext, TimestepSampler, TrainProgress, VadfError, Vlm,
-    VlmReply, VlmRequest,
+    EpisodeSampler, NoiseScheduler, ObsBatch, Observation, PredictionType, Result, RobotIo,
+    RobotSpec, Scheduler, StageBelief, StageBudget, StageOracle, StageQuery, StageTemplate,
+    StepOutcome, TaskContext, TimestepSampler, TrainProgress, VadfError, Vlm, VlmReply, VlmRequest,
 };
 
 /// Runs `f`, turning a panic into [`VadfError::Panicked`] named `plugin`.
@@ -336,6 +335,7 @@ mod tests {
             action_high: vec![1.0; 2],
             max_steps: 10,
             frame_size: None,
+            physical: false,
         };
         let mut robot = Guarded::<dyn RobotIo>::new(
             "robot `panicky` (test)".into(),

@@ -173,6 +173,10 @@ pub struct RobotSpec {
     pub max_steps: usize,
     /// `[height, width]` of frames, when the robot renders or has a camera.
     pub frame_size: Option<[u32; 2]>,
+    /// True for hardware that one controller at a time may move (a real arm,
+    /// or a stand-in for one): it is never built twice, e.g. for parallel
+    /// evaluation workers. False for simulators.
+    pub physical: bool,
 }
 
 /// The result of one `RobotIo::act`.

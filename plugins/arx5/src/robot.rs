@@ -81,6 +81,9 @@ impl Arx5Robot {
             action_high: action_high.iter().map(|&x| x as f32).collect(),
             max_steps: params.max_steps,
             frame_size: camera.as_ref().map(|c| c.size()),
+            // The sim backend stands in for the real arm (same sidecar, same
+            // lock on `can_interface`): treated as hardware either way.
+            physical: true,
         };
         tracing::info!(
             "arx5: {} backend, model {}, {}, sidecar {} at {addr}",

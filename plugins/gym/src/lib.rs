@@ -492,6 +492,7 @@ impl GymRobot {
             action_high: lim(&m.action_high, f32::INFINITY),
             max_steps: p.max_steps.or(m.max_episode_steps).unwrap_or(1000),
             frame_size: None,
+            physical: false,
         };
         let mut robot = GymRobot {
             worker,

@@ -187,6 +187,7 @@ impl SimEnv {
             action_high: high,
             max_steps: cfg.max_steps(),
             frame_size: Some([cfg.image_size.height, cfg.image_size.width]),
+            physical: false,
         };
         let mut env = SimEnv {
             task: cfg.task.make(cfg.tolerance_scale),

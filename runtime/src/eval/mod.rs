@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
-use vadf_api::{rng::seeded, PluginKind};
+use vadf_api::{rng::seeded, PluginKind, RobotSpec};
 
 use crate::checkpoint::{self, Weights};
 use crate::config::Composition;
@@ -32,7 +32,8 @@ pub struct EvalOptions {
     /// and policy (results do not depend on it: every episode is seeded by its
     /// reset seed). With more than one, libtorch runs one thread per worker,
     /// so latencies stay single-thread figures. Only for robots that can be
-    /// built several times (simulators); a physical arm needs 1.
+    /// built several times (simulators): more than 1 with a physical robot
+    /// (`RobotSpec::physical`) is refused.
     pub workers: usize,
     /// The configurations compared; the first is the speedup baseline.
     /// Empty: one variant from the top-level `[noise]` and `[scheduler]`.
@@ -189,6 +190,23 @@ pub fn eval_options(comp: &Composition) -> Result<EvalOptions> {
     Ok(opts)
 }
 
+/// Refuses more than one worker for a physical robot: each worker builds its
+/// own robot, and hardware may be moved by one controller at a time.
+pub fn check_workers(file: &Path, spec: &RobotSpec, workers: usize) -> Result<()> {
+    if spec.physical && workers > 1 {
+        return Err(RuntimeError::Config {
+            file: file.to_path_buf(),
+            key: "eval.workers".into(),
+            message: format!(
+                "{workers} workers would each build their own robot, but `{}` is physical \
+                 hardware that one controller at a time may move; set `[eval] workers = 1`",
+                spec.name
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// What every evaluation worker shares.
 struct EvalRun<'a> {
     comp: &'a Composition,
@@ -310,14 +328,18 @@ pub fn evaluate(
     let ckpt_text = checkpoint::read_config(checkpoint)?;
     let ckpt_comp = Composition::from_str(&checkpoint.join(checkpoint::files::CONFIG), &ckpt_text)?;
     let workers = opts.workers.min(opts.episodes);
-    let mut robots = (0..workers)
-        .map(|_| {
-            comp.registry.build_robot(
-                &comp.context("robot")?,
-                comp.require("robot", "evaluation")?,
-            )
-        })
-        .collect::<vadf_api::Result<Vec<_>>>()?;
+    let build = || -> Result<Box<dyn vadf_api::RobotIo>> {
+        Ok(comp.registry.build_robot(
+            &comp.context("robot")?,
+            comp.require("robot", "evaluation")?,
+        )?)
+    };
+    // One robot first: a physical one must not be built a second time.
+    let mut robots = vec![build()?];
+    check_workers(&comp.file, robots[0].spec(), opts.workers)?;
+    for _ in 1..workers {
+        robots.push(build()?);
+    }
     let _threads = ThreadCount((workers > 1).then(|| {
         let before = tch::get_num_threads();
         tch::set_num_threads(1);
@@ -353,7 +375,38 @@ pub fn evaluate(
 
 #[cfg(test)]
 mod tests {
-    use super::inherit;
+    use super::{check_workers, inherit};
+    use std::path::Path;
+    use vadf_api::RobotSpec;
+
+    fn spec(physical: bool) -> RobotSpec {
+        RobotSpec {
+            name: "arm".into(),
+            state_dim: 1,
+            action_dim: 1,
+            control_hz: 10.0,
+            action_low: vec![-1.0],
+            action_high: vec![1.0],
+            max_steps: 5,
+            frame_size: None,
+            physical,
+        }
+    }
+
+    #[test]
+    fn a_physical_robot_gets_one_worker() {
+        let f = Path::new("run.toml");
+        let e = check_workers(f, &spec(true), 2).unwrap_err().to_string();
+        assert!(
+            e.contains("run.toml")
+                && e.contains("eval.workers")
+                && e.contains("`arm` is physical")
+                && e.contains("set `[eval] workers = 1`"),
+            "{e}"
+        );
+        check_workers(f, &spec(true), 1).unwrap();
+        check_workers(f, &spec(false), 8).unwrap();
+    }
 
     fn table(s: &str) -> toml::Table {
         toml::from_str(s).unwrap()

@@ -11,8 +11,8 @@ use std::path::PathBuf;
 
 use vadf_api::abi::*;
 use vadf_api::{
-    async_trait, BuildContext, Constructor, Observation, PluginEntry, Registrar, Result,
-    RobotIo, RobotSpec, Scheduler, StepOutcome, Vlm, VlmReply, VlmRequest,
+    async_trait, BuildContext, Constructor, Observation, PluginEntry, Registrar, Result, RobotIo,
+    RobotSpec, Scheduler, StepOutcome, Vlm, VlmReply, VlmRequest,
 };
 
 const fn or(over: Option<&'static str>, default: &'static str) -> &'static str {
@@ -78,6 +78,7 @@ fn add(r: &mut Registrar) {
                     action_high: vec![1.0; 2],
                     max_steps: 10,
                     frame_size: None,
+                    physical: false,
                 },
                 stop_file: stop_file(ctx, t)?,
             }))

@@ -41,6 +41,7 @@ fn point(flaw: Option<Flaw>) -> Point {
             action_high: vec![1.0],
             max_steps: 20,
             frame_size: Some([4, 6]),
+            physical: false,
         },
         x: [0.0; 2],
         started: false,
