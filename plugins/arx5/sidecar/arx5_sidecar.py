@@ -3,8 +3,11 @@
 
 Protocol (version PROTOCOL_VERSION): one JSON object per line in each
 direction, request then reply. The first request on a connection must be
-`hello` with the client's protocol version and a role (`control`: the one
-connection that may command the arm; `observer`: read-only, any number).
+`hello` with the client's protocol version, the session token and a role
+(`control`: the one connection that may command the arm and `stop` the
+sidecar; `observer`: read-only, any number). The token is a per-start secret
+the sidecar reads from the first line of its stdin at launch (never argv or
+env); a hello without it is refused and the connection closed.
 Replies are `{"ok": true, ...}` or `{"ok": false, "error": {"code", "message"}}`.
 
 Ops: hello, get_state, heartbeat, joint_cmd, eef_cmd, gripper, reset_to_home,
@@ -20,24 +23,39 @@ Backends:
 Both backends take Cartesian commands through Arx5Solver inverse kinematics
 here, so joint and Cartesian commands pass the same joint-level safety checks.
 
+Exclusive: the sidecar holds an exclusive lock (flock) on
+<--lock-dir>/vadf-arx5-<can>.lock for its whole life (the kernel drops it when
+the process dies, however it dies), so two sidecars never command one arm: the
+second exits naming the holder's pid. The sim backend takes the same lock (it
+stands for the arm on that interface). It serves loopback only, unless
+--allow-remote.
+
 Safety, independent of the client: non-finite values are refused; targets are
 clipped to the joint position and gripper limits and capped per command
 (--max-joint-step, --max-gripper-step, --max-eef-step-m/-rad); the SDK (or the
 simulation) additionally limits joint and gripper velocity. A watchdog puts
 the arm into damping when the controlling client is silent for --watchdog-ms
 (at most 200 ms); damping also follows the control connection closing,
-SIGINT/SIGTERM, stdin closing (--exit-on-stdin-eof) and `stop`. An SDK
-emergency (repeated over-current, bad readings) is reported as mode
-`emergency`; commands are then refused until the sidecar is restarted.
+SIGINT/SIGTERM, stdin closing (--exit-on-stdin-eof) and `stop`. The watchdog
+cannot die silently: an exception in it damps the arm and enters the emergency
+state, and `get_state` reports its heartbeat (`watchdog_age_ms`) so a client
+sees a stalled one. Homing runs under --reset-timeout-s, enforced by the
+watchdog too. An SDK emergency (repeated over-current, bad readings) is
+reported as mode `emergency`; commands are then refused until the sidecar is
+restarted.
 
 The sidecar prints exactly one line `VADF_ARX5_READY port=<port>` on stdout
 once it listens; everything else it prints is log output.
 """
 
 import argparse
+import fcntl
+import hmac
+import ipaddress
 import json
 import math
 import os
+import re
 import signal
 import socket
 import sys
@@ -46,14 +64,90 @@ import time
 
 import numpy as np
 
-PROTOCOL_VERSION = 1
-SIDECAR_VERSION = "0.1.0"
+PROTOCOL_VERSION = 2
+SIDECAR_VERSION = "0.2.0"
 MAX_WATCHDOG_MS = 200.0
 READY_PREFIX = "VADF_ARX5_READY"
+TOKEN_MIN_LEN = 32
+# Linux interface names: at most 15 characters (IFNAMSIZ), no `/`.
+IFACE_RE = re.compile(r"^[A-Za-z0-9_.-]{1,15}$")
+LOG_FILE = None
+
+
+def emit(stream, line):
+    """Writes one line; a closed pipe (the client died) is not an error here."""
+    try:
+        print(line, file=stream, flush=True)
+    except (OSError, ValueError):
+        pass
 
 
 def log(msg):
-    print(f"[arx5-sidecar] {msg}", file=sys.stderr, flush=True)
+    """Logs to stderr and, with --log-file, to that file with a wall-clock time."""
+    emit(sys.stderr, f"[arx5-sidecar] {msg}")
+    if LOG_FILE is not None:
+        emit(LOG_FILE, f"t={time.time():.6f} pid={os.getpid()} {msg}")
+
+
+class StartupError(Exception):
+    """A reason not to start, for the log and the exit status."""
+
+
+class InterfaceLock:
+    """An exclusive flock on <lock_dir>/vadf-arx5-<iface>.lock, held for the
+    process's life; the file holds the holder's pid."""
+
+    def __init__(self, lock_dir, iface):
+        if not IFACE_RE.match(iface):
+            raise StartupError(f"--can `{iface}`: not an interface name (letters, digits, `_.-`, at most 15)")
+        os.makedirs(lock_dir, exist_ok=True)
+        self.path = os.path.join(lock_dir, f"vadf-arx5-{iface}.lock")
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise StartupError(f"cannot open the interface lock {self.path}: {e}; use --lock-dir")
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = self._holder(fd)
+            os.close(fd)
+            raise StartupError(
+                f"CAN interface `{iface}` is already in use by another sidecar (pid {holder}, lock {self.path}): "
+                "two controllers must never command one arm; stop that one first"
+            )
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self.fd = fd
+
+    @staticmethod
+    def _holder(fd):
+        # The holder writes its pid right after locking: wait a moment for it.
+        for _ in range(20):
+            text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+            if text:
+                return text
+            time.sleep(0.01)
+        return "unknown"
+
+
+def read_token():
+    """The session token: the first line of stdin, written by the client at launch."""
+    line = sys.stdin.buffer.readline().strip().decode("ascii", "replace")
+    if len(line) < TOKEN_MIN_LEN:
+        raise StartupError(
+            f"expected the session token (at least {TOKEN_MIN_LEN} characters) on the first line of stdin, "
+            f"found {len(line)} characters; the Rust client writes it when it starts the sidecar"
+        )
+    return line
+
+
+def is_loopback(host):
+    """Whether every address `host` resolves to is a loopback address."""
+    try:
+        infos = socket.getaddrinfo(host, None)
+    except OSError:
+        return False
+    return bool(infos) and all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
 
 
 def sdk_version():
@@ -189,6 +283,7 @@ class SimBackend:
         self.gripper_target = self.gripper
         self.kp_on = False
         self.emergency = False
+        self.hang_homing = False  # sim_fault homing_hang: the next homing never returns
         # Homing runs outside the Arm lock; every state change goes through this one.
         self._lock = threading.RLock()
 
@@ -241,6 +336,9 @@ class SimBackend:
 
     def reset_to_home(self, gain_scale, timeout_s):
         """Drives to the home pose at the velocity limits and waits until there."""
+        if self.hang_homing:
+            log("sim: homing hangs (sim_fault homing_hang)")
+            threading.Event().wait()
         self.enable(gain_scale)
         self.set_target(self.kin.home_joint_pos, 0.0)
         deadline = time.monotonic() + timeout_s
@@ -379,6 +477,11 @@ class Arm:
         self.clip_count = 0
         self.controller = None  # id of the control connection
         self.stopping = threading.Event()
+        self.busy_deadline = math.inf  # homing must end by then (monotonic s)
+        self.homing = None  # the thread running the backend's homing
+        self.watchdog_beat = time.monotonic()  # end of the watchdog's last check
+        self.watchdog_fault = None  # sim_fault: "watchdog_raise" or "watchdog_hang"
+        self.interface_lock = None  # held for the process's life (set by start)
 
     # -- state ---------------------------------------------------------------
     def info(self):
@@ -388,6 +491,7 @@ class Arm:
             "sdk": "arx5-interface " + sdk_version(),
             "backend": self.backend.name,
             "robot_model": self.kin.robot_config.robot_model,
+            "can_interface": self.args.can,
             "joint_dof": self.kin.dof,
             "controller_dt": self.kin.dt,
             "watchdog_ms": self.args.watchdog_ms,
@@ -404,10 +508,18 @@ class Arm:
 
     def _check_emergency(self):
         if self.mode != "emergency" and self.backend.in_emergency():
-            self.mode = "emergency"
-            self.reason = "sdk emergency state (over-current or bad joint readings); restart the sidecar"
-            self.target = None
-            log("EMERGENCY: " + self.reason)
+            self._enter_emergency("sdk emergency state (over-current or bad joint readings); restart the sidecar")
+
+    def _enter_emergency(self, reason):
+        """Damping, then the sticky emergency state: commands refused until restart."""
+        try:
+            self.backend.set_damping()
+        except Exception as e:
+            log(f"set_to_damping failed: {e}")
+        self.mode = "emergency"
+        self.reason = reason
+        self.target = None
+        log("EMERGENCY: " + reason)
 
     def state(self):
         with self.lock:
@@ -425,6 +537,7 @@ class Arm:
                 "target": None if self.target is None else self.target.tolist(),
                 "gripper_target": self.gripper_target,
                 "last_cmd_age_ms": (time.monotonic() - self.last_cmd) * 1000.0,
+                "watchdog_age_ms": self.watchdog_age_ms(),
                 "watchdog_fired": self.watchdog_fired,
                 "last_watchdog_silence_ms": self.last_watchdog_silence_ms,
                 "clip_count": self.clip_count,
@@ -519,44 +632,69 @@ class Arm:
             self._check_emergency()
             if self.mode == "position":
                 self.last_cmd = time.monotonic()
-            return {"mode": self.mode}
+            return {"mode": self.mode, "watchdog_age_ms": self.watchdog_age_ms()}
+
+    def watchdog_age_ms(self):
+        """Time since the watchdog last finished a check, ms."""
+        return (time.monotonic() - self.watchdog_beat) * 1000.0
 
     def reset_to_home(self):
+        """Homes in a worker thread under --reset-timeout-s; damping on overrun."""
+        timeout = self.args.reset_timeout_s
         with self.lock:
             self._check_emergency()
             if self.mode == "emergency":
                 raise ProtocolError("emergency", f"cannot reset: {self.reason}")
+            if self.homing is not None and self.homing.is_alive():
+                raise ProtocolError(
+                    "busy", "the previous reset_to_home overran its deadline and still runs in the SDK; restart the sidecar"
+                )
             self.busy = True
+            self.busy_deadline = time.monotonic() + timeout
             self.damp_pending = None
-        try:
-            self.backend.reset_to_home(self.args.gain_scale, self.args.reset_timeout_s)
-        except ProtocolError as e:
-            with self.lock:
-                reason = self.damp_pending or f"reset failed: {e.message}"
-                self.busy = False
-                self._damp(reason)
-            raise
-        except Exception as e:
-            with self.lock:
-                self.busy = False
-                self._damp("reset failed")
-            raise ProtocolError("backend", f"reset_to_home failed: {e}")
+            outcome = {}
+            homing = threading.Thread(target=self._home, args=(timeout, outcome), daemon=True)
+            self.homing = homing
+            homing.start()
+        # The watchdog damps at the deadline; the reply waits a little longer.
+        homing.join(timeout + 1.0)
         with self.lock:
-            if self.damp_pending is not None:
-                # Damping was asked for (signal, watchdog client, observer)
-                # while the SDK was homing: honour it now.
-                reason, self.damp_pending = self.damp_pending, None
-                self.busy = False
-                self._damp(reason)
-                raise ProtocolError("damping", f"damping requested during reset_to_home ({reason})")
-            # The SDK's reset ends commanding home (gripper closed); keep that
-            # target rather than the measured pose of the last few mm of travel.
-            self.target = self.kin.home_joint_pos.copy()
-            self.gripper_target = 0.0
-            self.mode = "position"
-            self.reason = "reset_to_home"
-            self.last_cmd = time.monotonic()
             self.busy = False
+            self.busy_deadline = math.inf
+            return self._finish_homing(homing.is_alive(), outcome.get("error"), timeout)
+
+    def _home(self, timeout, outcome):
+        try:
+            self.backend.reset_to_home(self.args.gain_scale, timeout)
+        except BaseException as e:
+            outcome["error"] = e
+
+    def _finish_homing(self, hung, error, timeout):
+        """The reply to reset_to_home (under the lock): state, or an error after damping."""
+        if hung and self.damp_pending is None:
+            self.damp_pending = f"reset_to_home did not return within {timeout} s"
+        self._check_emergency()
+        if self.mode == "emergency":
+            raise ProtocolError("emergency", f"the arm entered the emergency state while homing: {self.reason}")
+        if self.damp_pending is not None:
+            # Damping was asked for (signal, watchdog, observer, deadline)
+            # while the SDK was homing: honour it now.
+            reason, self.damp_pending = self.damp_pending, None
+            self._damp(reason)
+            raise ProtocolError("damping", f"damping requested during reset_to_home ({reason})")
+        if isinstance(error, ProtocolError):
+            self._damp(f"reset failed: {error.message}")
+            raise error
+        if error is not None:
+            self._damp("reset failed")
+            raise ProtocolError("backend", f"reset_to_home failed: {error}")
+        # The SDK's reset ends commanding home (gripper closed); keep that
+        # target rather than the measured pose of the last few mm of travel.
+        self.target = self.kin.home_joint_pos.copy()
+        self.gripper_target = 0.0
+        self.mode = "position"
+        self.reason = "reset_to_home"
+        self.last_cmd = time.monotonic()
         return self.state()
 
     def _damp(self, reason):
@@ -578,24 +716,68 @@ class Arm:
         with self.lock:
             self._damp(reason)
 
-    def fault(self):
+    def fault(self, msg):
+        """sim_fault: `what` = emergency (default), watchdog_raise, watchdog_hang, homing_hang."""
+        what = msg.get("what", "emergency")
+        if self.backend.name != "sim":
+            raise ProtocolError("bad_request", "sim_fault is only available on the sim backend")
         with self.lock:
-            self.backend.fault()
-            self._check_emergency()
+            if what == "emergency":
+                self.backend.fault()
+                self._check_emergency()
+            elif what in ("watchdog_raise", "watchdog_hang"):
+                self.watchdog_fault = what
+            elif what == "homing_hang":
+                self.backend.hang_homing = True
+            else:
+                raise ProtocolError(
+                    "bad_request", f"`what`: {what!r}; valid: emergency, watchdog_raise, watchdog_hang, homing_hang"
+                )
             return {"mode": self.mode}
 
     def watchdog_loop(self):
+        """Damps a silent controller and overrunning homing. Never dies
+        silently: any exception damps the arm and enters the emergency state."""
         period = min(0.005, self.watchdog_s / 10.0)
-        while not self.stopping.is_set():
-            time.sleep(period)
-            with self.lock:
-                self._check_emergency()
-                if self.mode == "position" and not self.busy:
-                    silence = time.monotonic() - self.last_cmd
-                    if silence > self.watchdog_s:
-                        self.watchdog_fired += 1
-                        self.last_watchdog_silence_ms = silence * 1000.0
-                        self._damp(f"watchdog: no command for {silence * 1000.0:.0f} ms (limit {self.args.watchdog_ms:.0f} ms)")
+        try:
+            while not self.stopping.is_set():
+                time.sleep(period)
+                self._watchdog_check()
+                self.watchdog_beat = time.monotonic()
+        except BaseException as e:
+            self._watchdog_failed(e)
+
+    def _watchdog_check(self):
+        if self.watchdog_fault == "watchdog_raise":
+            raise RuntimeError("injected watchdog fault (sim_fault watchdog_raise)")
+        if self.watchdog_fault == "watchdog_hang":
+            log("sim: the watchdog hangs (sim_fault watchdog_hang)")
+            threading.Event().wait()
+        with self.lock:
+            self._check_emergency()
+            now = time.monotonic()
+            if self.busy:
+                if now > self.busy_deadline:
+                    self.busy_deadline = math.inf
+                    self._damp(f"reset_to_home overran its deadline of {self.args.reset_timeout_s} s")
+                return
+            if self.mode == "position":
+                silence = now - self.last_cmd
+                if silence > self.watchdog_s:
+                    self.watchdog_fired += 1
+                    self.last_watchdog_silence_ms = silence * 1000.0
+                    self._damp(f"watchdog: no command for {silence * 1000.0:.0f} ms (limit {self.args.watchdog_ms:.0f} ms)")
+
+    def _watchdog_failed(self, e):
+        reason = f"watchdog failed ({e!r}); restart the sidecar"
+        got = self.lock.acquire(timeout=1.0)
+        try:
+            self._enter_emergency(reason)
+        except BaseException as e2:
+            log(f"entering the emergency state after a watchdog failure failed too: {e2!r}")
+        finally:
+            if got:
+                self.lock.release()
 
 
 class Connection(threading.Thread):
@@ -608,9 +790,16 @@ class Connection(threading.Thread):
         self.server = server
         self.sock = sock
         self.role = None
+        self.refused = False  # a failed hello: the connection is closed after the reply
 
     def reply(self, obj):
-        self.sock.sendall((json.dumps(obj) + "\n").encode())
+        try:
+            line = json.dumps(obj, allow_nan=False)
+        except ValueError as e:
+            # Never send NaN or infinity (the SDK read a bad value): an error instead.
+            err = {"code": "not_finite", "message": f"the reply would hold NaN or infinity ({e})"}
+            line = json.dumps({"ok": False, "id": obj.get("id"), "error": err})
+        self.sock.sendall((line + "\n").encode())
 
     def run(self):
         arm = self.server.arm
@@ -636,6 +825,8 @@ class Connection(threading.Thread):
                 if isinstance(msg, dict) and "id" in msg:
                     out["id"] = msg["id"]
                 self.reply(out)
+                if self.refused:
+                    break
                 if out.get("ok") and msg.get("op") == "stop":
                     self.server.shutdown("stop requested")
                     break
@@ -651,45 +842,60 @@ class Connection(threading.Thread):
             except OSError:
                 pass
 
+    def hello(self, arm, msg):
+        """Version, then token, then role; a bad token closes the connection."""
+        proto = msg.get("protocol")
+        if proto != PROTOCOL_VERSION:
+            self.refused = True
+            raise ProtocolError(
+                "protocol_mismatch",
+                f"protocol mismatch: client speaks {proto}, sidecar {SIDECAR_VERSION} speaks {PROTOCOL_VERSION}",
+            )
+        token = msg.get("token")
+        if not isinstance(token, str) or not hmac.compare_digest(token.encode(), self.server.token.encode()):
+            self.refused = True
+            log(f"connection {self.cid}: hello with a bad or missing token refused")
+            raise ProtocolError(
+                "unauthorized",
+                "bad or missing `token`: this sidecar accepts the client that started it "
+                "(the token it read on stdin at launch)",
+            )
+        role = msg.get("role", "observer")
+        if role not in ("control", "observer"):
+            raise ProtocolError("bad_request", f"`role`: expected control or observer, found {role!r}")
+        if role == "control":
+            with arm.lock:
+                if arm.controller is not None:
+                    raise ProtocolError("busy", "another client already controls this arm")
+                arm.controller = self.cid
+        self.role = role
+        out = arm.info()
+        out["role"] = role
+        return out
+
     def handle(self, arm, msg):
         op = msg["op"]
         if self.role is None:
             if op != "hello":
                 raise ProtocolError("bad_request", f"the first request must be `hello`, found `{op}`")
-            proto = msg.get("protocol")
-            if proto != PROTOCOL_VERSION:
-                raise ProtocolError(
-                    "protocol_mismatch",
-                    f"protocol mismatch: client speaks {proto}, sidecar {SIDECAR_VERSION} speaks {PROTOCOL_VERSION}",
-                )
-            role = msg.get("role", "observer")
-            if role not in ("control", "observer"):
-                raise ProtocolError("bad_request", f"`role`: expected control or observer, found {role!r}")
-            if role == "control":
-                with arm.lock:
-                    if arm.controller is not None:
-                        raise ProtocolError("busy", "another client already controls this arm")
-                    arm.controller = self.cid
-            self.role = role
-            out = arm.info()
-            out["role"] = role
-            return out
+            return self.hello(arm, msg)
         if op == "hello":
             raise ProtocolError("bad_request", "hello was already sent on this connection")
         if op == "get_state":
             return arm.state()
         if op == "damping":
             # Any connection may stop the arm.
-            arm.damping("damping requested")
-            return arm.state()
-        if op == "stop":
-            arm.damping("stop requested")
+            why = msg.get("reason")
+            arm.damping(f"damping requested: {why[:200]}" if isinstance(why, str) else "damping requested")
             return arm.state()
         if op == "sim_fault":
-            return arm.fault()
-        if op in ("heartbeat", "joint_cmd", "eef_cmd", "gripper", "reset_to_home"):
+            return arm.fault(msg)
+        if op in ("heartbeat", "joint_cmd", "eef_cmd", "gripper", "reset_to_home", "stop"):
             if self.role != "control":
                 raise ProtocolError("not_controller", f"`{op}` needs the control connection (role = control)")
+            if op == "stop":
+                arm.damping("stop requested")
+                return arm.state()
             if op == "heartbeat":
                 return arm.heartbeat()
             if op == "joint_cmd":
@@ -707,8 +913,12 @@ class Connection(threading.Thread):
 
 
 class Server:
-    def __init__(self, arm, host, port):
+    """Accepts connections; peers off this host only with --allow-remote."""
+
+    def __init__(self, arm, host, port, token, allow_remote):
         self.arm = arm
+        self.token = token
+        self.allow_remote = allow_remote
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind((host, port))
@@ -729,6 +939,11 @@ class Server:
                 continue
             except OSError:
                 break
+            peer = conn.getpeername()[0]
+            if not self.allow_remote and not ipaddress.ip_address(peer).is_loopback:
+                log(f"refused a connection from {peer}: not loopback (start with --allow-remote to accept it)")
+                conn.close()
+                continue
             conn.settimeout(None)
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             Connection(self, conn).start()
@@ -739,7 +954,14 @@ def parse_args(argv):
     p.add_argument("--backend", choices=["sim", "hardware"], required=True)
     p.add_argument("--model", default="X5", help="robot model known to the SDK (X5, L5, ...)")
     p.add_argument("--can", default="can0", help="CAN interface (hardware backend)")
-    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--host", default="127.0.0.1", help="listen address; loopback unless --allow-remote")
+    p.add_argument(
+        "--allow-remote",
+        action="store_true",
+        help="accept a non-loopback --host and remote peers (the protocol is not encrypted: trusted networks only)",
+    )
+    p.add_argument("--lock-dir", default="/tmp", help="where the per-interface lock files live (one for the machine)")
+    p.add_argument("--log-file", default=None, help="also append the log here, with wall-clock times")
     p.add_argument("--port", type=int, default=0, help="TCP port; 0 picks a free one")
     p.add_argument("--watchdog-ms", type=float, default=MAX_WATCHDOG_MS)
     p.add_argument("--max-joint-step", type=float, default=0.2, help="rad per command")
@@ -764,19 +986,39 @@ def parse_args(argv):
     return a
 
 
-def main(argv=None):
-    args = parse_args(sys.argv[1:] if argv is None else argv)
+def start(args):
+    """Token, interface lock, SDK, backend and listening socket; StartupError otherwise."""
+    global LOG_FILE
+    if args.log_file is not None:
+        LOG_FILE = open(args.log_file, "a", buffering=1)
+    if not args.allow_remote and not is_loopback(args.host):
+        raise StartupError(f"--host {args.host} is not a loopback address; add --allow-remote to serve it (trusted networks only)")
+    token = read_token()
+    lock = InterfaceLock(args.lock_dir, args.can)
     try:
         import arx5_interface as arx5
     except ImportError as e:
-        log(f"cannot import arx5_interface ({e}); install it with `pip install arx5-interface==0.1.5`")
-        return 2
+        raise StartupError(f"cannot import arx5_interface ({e}); install it with `pip install arx5-interface==0.1.5`")
     try:
         arm = Arm(args, arx5)
     except Exception as e:
-        log(f"cannot start the {args.backend} backend: {e}")
+        raise StartupError(f"cannot start the {args.backend} backend: {e}")
+    arm.interface_lock = lock
+    try:
+        server = Server(arm, args.host, args.port, token, args.allow_remote)
+    except OSError as e:
+        arm.backend.close()
+        raise StartupError(f"cannot listen on {args.host}:{args.port}: {e}")
+    return arm, server
+
+
+def main(argv=None):
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        arm, server = start(args)
+    except StartupError as e:
+        log(str(e))
         return 3
-    server = Server(arm, args.host, args.port)
 
     def on_signal(signum, _frame):
         arm.damping(f"signal {signal.Signals(signum).name}")
@@ -793,15 +1035,17 @@ def main(argv=None):
                     pass
             except Exception:
                 pass
-            arm.damping("stdin closed (parent exited)")
-            server.shutdown("stdin closed")
+            try:
+                arm.damping("stdin closed (parent exited)")
+            finally:
+                server.shutdown("stdin closed")
 
         threading.Thread(target=watch_stdin, daemon=True).start()
 
     threading.Thread(target=arm.watchdog_loop, daemon=True).start()
     port = server.sock.getsockname()[1]
-    print(f"\n{READY_PREFIX} port={port} protocol={PROTOCOL_VERSION}", flush=True)
-    log(f"{args.backend} backend, model {arm.kin.robot_config.robot_model}, listening on {args.host}:{port}")
+    emit(sys.stdout, f"\n{READY_PREFIX} port={port} protocol={PROTOCOL_VERSION}")
+    log(f"{args.backend} backend, model {arm.kin.robot_config.robot_model}, {args.can}, listening on {args.host}:{port}")
     try:
         server.serve()
     finally:
@@ -811,7 +1055,7 @@ def main(argv=None):
         except Exception as e:
             log(f"closing the backend: {e}")
         log(f"stopped: {server.stop_reason}; final mode {arm.mode}")
-        print(f"VADF_ARX5_STOPPED mode={arm.mode}", flush=True)
+        emit(sys.stdout, f"VADF_ARX5_STOPPED mode={arm.mode}")
     return 0
 
 

@@ -68,11 +68,19 @@ pub enum Arx5Error {
         /// Why the sidecar damped the arm.
         reason: String,
     },
-    /// The SDK's emergency state: never retried.
-    #[error("the arm is in the SDK emergency state ({reason}); not retried: check the arm, then power-cycle it and restart the sidecar")]
+    /// The emergency state (the SDK's, or a failed sidecar watchdog): never retried.
+    #[error("the arm is in the emergency state ({reason}); not retried: check the arm, then power-cycle it and restart the sidecar")]
     Emergency {
         /// What the sidecar reported.
         reason: String,
+    },
+    /// The sidecar's watchdog stopped checking: never retried.
+    #[error("the sidecar's watchdog has not checked the arm for {age_ms:.0} ms (limit {limit_ms:.0} ms): nothing would damp a silent client, so the arm was put into damping; not retried: restart the sidecar")]
+    WatchdogStale {
+        /// Age of the watchdog's last check, ms.
+        age_ms: f64,
+        /// The watchdog deadline it was held to, ms.
+        limit_ms: f64,
     },
     /// The sidecar's reply could not be understood.
     #[error("bad reply from the sidecar to `{op}`: {detail}")]

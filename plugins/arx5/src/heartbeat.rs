@@ -3,12 +3,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use serde_json::Value;
+use serde_json::{json, Value};
 
 use crate::protocol::Conn;
 
 /// A thread that keeps the sidecar's watchdog fed while the client is busy
-/// between actions, for at most `hold` after the client's last call.
+/// between actions, for at most `hold` after the client's last call. It
+/// checks the watchdog's own heartbeat too: a stale one damps the arm.
 pub(crate) struct Heartbeat {
     stop: Arc<AtomicBool>,
     armed: Arc<AtomicBool>,
@@ -17,8 +18,14 @@ pub(crate) struct Heartbeat {
 }
 
 impl Heartbeat {
-    /// Starts the thread; it sends a heartbeat every `period` while armed.
-    pub(crate) fn start(conn: Arc<Mutex<Conn>>, period: Duration, hold: Duration) -> Heartbeat {
+    /// Starts the thread; it sends a heartbeat every `period` while armed
+    /// and damps the arm when the sidecar's watchdog is older than `stale_ms`.
+    pub(crate) fn start(
+        conn: Arc<Mutex<Conn>>,
+        period: Duration,
+        hold: Duration,
+        stale_ms: f64,
+    ) -> Heartbeat {
         let stop = Arc::new(AtomicBool::new(false));
         let armed = Arc::new(AtomicBool::new(false));
         let last_call = Arc::new(Mutex::new(Instant::now()));
@@ -35,10 +42,8 @@ impl Heartbeat {
                     continue;
                 }
                 let mut c = conn.lock().unwrap_or_else(|p| p.into_inner());
-                match c.request("heartbeat", Value::Null) {
-                    Ok(v) if v.get("mode").and_then(Value::as_str) == Some("position") => {}
-                    // Damping, emergency or a lost sidecar: stop; the next call reports it.
-                    _ => a.store(false, Ordering::Relaxed),
+                if !beat(&mut c, stale_ms) {
+                    a.store(false, Ordering::Relaxed);
                 }
             }
         });
@@ -60,6 +65,25 @@ impl Heartbeat {
         self.touch();
         self.armed.store(on, Ordering::Relaxed);
     }
+}
+
+/// One heartbeat; false when the arm is not holding any more (damping,
+/// emergency, a lost sidecar, or a stale watchdog, which it damps): the
+/// client's next call reports why.
+fn beat(c: &mut Conn, stale_ms: f64) -> bool {
+    let Ok(v) = c.request("heartbeat", Value::Null) else {
+        return false;
+    };
+    let age = v.get("watchdog_age_ms").and_then(Value::as_f64);
+    if !age.is_some_and(|a| a.is_finite() && (0.0..=stale_ms).contains(&a)) {
+        let reason = format!(
+            "client heartbeat: the sidecar's watchdog heartbeat is stale ({age:?} ms, limit {stale_ms} ms)"
+        );
+        tracing::error!("arx5: {reason}; damping the arm");
+        let _ = c.request("damping", json!({ "reason": reason }));
+        return false;
+    }
+    v.get("mode").and_then(Value::as_str) == Some("position")
 }
 
 impl Drop for Heartbeat {

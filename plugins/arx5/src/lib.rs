@@ -23,6 +23,7 @@ pub mod protocol;
 mod robot;
 pub mod safety;
 pub mod sidecar;
+mod validate;
 
 use vadf_api::{Constructor, PluginEntry};
 

@@ -187,6 +187,22 @@ pub struct Arx5Params {
     /// the backend and sidecar-side limits are then the running sidecar's.
     #[serde(default)]
     pub connect: Option<String>,
+    /// With `connect`: the file whose first line is the running sidecar's
+    /// session token (the line it was given on stdin at launch).
+    #[serde(default)]
+    pub token_file: Option<PathBuf>,
+    /// With `connect`: allow a non-loopback address (the protocol is not
+    /// encrypted; trusted networks only). Default false.
+    #[serde(default)]
+    pub allow_remote: bool,
+    /// Where a started sidecar keeps its per-interface lock file (default
+    /// `/tmp`): every sidecar of the machine must use the same one.
+    #[serde(default)]
+    pub lock_dir: Option<PathBuf>,
+    /// A started sidecar also appends its log here (with wall-clock times):
+    /// what it did after this client died.
+    #[serde(default)]
+    pub sidecar_log: Option<PathBuf>,
     /// Python interpreter with arx5-interface (default: `$VADF_ARX5_PYTHON`,
     /// `$VIRTUAL_ENV/bin/python3`, `python3`).
     #[serde(default)]
@@ -369,18 +385,31 @@ impl Arx5Params {
         Ok(())
     }
 
-    /// The workspace box and the state layout.
+    /// The workspace box, the joint limits and the state layout.
     fn check_layout(&self) -> std::result::Result<(), KeyError> {
-        for i in 0..6 {
-            if self.workspace_low[i] >= self.workspace_high[i] || self.workspace_low[i].is_nan() {
+        finite_values("workspace_low", &self.workspace_low)?;
+        finite_values("workspace_high", &self.workspace_high)?;
+        ordered(
+            ("workspace_low", &self.workspace_low),
+            ("workspace_high", &self.workspace_high),
+        )?;
+        if let Some(v) = &self.joint_pos_min {
+            finite_values("joint_pos_min", v)?;
+        }
+        if let Some(v) = &self.joint_pos_max {
+            finite_values("joint_pos_max", v)?;
+        }
+        if let (Some(a), Some(b)) = (&self.joint_pos_min, &self.joint_pos_max) {
+            if a.len() != b.len() {
                 return bad(
-                    "workspace_low",
-                    format!(
-                        "workspace_low[{i}] = {} must be below workspace_high[{i}] = {}",
-                        self.workspace_low[i], self.workspace_high[i]
-                    ),
+                    "joint_pos_max",
+                    format!("{} values but joint_pos_min has {}", b.len(), a.len()),
                 );
             }
+            ordered(("joint_pos_min", a), ("joint_pos_max", b))?;
+        }
+        if let Some(v) = &self.sim_initial_joint_pos {
+            finite_values("sim_initial_joint_pos", v)?;
         }
         if let Some(s) = &self.state {
             if s.is_empty() {
@@ -390,7 +419,7 @@ impl Arx5Params {
         Ok(())
     }
 
-    /// Settings that only fit together: the sim start pose, the joint limits, the address.
+    /// Settings that only fit together: the sim start pose, the interface, the address.
     fn check_setup(&self) -> std::result::Result<(), KeyError> {
         if self.sim_initial_joint_pos.is_some()
             && (self.backend != Backend::Sim || self.connect.is_some())
@@ -400,21 +429,57 @@ impl Arx5Params {
                 "only applies to a sidecar this client starts with backend = \"sim\"",
             );
         }
-        if let (Some(a), Some(b)) = (&self.joint_pos_min, &self.joint_pos_max) {
-            if a.len() != b.len() {
-                return bad(
-                    "joint_pos_max",
-                    format!("{} values but joint_pos_min has {}", b.len(), a.len()),
-                );
-            }
+        if !is_interface_name(&self.can_interface) {
+            return bad(
+                "can_interface",
+                format!(
+                    "`{}` is not an interface name (letters, digits, `_.-`, at most 15, as `ip link` shows)",
+                    self.can_interface
+                ),
+            );
         }
-        if let Some(addr) = &self.connect {
-            if addr.parse::<std::net::SocketAddr>().is_err() {
-                return bad(
-                    "connect",
-                    format!("`{addr}` is not `IP:PORT` (e.g. \"127.0.0.1:5555\")"),
-                );
-            }
+        match &self.connect {
+            Some(addr) => self.check_connect(addr),
+            None => self.check_started(),
+        }
+    }
+
+    /// `connect`: an `IP:PORT`, loopback unless `allow_remote`, with a token file.
+    fn check_connect(&self, addr: &str) -> std::result::Result<(), KeyError> {
+        let Ok(a) = addr.parse::<std::net::SocketAddr>() else {
+            return bad(
+                "connect",
+                format!("`{addr}` is not `IP:PORT` (e.g. \"127.0.0.1:5555\")"),
+            );
+        };
+        if !a.ip().is_loopback() && !self.allow_remote {
+            return bad("connect", format!("`{addr}` is not a loopback address; the protocol is not encrypted: set `allow_remote = true` to connect anyway (trusted networks only)"));
+        }
+        if self.token_file.is_none() {
+            return bad("token_file", "`connect` needs the running sidecar's session token: name the file whose first line was given to the sidecar on stdin");
+        }
+        if self.lock_dir.is_some() || self.sidecar_log.is_some() {
+            return bad(
+                "lock_dir",
+                "`lock_dir` and `sidecar_log` apply to a sidecar this client starts, not with `connect`",
+            );
+        }
+        Ok(())
+    }
+
+    /// A sidecar this client starts: it gets a fresh token and binds loopback.
+    fn check_started(&self) -> std::result::Result<(), KeyError> {
+        if self.token_file.is_some() {
+            return bad(
+                "token_file",
+                "only applies with `connect`: a sidecar this client starts gets a fresh token",
+            );
+        }
+        if self.allow_remote {
+            return bad(
+                "allow_remote",
+                "only applies with `connect`: a sidecar this client starts listens on 127.0.0.1",
+            );
         }
         Ok(())
     }
@@ -449,7 +514,51 @@ impl Arx5Params {
             a.push("--sim-initial-joint-pos".into());
             a.extend(q.iter().map(|x| x.to_string()));
         }
+        for (flag, path) in [
+            ("--lock-dir", &self.lock_dir),
+            ("--log-file", &self.sidecar_log),
+        ] {
+            if let Some(p) = path {
+                a.push(flag.into());
+                a.push(p.display().to_string());
+            }
+        }
         a
+    }
+}
+
+/// A Linux network interface name: 1 to 15 of `A-Z a-z 0-9 _ . -`.
+pub(crate) fn is_interface_name(s: &str) -> bool {
+    (1..=15).contains(&s.len())
+        && s.bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'.' | b'-'))
+}
+
+/// Every value finite (TOML has `nan` and `inf`).
+fn finite_values(key: &str, v: &[f64]) -> std::result::Result<(), KeyError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(i) => bad(
+            key,
+            format!("{key}[{i}] is {}; limits must be finite", v[i]),
+        ),
+        None => Ok(()),
+    }
+}
+
+/// Each lower bound strictly below its upper bound.
+fn ordered(
+    (lk, low): (&str, &[f64]),
+    (hk, high): (&str, &[f64]),
+) -> std::result::Result<(), KeyError> {
+    match low.iter().zip(high).position(|(l, h)| l >= h) {
+        Some(i) => bad(
+            lk,
+            format!(
+                "{lk}[{i}] = {} must be below {hk}[{i}] = {}",
+                low[i], high[i]
+            ),
+        ),
+        None => Ok(()),
     }
 }
 

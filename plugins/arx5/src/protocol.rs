@@ -7,10 +7,19 @@ use std::time::Duration;
 use serde::Deserialize;
 use serde_json::{json, Map, Value};
 
+use crate::validate::bad_reply;
 use crate::Arx5Error;
 
 /// Protocol version this client speaks; the sidecar must speak the same.
-pub const PROTOCOL_VERSION: u32 = 1;
+/// 2: `hello` carries the session token; `stop` needs the control role;
+/// `get_state` and `heartbeat` report the watchdog's heartbeat.
+pub const PROTOCOL_VERSION: u32 = 2;
+
+/// The sidecar's watchdog deadline is at most this, ms.
+pub const MAX_WATCHDOG_MS: f64 = 200.0;
+
+/// More joints than any arm the SDK knows: a larger `joint_dof` is a bad reply.
+pub(crate) const MAX_DOF: usize = 16;
 
 /// Joint limits and rates from the SDK's robot configuration, as the sidecar reports them.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -44,6 +53,8 @@ pub struct Hello {
     pub backend: String,
     /// Robot model (`X5`, `L5`...).
     pub robot_model: String,
+    /// CAN interface the sidecar holds the lock of.
+    pub can_interface: String,
     /// Joints (6 for X5/L5).
     pub joint_dof: usize,
     /// SDK controller period, s (0.002).
@@ -91,6 +102,9 @@ pub struct ArmState {
     pub target: Option<Vec<f64>>,
     /// Time since the controlling client's last command, ms.
     pub last_cmd_age_ms: f64,
+    /// Time since the sidecar's watchdog last finished a check, ms: older
+    /// than the watchdog deadline means nothing would damp a silent client.
+    pub watchdog_age_ms: f64,
     /// How many times the watchdog fired.
     pub watchdog_fired: u64,
     /// Silence the watchdog measured when it last fired, ms.
@@ -116,6 +130,8 @@ pub struct Conn {
     reader: BufReader<TcpStream>,
     next_id: u64,
     broken: Option<String>,
+    /// Joints of the arm, from `hello`: every state is checked against it.
+    dof: Option<usize>,
 }
 
 impl Conn {
@@ -141,6 +157,7 @@ impl Conn {
             reader,
             next_id: 1,
             broken: None,
+            dof: None,
         })
     }
 
@@ -247,8 +264,9 @@ impl Conn {
         })
     }
 
-    /// The `hello` exchange; checks the sidecar's protocol version.
-    pub fn hello(&mut self, role: Role) -> Result<Hello, Arx5Error> {
+    /// The `hello` exchange with the sidecar's session `token`; checks the
+    /// protocol version, every field and the granted role.
+    pub fn hello(&mut self, role: Role, token: &str) -> Result<Hello, Arx5Error> {
         let role = match role {
             Role::Control => "control",
             Role::Observer => "observer",
@@ -257,11 +275,20 @@ impl Conn {
             "hello",
             json!({
                 "protocol": PROTOCOL_VERSION,
+                "token": token,
                 "role": role,
                 "client": format!("vadf-arx5 {}", env!("CARGO_PKG_VERSION")),
             }),
         )?;
-        check_hello(&self.addr, v)
+        let h = check_hello(&self.addr, v)?;
+        if h.role != role {
+            return Err(Arx5Error::BadReply {
+                op: "hello".into(),
+                detail: format!("asked for role {role}, granted {:?}", h.role),
+            });
+        }
+        self.dof = Some(h.joint_dof);
+        Ok(h)
     }
 
     /// Ends the connection and waits (up to the reply timeout) until the
@@ -282,10 +309,21 @@ impl Conn {
         }
     }
 
-    /// `get_state`.
+    /// `get_state`, checked against the arm of `hello`.
     pub fn state(&mut self) -> Result<ArmState, Arx5Error> {
         let v = self.request("get_state", Value::Null)?;
-        parse("get_state", v)
+        self.parse_state("get_state", v)
+    }
+
+    /// A state reply (`get_state`, `reset_to_home`), every field checked.
+    pub fn parse_state(&self, op: &str, v: Value) -> Result<ArmState, Arx5Error> {
+        let s: ArmState = parse(op, v)?;
+        let dof = self.dof.ok_or_else(|| Arx5Error::BadReply {
+            op: op.into(),
+            detail: "a state before `hello`".into(),
+        })?;
+        bad_reply(op, s.check(dof))?;
+        Ok(s)
     }
 }
 
@@ -317,22 +355,6 @@ pub fn check_hello(addr: &str, v: Value) -> Result<Hello, Arx5Error> {
         });
     }
     let h: Hello = parse("hello", v)?;
-    let d = h.joint_dof;
-    let l = &h.limits;
-    let lens_ok = [
-        l.joint_pos_min.len(),
-        l.joint_pos_max.len(),
-        l.joint_vel_max.len(),
-        h.home_joint_pos.len(),
-    ]
-    .iter()
-    .all(|&n| n == d)
-        && h.home_pose.len() == 6;
-    if d == 0 || !lens_ok {
-        return Err(Arx5Error::BadReply {
-            op: "hello".into(),
-            detail: format!("limits and home pose do not match joint_dof = {d}"),
-        });
-    }
+    bad_reply("hello", h.check())?;
     Ok(h)
 }

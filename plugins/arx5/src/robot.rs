@@ -5,17 +5,38 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
-use vadf_api::{
-    BuildContext, Observation, Result, RobotIo, RobotSpec, StepOutcome, VadfError,
-};
+use vadf_api::{BuildContext, Observation, Result, RobotIo, RobotSpec, StepOutcome, VadfError};
 
 use crate::camera::{self, CameraSource};
 use crate::error::Arx5Error;
 use crate::heartbeat::Heartbeat;
 use crate::params::{params_from, ActionMode, Arx5Params, CameraKind, CameraParams, StateField};
-use crate::protocol::{self, ArmState, Conn, Hello, Role};
+use crate::protocol::{ArmState, Conn, Hello, Role};
 use crate::safety::{self, finite_action, Clipped, StepLimits};
 use crate::sidecar::{self, SidecarProcess};
+use crate::validate::{bad_reply, reply_error, vector};
+
+/// A fault that is never retried: every later call gives its error.
+#[derive(Debug, Clone, PartialEq)]
+enum Fault {
+    /// The emergency state, with the sidecar's reason.
+    Emergency(String),
+    /// The sidecar's watchdog stopped checking.
+    StaleWatchdog { age_ms: f64, limit_ms: f64 },
+}
+
+impl Fault {
+    fn error(&self) -> Arx5Error {
+        match self {
+            Fault::Emergency(reason) => Arx5Error::Emergency {
+                reason: reason.clone(),
+            },
+            &Fault::StaleWatchdog { age_ms, limit_ms } => {
+                Arx5Error::WatchdogStale { age_ms, limit_ms }
+            }
+        }
+    }
+}
 
 /// The ARX5 arm (or its simulation) behind the sidecar.
 pub struct Arx5Robot {
@@ -32,7 +53,7 @@ pub struct Arx5Robot {
     last_target: Option<Vec<f64>>,
     step: usize,
     next_tick: Instant,
-    emergency: Option<String>,
+    fault: Option<Fault>,
 }
 
 impl Arx5Robot {
@@ -54,9 +75,9 @@ impl Arx5Robot {
             None => None,
             Some(c) => Some(open_camera(c, &resolve)?),
         };
-        let (process, addr) = start_sidecar(&params, &resolve)?;
+        let (process, addr, token) = start_sidecar(&params, &resolve)?;
         let mut conn = Conn::connect(&addr, io_timeout)?;
-        let hello = conn.hello(Role::Control)?;
+        let hello = conn.hello(Role::Control, &token)?;
         let joint_limits = joint_limits(&params, &hello)?;
         let eef_limits = eef_limits(&params, &hello);
         let state_fields = params
@@ -98,6 +119,7 @@ impl Arx5Robot {
                 conn.clone(),
                 Duration::from_secs_f64(hello.watchdog_ms.min(params.watchdog_ms) / 4000.0),
                 Duration::from_secs_f64(params.hold_timeout_s),
+                hello.watchdog_ms,
             )
         });
         Ok(Arx5Robot {
@@ -114,7 +136,7 @@ impl Arx5Robot {
             last_target: None,
             step: 0,
             next_tick: Instant::now(),
-            emergency: None,
+            fault: None,
         })
     }
 
@@ -155,25 +177,42 @@ impl Arx5Robot {
         }
     }
 
-    fn check_mode(&mut self, s: &ArmState) -> Result<()> {
+    /// The arm follows commands and the sidecar's watchdog is alive; a stale
+    /// watchdog damps the arm and is a sticky fault.
+    fn check_state(&mut self, s: &ArmState) -> Result<()> {
         match s.mode.as_str() {
-            "position" => Ok(()),
-            "emergency" => {
-                self.disarm();
-                self.emergency = Some(s.reason.clone());
-                Err(Arx5Error::Emergency {
-                    reason: s.reason.clone(),
-                }
-                .into())
-            }
+            "position" => {}
+            "emergency" => return Err(self.set_fault(Fault::Emergency(s.reason.clone()))),
             _ => {
                 self.disarm();
-                Err(Arx5Error::Damping {
+                return Err(Arx5Error::Damping {
                     reason: s.reason.clone(),
                 }
-                .into())
+                .into());
             }
         }
+        let limit_ms = self.hello.watchdog_ms;
+        if s.watchdog_age_ms <= limit_ms {
+            return Ok(());
+        }
+        let fault = Fault::StaleWatchdog {
+            age_ms: s.watchdog_age_ms,
+            limit_ms,
+        };
+        let reason = format!("client: {}", fault.error());
+        let r = self.lock().request("damping", json!({ "reason": reason }));
+        if let Err(e) = r {
+            tracing::warn!("arx5: damping after a stale watchdog failed: {e}");
+        }
+        Err(self.set_fault(fault))
+    }
+
+    /// Records a sticky fault (heartbeat stopped) and gives its error.
+    fn set_fault(&mut self, f: Fault) -> VadfError {
+        self.disarm();
+        let e = f.error();
+        self.fault = Some(f);
+        e.into()
     }
 
     fn observation(&mut self, s: &ArmState) -> Result<Observation> {
@@ -206,8 +245,7 @@ impl Arx5Robot {
     fn map_err(&mut self, e: Arx5Error) -> VadfError {
         match &e {
             Arx5Error::Emergency { reason } => {
-                self.emergency = Some(reason.clone());
-                self.disarm();
+                return self.set_fault(Fault::Emergency(reason.clone()))
             }
             Arx5Error::Damping { .. } | Arx5Error::Lost { .. } => self.disarm(),
             _ => {}
@@ -215,22 +253,22 @@ impl Arx5Robot {
         e.into()
     }
 
-    fn refuse_if_emergency(&self) -> Result<()> {
-        match &self.emergency {
-            Some(r) => Err(Arx5Error::Emergency { reason: r.clone() }.into()),
+    fn refuse_if_faulted(&self) -> Result<()> {
+        match &self.fault {
+            Some(f) => Err(f.error().into()),
             None => Ok(()),
         }
     }
 
     /// The sidecar request for action `a` after the previous target `prev`:
-    /// operation, fields, the clipped target and what was clipped.
-    fn command(&self, a: Vec<f64>, prev: &[f64]) -> (&'static str, Value, Vec<f64>, Clipped) {
+    /// operation, fields (the clipped target) and what was clipped.
+    fn command(&self, a: Vec<f64>, prev: &[f64]) -> (&'static str, Value, Clipped) {
         let dof = self.hello.joint_dof;
         match self.params.action_mode {
             ActionMode::Joint => {
                 let (t, c) = self.joint_limits.apply(&a, prev);
                 let f = json!({"pos": &t[..dof], "gripper": t[dof]});
-                ("joint_cmd", f, t, c)
+                ("joint_cmd", f, c)
             }
             ActionMode::Cartesian => {
                 // Rotations are capped along the shortest way round.
@@ -243,47 +281,37 @@ impl Arx5Robot {
                     *x = safety::wrap_angle(*x);
                 }
                 let f = json!({"pose": &t[..6], "gripper": t[6]});
-                ("eef_cmd", f, t, c)
+                ("eef_cmd", f, c)
             }
         }
     }
 
-    /// The target the sidecar applied, from its reply to a command for
-    /// `target` (the previous target `prev` when no IK solution was found).
-    fn applied_target(&self, reply: &Value, target: Vec<f64>, prev: Vec<f64>) -> Vec<f64> {
+    /// The target the sidecar applied, from its reply to command `op` (the
+    /// previous target `prev` when no IK solution was found). The sidecar's
+    /// own clipping is authoritative; its reply is checked.
+    fn applied_target(&self, op: &str, reply: &Value, prev: Vec<f64>) -> Result<Vec<f64>> {
         let dof = self.hello.joint_dof;
-        let mut new_target = target;
-        match self.params.action_mode {
-            ActionMode::Joint => {
-                // The sidecar's own clipping is authoritative.
-                if let Some(applied) = reply.get("applied").and_then(Value::as_array) {
-                    for (i, v) in applied.iter().enumerate().take(dof) {
-                        if let Some(x) = v.as_f64() {
-                            new_target[i] = x;
-                        }
-                    }
-                }
-                if let Some(g) = reply.get("gripper").and_then(Value::as_f64) {
-                    new_target[dof] = g;
-                }
+        let r: CommandReply = crate::protocol::parse(op, reply.clone())?;
+        let (key, n, values) = match (self.params.action_mode, r.applied.is_some()) {
+            (ActionMode::Joint, _) => ("applied", dof, r.applied),
+            (ActionMode::Cartesian, true) => ("pose", 6, r.pose),
+            (ActionMode::Cartesian, false) => {
+                let ik = r.ik.as_deref().unwrap_or("?");
+                tracing::warn!(
+                    "arx5: no inverse-kinematics solution ({ik}); the arm holds its previous target"
+                );
+                return Ok(prev);
             }
-            ActionMode::Cartesian => {
-                if reply.get("applied").map(Value::is_null).unwrap_or(true) {
-                    let ik = reply.get("ik").and_then(|v| v.as_str()).unwrap_or("?");
-                    tracing::warn!(
-                        "arx5: no inverse-kinematics solution ({ik}); the arm holds its previous target"
-                    );
-                    new_target = prev;
-                } else if let Some(p) = reply.get("pose").and_then(Value::as_array) {
-                    for (i, v) in p.iter().enumerate().take(6) {
-                        if let Some(x) = v.as_f64() {
-                            new_target[i] = x;
-                        }
-                    }
-                }
-            }
-        }
-        new_target
+        };
+        let (Some(mut t), Some(g)) = (values, r.gripper) else {
+            return Err(reply_error(op, format!("`{key}` or `gripper` is missing")).into());
+        };
+        bad_reply(
+            op,
+            vector(key, &t, n).and_then(|_| vector("gripper", &[g], 1)),
+        )?;
+        t.push(g);
+        Ok(t)
     }
 
     /// Holds the control rate: sleeps until the next tick (a loop behind by
@@ -301,28 +329,74 @@ impl Arx5Robot {
     }
 }
 
+/// A command's reply: the target the sidecar applied.
+#[derive(serde::Deserialize)]
+struct CommandReply {
+    /// Joint target applied (None: no IK solution, nothing applied).
+    applied: Option<Vec<f64>>,
+    /// Gripper target applied.
+    gripper: Option<f64>,
+    /// End-effector pose of the applied target (Cartesian commands).
+    pose: Option<Vec<f64>>,
+    /// The IK status name (Cartesian commands).
+    ik: Option<String>,
+}
+
+/// The first line of `token_file`: a running sidecar's session token.
+fn read_token(path: &Path) -> Result<String> {
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        VadfError::invalid(
+            "arx5 `token_file`",
+            format!("cannot read {}: {e}", path.display()),
+        )
+    })?;
+    match text.lines().next().map(str::trim) {
+        Some(t) if !t.is_empty() => Ok(t.to_string()),
+        _ => Err(VadfError::invalid(
+            "arx5 `token_file`",
+            format!(
+                "{} is empty; its first line must be the sidecar's token",
+                path.display()
+            ),
+        )),
+    }
+}
+
 /// Connects to the configured running sidecar or starts one: the process
-/// (None when connected) and its address.
+/// (None when connected), its address and its session token.
 fn start_sidecar(
     params: &Arx5Params,
     resolve: &dyn Fn(&Path) -> PathBuf,
-) -> Result<(Option<SidecarProcess>, String)> {
+) -> Result<(Option<SidecarProcess>, String, String)> {
     Ok(match &params.connect {
-        Some(a) => (None, a.clone()),
+        Some(a) => {
+            let file = params.token_file.as_deref().ok_or_else(|| {
+                VadfError::invalid(
+                    "arx5 `token_file`",
+                    "`connect` needs the sidecar's token file",
+                )
+            })?;
+            (None, a.clone(), read_token(&resolve(file))?)
+        }
         None => {
             let python = params
                 .python
                 .clone()
                 .unwrap_or_else(sidecar::default_python);
             let script = params.sidecar_script.as_deref().map(resolve);
+            // The sidecar's own paths, relative to the config like the rest.
+            let mut own = params.clone();
+            for p in [&mut own.lock_dir, &mut own.sidecar_log] {
+                *p = p.as_deref().map(resolve);
+            }
             let p = SidecarProcess::spawn(
                 &python,
                 script.as_deref(),
-                &params.sidecar_args(),
+                &own.sidecar_args(),
                 Duration::from_secs_f64(params.startup_timeout_s),
             )?;
-            let a = p.addr().to_string();
-            (Some(p), a)
+            let (a, t) = (p.addr().to_string(), p.token().to_string());
+            (Some(p), a, t)
         }
     })
 }
@@ -464,21 +538,22 @@ impl RobotIo for Arx5Robot {
     /// Homes the arm (SDK `reset_to_home`) and starts an episode. The seed
     /// does not change a real arm's start: every episode starts at home.
     fn reset(&mut self, _seed: u64) -> Result<Observation> {
-        self.refuse_if_emergency()?;
+        self.refuse_if_faulted()?;
         self.disarm();
-        let reset_timeout = Duration::from_secs_f64(self.params.reset_timeout_s);
+        // The sidecar gives up homing after reset_timeout_s (+1 s to reply).
         let io_timeout = Duration::from_secs_f64(self.params.io_timeout_s);
+        let reset_timeout = Duration::from_secs_f64(self.params.reset_timeout_s + 1.0) + io_timeout;
         let r = {
             let mut c = self.lock();
             c.set_timeout(reset_timeout)
                 .and_then(|_| c.request("reset_to_home", Value::Null))
                 .and_then(|v| {
                     c.set_timeout(io_timeout)?;
-                    protocol::parse::<ArmState>("reset_to_home", v)
+                    c.parse_state("reset_to_home", v)
                 })
         };
         let s = r.map_err(|e| self.map_err(e))?;
-        self.check_mode(&s)?;
+        self.check_state(&s)?;
         let mut t = match self.params.action_mode {
             ActionMode::Joint => s.joint_pos.clone(),
             ActionMode::Cartesian => s.eef_pose.clone(),
@@ -494,7 +569,7 @@ impl RobotIo for Arx5Robot {
     }
 
     fn act(&mut self, action: &[f32]) -> Result<StepOutcome> {
-        self.refuse_if_emergency()?;
+        self.refuse_if_faulted()?;
         self.touch();
         let a = finite_action(action, self.spec.action_dim)?;
         let Some(prev) = self.last_target.clone() else {
@@ -503,7 +578,7 @@ impl RobotIo for Arx5Robot {
                 "the arm is not enabled: call reset first (it homes the arm and enables position control)",
             ));
         };
-        let (op, fields, target, clipped) = self.command(a, &prev);
+        let (op, fields, clipped) = self.command(a, &prev);
         if clipped.limit || clipped.step {
             tracing::debug!(
                 "arx5: action clipped (limit: {}, step: {})",
@@ -515,14 +590,14 @@ impl RobotIo for Arx5Robot {
             let r = self.lock().request(op, fields);
             r.map_err(|e| self.map_err(e))?
         };
-        self.last_target = Some(self.applied_target(&reply, target, prev));
+        self.last_target = Some(self.applied_target(op, &reply, prev)?);
         self.hold_rate();
         self.touch();
         let s = {
             let r = self.lock().state();
             r.map_err(|e| self.map_err(e))?
         };
-        self.check_mode(&s)?;
+        self.check_state(&s)?;
         self.step += 1;
         let observation = self.observation(&s)?;
         Ok(StepOutcome {

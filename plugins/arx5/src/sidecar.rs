@@ -1,6 +1,6 @@
 //! Starting and stopping the sidecar process.
 use std::collections::VecDeque;
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::mpsc;
@@ -32,11 +32,18 @@ pub fn default_python() -> PathBuf {
     PathBuf::from("python3")
 }
 
+/// A fresh session token: 32 random bytes from the thread's CSPRNG, as hex.
+pub fn new_token() -> String {
+    let bytes: [u8; 32] = rand::random();
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
 /// A running sidecar that this process started. Dropping it closes the
 /// sidecar's stdin (it damps the arm and exits), waits briefly, then kills it.
 pub struct SidecarProcess {
     child: Child,
     stdin: Option<ChildStdin>,
+    token: String,
     addr: String,
     _script: Option<tempfile::TempPath>,
     tail: Arc<Mutex<VecDeque<String>>>,
@@ -50,9 +57,65 @@ fn push_tail(tail: &Mutex<VecDeque<String>>, line: String) {
     t.push_back(line);
 }
 
+/// The embedded sidecar, written to a temporary file (removed on drop).
+fn embedded_script() -> Result<tempfile::TempPath, Arx5Error> {
+    let err = |source| Arx5Error::Spawn {
+        command: "writing the embedded sidecar to a temporary file".into(),
+        source,
+    };
+    let mut f = tempfile::Builder::new()
+        .prefix("vadf-arx5-sidecar-")
+        .suffix(".py")
+        .tempfile()
+        .map_err(err)?;
+    f.write_all(SIDECAR_SOURCE.as_bytes()).map_err(err)?;
+    Ok(f.into_temp_path())
+}
+
+/// The port of a `VADF_ARX5_READY port=N` line.
+fn ready_port(line: &str) -> Option<u16> {
+    let i = line.find(READY_PREFIX)?;
+    line[i..]
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix("port="))
+        .and_then(|p| p.parse().ok())
+}
+
+/// Reads `pipe` line by line until it closes, in a thread: lines go to the
+/// log and `tail`; with `ready`, the announced port goes there instead.
+fn drain(
+    pipe: impl std::io::Read + Send + 'static,
+    tail: Arc<Mutex<VecDeque<String>>>,
+    ready: Option<mpsc::Sender<u16>>,
+) {
+    std::thread::spawn(move || {
+        let mut r = BufReader::new(pipe);
+        let mut buf = Vec::new();
+        loop {
+            buf.clear();
+            match r.read_until(b'\n', &mut buf) {
+                Ok(0) | Err(_) => break,
+                Ok(_) => {}
+            }
+            let line = String::from_utf8_lossy(&buf).trim_end().to_string();
+            match (&ready, ready_port(&line)) {
+                (Some(tx), Some(port)) => {
+                    let _ = tx.send(port);
+                    continue;
+                }
+                (Some(_), None) => tracing::debug!(target: "vadf_arx5::sidecar", "{line}"),
+                (None, _) => tracing::info!(target: "vadf_arx5::sidecar", "{line}"),
+            }
+            push_tail(&tail, line);
+        }
+    });
+}
+
 impl SidecarProcess {
-    /// Starts `python script args... --exit-on-stdin-eof` and waits until it
-    /// announces its port. `script = None` runs the embedded copy.
+    /// Starts `python script args... --exit-on-stdin-eof`, gives it a fresh
+    /// session token on stdin (never argv or env, which other processes can
+    /// read) and waits until it announces its port. `script = None` runs the
+    /// embedded copy.
     pub fn spawn(
         python: &Path,
         script: Option<&Path>,
@@ -62,21 +125,7 @@ impl SidecarProcess {
         let (script_path, temp) = match script {
             Some(p) => (p.to_path_buf(), None),
             None => {
-                let mut f = tempfile::Builder::new()
-                    .prefix("vadf-arx5-sidecar-")
-                    .suffix(".py")
-                    .tempfile()
-                    .map_err(|e| Arx5Error::Spawn {
-                        command: "writing the embedded sidecar to a temporary file".into(),
-                        source: e,
-                    })?;
-                std::io::Write::write_all(&mut f, SIDECAR_SOURCE.as_bytes()).map_err(|e| {
-                    Arx5Error::Spawn {
-                        command: "writing the embedded sidecar to a temporary file".into(),
-                        source: e,
-                    }
-                })?;
-                let tp = f.into_temp_path();
+                let tp = embedded_script()?;
                 (tp.to_path_buf(), Some(tp))
             }
         };
@@ -104,80 +153,58 @@ impl SidecarProcess {
         // Both pipes are drained for the sidecar's whole life: a full pipe
         // would block the SDK's logging and with it the control loop.
         let stdout = child.stdout.take().expect("stdout is piped");
-        let t_out = tail.clone();
-        std::thread::spawn(move || {
-            let mut r = BufReader::new(stdout);
-            let mut buf = Vec::new();
-            loop {
-                buf.clear();
-                match r.read_until(b'\n', &mut buf) {
-                    Ok(0) | Err(_) => break,
-                    Ok(_) => {}
-                }
-                let line = String::from_utf8_lossy(&buf).trim_end().to_string();
-                if let Some(i) = line.find(READY_PREFIX) {
-                    let port = line[i..]
-                        .split_whitespace()
-                        .find_map(|w| w.strip_prefix("port="))
-                        .and_then(|p| p.parse::<u16>().ok());
-                    if let Some(p) = port {
-                        let _ = tx.send(p);
-                        continue;
-                    }
-                }
-                tracing::debug!(target: "vadf_arx5::sidecar", "{line}");
-                push_tail(&t_out, line);
-            }
-        });
+        drain(stdout, tail.clone(), Some(tx));
         let stderr = child.stderr.take().expect("stderr is piped");
-        let t_err = tail.clone();
-        std::thread::spawn(move || {
-            let mut r = BufReader::new(stderr);
-            let mut buf = Vec::new();
-            loop {
-                buf.clear();
-                match r.read_until(b'\n', &mut buf) {
-                    Ok(0) | Err(_) => break,
-                    Ok(_) => {}
-                }
-                let line = String::from_utf8_lossy(&buf).trim_end().to_string();
-                tracing::info!(target: "vadf_arx5::sidecar", "{line}");
-                push_tail(&t_err, line);
-            }
-        });
-        let stdin = child.stdin.take();
+        drain(stderr, tail.clone(), None);
+        let token = new_token();
+        let mut stdin = child.stdin.take();
+        if let Some(s) = stdin.as_mut() {
+            // A sidecar that already exited shows up below, with its output.
+            let _ = s
+                .write_all(format!("{token}\n").as_bytes())
+                .and_then(|_| s.flush());
+        }
         let mut proc = SidecarProcess {
             child,
             stdin,
+            token,
             addr: String::new(),
             _script: temp,
             tail,
         };
-        let deadline = Instant::now() + startup_timeout;
+        proc.wait_ready(&rx, &command, startup_timeout)?;
+        Ok(proc)
+    }
+
+    /// Waits for the port the sidecar announces; an exit or a timeout is
+    /// an error with the sidecar's last output.
+    fn wait_ready(
+        &mut self,
+        rx: &mpsc::Receiver<u16>,
+        command: &str,
+        timeout: Duration,
+    ) -> Result<(), Arx5Error> {
+        let deadline = Instant::now() + timeout;
         loop {
-            match rx.recv_timeout(Duration::from_millis(50)) {
-                Ok(port) => {
-                    proc.addr = format!("127.0.0.1:{port}");
-                    return Ok(proc);
-                }
-                Err(mpsc::RecvTimeoutError::Timeout) => {}
-                Err(mpsc::RecvTimeoutError::Disconnected) => {}
+            if let Ok(port) = rx.recv_timeout(Duration::from_millis(50)) {
+                self.addr = format!("127.0.0.1:{port}");
+                return Ok(());
             }
-            if let Ok(Some(status)) = proc.child.try_wait() {
+            if let Ok(Some(status)) = self.child.try_wait() {
                 // Let the drain threads catch the last lines.
                 std::thread::sleep(Duration::from_millis(100));
                 return Err(Arx5Error::StartFailed {
                     detail: format!("`{command}` exited with {status}"),
-                    output: proc.output_tail(),
+                    output: self.output_tail(),
                 });
             }
             if Instant::now() > deadline {
-                let out = proc.output_tail();
-                proc.kill();
+                let out = self.output_tail();
+                self.kill();
                 return Err(Arx5Error::StartFailed {
                     detail: format!(
                         "`{command}` did not announce its port within {:.1} s",
-                        startup_timeout.as_secs_f64()
+                        timeout.as_secs_f64()
                     ),
                     output: out,
                 });
@@ -188,6 +215,11 @@ impl SidecarProcess {
     /// `127.0.0.1:PORT` the sidecar listens on.
     pub fn addr(&self) -> &str {
         &self.addr
+    }
+
+    /// The session token the sidecar requires in `hello`.
+    pub fn token(&self) -> &str {
+        &self.token
     }
 
     /// The sidecar's process id.

@@ -1,5 +1,7 @@
 //! Registration, config validation and the replay camera.
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 
 use vadf_api::testing::fixtures;
 use vadf_api::{BuildContext, PluginKind, Registry, RobotIo};
@@ -50,6 +52,45 @@ fn registered_and_validated() {
             "robot.workspace_low",
             "must be below",
         ),
+        (
+            "kind = \"arx5\"\nworkspace_high = [nan, 1, 1, 1, 1, 1]",
+            "robot.workspace_high",
+            "workspace_high[0] is NaN",
+        ),
+        (
+            "kind = \"arx5\"\nworkspace_low = [0, -inf, 0, 0, 0, 0]",
+            "robot.workspace_low",
+            "workspace_low[1] is -inf",
+        ),
+        (
+            "kind = \"arx5\"\njoint_pos_min = [0, 0, nan, 0, 0, 0]",
+            "robot.joint_pos_min",
+            "joint_pos_min[2] is NaN",
+        ),
+        (
+            "kind = \"arx5\"\njoint_pos_min = [0.5, 0]\njoint_pos_max = [0.4, 1]",
+            "robot.joint_pos_min",
+            "joint_pos_min[0] = 0.5 must be below joint_pos_max[0] = 0.4",
+        ),
+        (
+            "kind = \"arx5\"\nsim_initial_joint_pos = [inf, 0, 0, 0, 0, 0]",
+            "robot.sim_initial_joint_pos",
+            "is inf",
+        ),
+        ("kind = \"arx5\"\ncan_interface = \"../can0\"", "robot.can_interface", "not an interface name"),
+        (
+            "kind = \"arx5\"\nconnect = \"10.0.0.5:5555\"\ntoken_file = \"t\"",
+            "robot.connect",
+            "allow_remote = true",
+        ),
+        ("kind = \"arx5\"\nconnect = \"127.0.0.1:5555\"", "robot.token_file", "session token"),
+        ("kind = \"arx5\"\ntoken_file = \"t\"", "robot.token_file", "only applies with `connect`"),
+        ("kind = \"arx5\"\nallow_remote = true", "robot.allow_remote", "only applies with `connect`"),
+        (
+            "kind = \"arx5\"\nconnect = \"127.0.0.1:5555\"\ntoken_file = \"t\"\nlock_dir = \"l\"",
+            "robot.lock_dir",
+            "not with `connect`",
+        ),
     ];
     for (t, key, msg) in cases {
         let e = reg
@@ -59,6 +100,15 @@ fn registered_and_validated() {
         assert!(e.contains(key) && e.contains(msg), "{t}\n=> {e}");
         assert!(e.contains("robot.toml"), "{e}");
     }
+    // A remote sidecar is allowed when asked for.
+    reg.validate(
+        &c,
+        PluginKind::RobotIo,
+        &table(
+            "kind = \"arx5\"\nconnect = \"10.0.0.5:5555\"\ntoken_file = \"t\"\nallow_remote = true",
+        ),
+    )
+    .unwrap();
 }
 
 #[cfg(not(feature = "v4l2"))]
@@ -126,7 +176,8 @@ fn the_robot_serves_replayed_frames_in_step() {
     let d = tempfile::tempdir().unwrap();
     write_frames(d.path(), &[[10, 0, 0], [20, 0, 0], [30, 0, 0]]);
     let cfg = format!(
-        "control_hz = 50.0\n[camera]\nkind = \"replay\"\npath = \"{}\"",
+        "{}control_hz = 50.0\n[camera]\nkind = \"replay\"\npath = \"{}\"",
+        common::on("c-replay"),
         d.path().display()
     );
     let p: Arx5Params = vadf_api::toml::from_str(&cfg).unwrap();
@@ -139,7 +190,7 @@ fn the_robot_serves_replayed_frames_in_step() {
     let out = r.act(&[0.0; 7]).unwrap();
     assert_eq!(out.observation.image.as_ref().unwrap().data[0], 30);
     // Without a camera there is no frame.
-    let mut plain = Arx5Robot::start(Arx5Params::default(), Path::new(".")).unwrap();
+    let mut plain = common::start("c-plain", "");
     assert_eq!(plain.spec().frame_size, None);
     assert_eq!(plain.reset(0).unwrap().image, None);
 }

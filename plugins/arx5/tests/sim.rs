@@ -1,52 +1,18 @@
 //! The ARX5 RobotIo against the sidecar's sim backend, through the real TCP
-//! protocol. Every sidecar is started by the test and reaped on drop.
-use std::io::{BufRead, BufReader, Write};
-use std::net::TcpStream;
+//! protocol. Every sidecar is started by the test and reaped on drop; each
+//! test has its own CAN interface name (sidecars lock theirs).
+mod common;
+
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use common::*;
 use serde_json::{json, Value};
 use vadf_api::RobotIo;
-use vadf_arx5::protocol::{check_hello, Conn, Role, PROTOCOL_VERSION};
-use vadf_arx5::sidecar::{default_python, SidecarProcess};
-use vadf_arx5::{Arx5Params, Arx5Robot};
+use vadf_arx5::protocol::{check_hello, Role, PROTOCOL_VERSION};
+use vadf_arx5::Arx5Robot;
 
 const HOME_TOL: f64 = 1e-6;
-
-fn params(toml: &str) -> Arx5Params {
-    vadf_api::toml::from_str(toml).unwrap_or_else(|e| panic!("test config: {e}\n{toml}"))
-}
-
-fn start(toml: &str) -> Arx5Robot {
-    Arx5Robot::start(params(toml), Path::new(".")).unwrap_or_else(|e| panic!("start: {e}"))
-}
-
-/// A sidecar started by the test itself (so it can be killed or signalled).
-fn sidecar(args: &[&str]) -> SidecarProcess {
-    let mut a: Vec<String> = vec!["--backend".into(), "sim".into()];
-    a.extend(args.iter().map(|s| s.to_string()));
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("sidecar/arx5_sidecar.py");
-    SidecarProcess::spawn(
-        &default_python(),
-        Some(&script),
-        &a,
-        Duration::from_secs(60),
-    )
-    .unwrap_or_else(|e| panic!("sidecar: {e}"))
-}
-
-fn conn(addr: &str, role: Role) -> Conn {
-    let mut c = Conn::connect(addr, Duration::from_secs(5)).unwrap();
-    c.hello(role).unwrap();
-    c
-}
-
-fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-}
 
 fn f64s(v: &[f32]) -> Vec<f64> {
     v.iter().map(|&x| x as f64).collect()
@@ -54,8 +20,10 @@ fn f64s(v: &[f32]) -> Vec<f64> {
 
 #[test]
 fn reset_homes_and_a_joint_trajectory_reaches_its_target() {
-    let mut r =
-        start("control_hz = 50.0\nsim_initial_joint_pos = [0.6, 0.8, 0.7, -0.4, 0.3, -0.5]");
+    let mut r = start(
+        "s01",
+        "control_hz = 50.0\nsim_initial_joint_pos = [0.6, 0.8, 0.7, -0.4, 0.3, -0.5]",
+    );
     assert_eq!(r.hello().robot_model, "X5");
     assert_eq!(r.hello().protocol, PROTOCOL_VERSION);
     assert!(
@@ -107,7 +75,7 @@ fn reset_homes_and_a_joint_trajectory_reaches_its_target() {
 
 #[test]
 fn a_cartesian_move_reaches_its_target() {
-    let mut r = start("control_hz = 50.0\naction_mode = \"cartesian\"");
+    let mut r = start("s02", "control_hz = 50.0\naction_mode = \"cartesian\"");
     let obs = r.reset(1).unwrap();
     let home = r.hello().home_pose.clone();
     assert!(
@@ -146,7 +114,10 @@ fn a_cartesian_move_reaches_its_target() {
 
 #[test]
 fn out_of_limit_and_jumping_commands_are_clipped() {
-    let mut r = start("control_hz = 50.0\nmax_joint_step = 0.2\nmax_gripper_step = 0.02");
+    let mut r = start(
+        "s03",
+        "control_hz = 50.0\nmax_joint_step = 0.2\nmax_gripper_step = 0.02",
+    );
     r.reset(0).unwrap();
     let mut action = [10.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
     let out = r.act(&action).unwrap();
@@ -177,7 +148,7 @@ fn out_of_limit_and_jumping_commands_are_clipped() {
 
 #[test]
 fn nan_is_refused_and_nothing_is_sent() {
-    let mut r = start("control_hz = 50.0");
+    let mut r = start("s04", "control_hz = 50.0");
     r.reset(0).unwrap();
     r.act(&[0.1, 0.1, 0.1, 0.0, 0.0, 0.0, 0.0]).unwrap();
     let before = r.arm_state().unwrap().target.unwrap();
@@ -201,35 +172,10 @@ fn nan_is_refused_and_nothing_is_sent() {
     r.act(&[0.1, 0.1, 0.1, 0.0, 0.0, 0.0, 0.0]).unwrap();
 }
 
-/// A raw line-protocol client, for what the Rust client never sends.
-struct Raw {
-    w: TcpStream,
-    r: BufReader<TcpStream>,
-}
-
-impl Raw {
-    fn new(addr: &str, role: &str) -> Raw {
-        let w = TcpStream::connect(addr).unwrap();
-        w.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-        let r = BufReader::new(w.try_clone().unwrap());
-        let mut raw = Raw { w, r };
-        let h = raw.send(&format!(r#"{{"op":"hello","protocol":1,"role":"{role}"}}"#));
-        assert_eq!(h["ok"], true, "{h}");
-        raw
-    }
-
-    fn send(&mut self, line: &str) -> Value {
-        self.w.write_all(format!("{line}\n").as_bytes()).unwrap();
-        let mut s = String::new();
-        self.r.read_line(&mut s).unwrap();
-        serde_json::from_str(&s).unwrap_or_else(|e| panic!("{e}: {s}"))
-    }
-}
-
 #[test]
 fn the_sidecar_checks_and_clips_on_its_own() {
-    let sc = sidecar(&["--max-joint-step", "0.2"]);
-    let mut c = Raw::new(sc.addr(), "control");
+    let sc = sidecar("s05", &["--max-joint-step", "0.2"]);
+    let mut c = Raw::new(&sc, "control");
     // Commands before reset: the arm starts in damping.
     let v = c.send(r#"{"op":"joint_cmd","pos":[0,0,0,0,0,0]}"#);
     assert_eq!(v["error"]["code"], "damping", "{v}");
@@ -265,49 +211,43 @@ fn the_sidecar_checks_and_clips_on_its_own() {
     }
     assert_eq!(v["gripper"], 0.0);
     // Observers may not command.
-    let mut o = Raw::new(sc.addr(), "observer");
+    let mut o = Raw::new(&sc, "observer");
     let v = o.send(r#"{"op":"joint_cmd","pos":[0,0,0,0,0,0]}"#);
     assert_eq!(v["error"]["code"], "not_controller", "{v}");
     // Only one controller.
-    let w = TcpStream::connect(sc.addr()).unwrap();
-    let mut second = Raw {
-        r: BufReader::new(w.try_clone().unwrap()),
-        w,
-    };
-    let v = second.send(r#"{"op":"hello","protocol":1,"role":"control"}"#);
+    let mut second = Raw::bare(sc.addr());
+    let v = second.send(&hello_line("control", sc.token()));
     assert_eq!(v["error"]["code"], "busy", "{v}");
 }
 
 #[test]
 fn a_protocol_mismatch_names_both_versions() {
-    let sc = sidecar(&[]);
-    let w = TcpStream::connect(sc.addr()).unwrap();
-    let mut raw = Raw {
-        r: BufReader::new(w.try_clone().unwrap()),
-        w,
-    };
+    let sc = sidecar("s06", &[]);
+    let mut raw = Raw::bare(sc.addr());
     let v = raw.send(r#"{"op":"hello","protocol":99,"role":"control"}"#);
     let m = v["error"]["message"].as_str().unwrap();
     assert_eq!(v["error"]["code"], "protocol_mismatch");
     assert!(
-        m.contains("client speaks 99") && m.contains("speaks 1"),
+        m.contains("client speaks 99") && m.contains(&format!("speaks {PROTOCOL_VERSION}")),
         "{m}"
     );
+    // A mismatched hello closes the connection.
+    assert!(raw.closed());
     // The client's own check, on a reply from a newer sidecar.
-    let e = check_hello("127.0.0.1:1", json!({"protocol": 2, "sidecar": "9.9.9"}))
+    let e = check_hello("127.0.0.1:1", json!({"protocol": 3, "sidecar": "9.9.9"}))
         .unwrap_err()
         .to_string();
     assert!(
-        e.contains("speaks protocol 1") && e.contains("protocol 2 (sidecar 9.9.9)"),
+        e.contains("speaks protocol 2") && e.contains("protocol 3 (sidecar 9.9.9)"),
         "{e}"
     );
 }
 
 #[test]
 fn the_watchdog_damps_a_client_that_stops_sending() {
-    let sc = sidecar(&["--watchdog-ms", "100"]);
-    let mut c = conn(sc.addr(), Role::Control);
-    let mut o = conn(sc.addr(), Role::Observer);
+    let sc = sidecar("s07", &["--watchdog-ms", "100"]);
+    let mut c = conn(&sc, Role::Control);
+    let mut o = conn(&sc, Role::Observer);
     c.set_timeout(Duration::from_secs(20)).unwrap();
     c.request("reset_to_home", Value::Null).unwrap();
     c.request("joint_cmd", json!({"pos": [0.3, 0.2, 0.1, 0.0, 0.0, 0.0]}))
@@ -344,7 +284,10 @@ fn the_watchdog_damps_a_client_that_stops_sending() {
 
 #[test]
 fn the_heartbeat_holds_through_short_pauses_and_not_beyond() {
-    let mut r = start("control_hz = 50.0\nwatchdog_ms = 200\nhold_timeout_s = 1.0");
+    let mut r = start(
+        "s08",
+        "control_hz = 50.0\nwatchdog_ms = 200\nhold_timeout_s = 1.0",
+    );
     r.reset(0).unwrap();
     r.act(&[0.1, 0.1, 0.1, 0.0, 0.0, 0.0, 0.0]).unwrap();
     // An inference pause of 2.5 watchdog periods: held by the heartbeat.
@@ -367,10 +310,10 @@ fn the_heartbeat_holds_through_short_pauses_and_not_beyond() {
 
 #[test]
 fn dropping_the_client_damps_the_arm() {
-    let sc = sidecar(&[]);
-    let mut o = conn(sc.addr(), Role::Observer);
+    let sc = sidecar("s09", &[]);
+    let mut o = conn(&sc, Role::Observer);
     {
-        let mut r = start(&format!("connect = \"{}\"\ncontrol_hz = 50.0", sc.addr()));
+        let mut r = start_connected(&sc, "control_hz = 50.0");
         assert_eq!(r.sidecar_pid(), None);
         r.reset(0).unwrap();
         r.act(&[0.2, 0.1, 0.1, 0.0, 0.0, 0.0, 0.0]).unwrap();
@@ -379,17 +322,14 @@ fn dropping_the_client_damps_the_arm() {
     let s = o.state().unwrap();
     assert_eq!(s.mode, "damping", "{s:?}");
     // The control slot is free again.
-    let mut r = start(&format!("connect = \"{}\"", sc.addr()));
+    let mut r = start_connected(&sc, "");
     r.reset(0).unwrap();
 }
 
 #[test]
 fn a_killed_sidecar_is_a_clear_error_not_a_hang() {
-    let mut sc = sidecar(&[]);
-    let mut r = start(&format!(
-        "connect = \"{}\"\ncontrol_hz = 50.0\nio_timeout_s = 1.0",
-        sc.addr()
-    ));
+    let mut sc = sidecar("s10", &[]);
+    let mut r = start_connected(&sc, "control_hz = 50.0\nio_timeout_s = 1.0");
     r.reset(0).unwrap();
     for k in 0..5 {
         r.act(&[0.02 * k as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -412,7 +352,7 @@ fn a_killed_sidecar_is_a_clear_error_not_a_hang() {
 
 #[test]
 fn a_started_sidecar_exits_with_its_client() {
-    let mut r = start("control_hz = 50.0");
+    let mut r = start("s11", "control_hz = 50.0");
     let pid = r.sidecar_pid().unwrap();
     r.reset(0).unwrap();
     drop(r);
@@ -425,8 +365,8 @@ fn a_started_sidecar_exits_with_its_client() {
 
 #[test]
 fn sigterm_damps_the_arm_before_the_sidecar_exits() {
-    let mut sc = sidecar(&[]);
-    let mut c = conn(sc.addr(), Role::Control);
+    let mut sc = sidecar("s12", &[]);
+    let mut c = conn(&sc, Role::Control);
     c.set_timeout(Duration::from_secs(20)).unwrap();
     c.request("reset_to_home", Value::Null).unwrap();
     c.request("joint_cmd", json!({"pos": [0.3, 0.0, 0.0, 0.0, 0.0, 0.0]}))
@@ -449,11 +389,11 @@ fn sigterm_damps_the_arm_before_the_sidecar_exits() {
 
 #[test]
 fn an_emergency_is_an_error_and_never_retried() {
-    let sc = sidecar(&[]);
-    let mut r = start(&format!("connect = \"{}\"\ncontrol_hz = 50.0", sc.addr()));
+    let sc = sidecar("s13", &[]);
+    let mut r = start_connected(&sc, "control_hz = 50.0");
     r.reset(0).unwrap();
     r.act(&[0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).unwrap();
-    let mut o = conn(sc.addr(), Role::Observer);
+    let mut o = conn(&sc, Role::Observer);
     o.request("sim_fault", Value::Null).unwrap();
     let e = r
         .act(&[0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -473,7 +413,7 @@ fn an_emergency_is_an_error_and_never_retried() {
 #[test]
 fn the_hardware_backend_without_a_can_bus_fails_clearly() {
     let e = match Arx5Robot::start(
-        params("backend = \"hardware\"\ncan_interface = \"can9\""),
+        params(&format!("{}backend = \"hardware\"", on("can9"))),
         Path::new("."),
     ) {
         Ok(_) => panic!("a hardware sidecar started without a CAN bus"),
@@ -484,15 +424,18 @@ fn the_hardware_backend_without_a_can_bus_fails_clearly() {
 
 #[test]
 fn act_before_reset_is_refused() {
-    let mut r = start("");
+    let mut r = start("s15", "");
     let e = r.act(&[0.0; 7]).unwrap_err().to_string();
     assert!(e.contains("call reset first"), "{e}");
 }
 
 #[test]
 fn targets_stay_near_the_measured_position() {
-    let sc = sidecar(&["--max-joint-step", "0.3", "--max-tracking-error", "0.1"]);
-    let mut c = Raw::new(sc.addr(), "control");
+    let sc = sidecar(
+        "s16",
+        &["--max-joint-step", "0.3", "--max-tracking-error", "0.1"],
+    );
+    let mut c = Raw::new(&sc, "control");
     assert_eq!(c.send(r#"{"op":"reset_to_home"}"#)["mode"], "position");
     // At home and at rest: a 0.3 rad step is cut to 0.1 rad from the measured pose.
     let v = c.send(r#"{"op":"joint_cmd","pos":[1,0,0,0,0,0]}"#);
@@ -505,9 +448,12 @@ fn targets_stay_near_the_measured_position() {
 #[test]
 fn damping_during_homing_wins() {
     // 2.5 rad from home at 5 rad/s: homing takes about 0.5 s.
-    let sc = sidecar(&["--sim-initial-joint-pos", "2.5", "0", "0", "0", "0", "0"]);
-    let mut c = Raw::new(sc.addr(), "control");
-    let mut o = Raw::new(sc.addr(), "observer");
+    let sc = sidecar(
+        "s17",
+        &["--sim-initial-joint-pos", "2.5", "0", "0", "0", "0", "0"],
+    );
+    let mut c = Raw::new(&sc, "control");
+    let mut o = Raw::new(&sc, "observer");
     let homing = std::thread::spawn(move || c.send(r#"{"op":"reset_to_home"}"#));
     std::thread::sleep(Duration::from_millis(100));
     assert_eq!(o.send(r#"{"op":"damping"}"#)["ok"], true);
