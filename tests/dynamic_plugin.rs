@@ -126,7 +126,12 @@ fn tamper(envs: &[(&str, &str)], features: &[&str]) -> PathBuf {
     let _one_at_a_time = BUILD.lock().unwrap_or_else(|e| e.into_inner());
     let manifest = common::root().join("tests/plugin-tamper/Cargo.toml");
     let built = common::build_cdylib(&manifest, features, envs);
-    // Each variant overwrites the same artifact: keep a copy.
+    // Each variant overwrites the same artifact: keep a copy, under a name of
+    // its own per call. Loaded libraries stay mapped (RTLD_NODELETE), and
+    // writing over a mapped file would pull the pages from under the process
+    // (SIGBUS).
+    static COPIES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let copy = COPIES.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
     let dir = std::env::temp_dir().join(format!("vadf-tamper-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let name = envs
@@ -136,7 +141,7 @@ fn tamper(envs: &[(&str, &str)], features: &[&str]) -> PathBuf {
         .collect::<Vec<_>>()
         .join("-");
     let dst = dir.join(format!(
-        "lib{}.so",
+        "lib{}-{copy}.so",
         if name.is_empty() { "good" } else { &name }
     ));
     std::fs::copy(&built, &dst).unwrap();

@@ -64,9 +64,15 @@ fn toml_blocks(text: &str) -> Vec<(usize, String)> {
 
 /// A Cargo manifest snippet (a plugin crate's `[dev-dependencies]`...), not a config.
 fn is_cargo_manifest(t: &toml::Table) -> bool {
-    ["package", "dependencies", "dev-dependencies", "features", "workspace"]
-        .iter()
-        .any(|k| t.contains_key(*k))
+    [
+        "package",
+        "dependencies",
+        "dev-dependencies",
+        "features",
+        "workspace",
+    ]
+    .iter()
+    .any(|k| t.contains_key(*k))
 }
 
 /// Plugins linked only with a cargo feature this test binary may lack.
@@ -101,8 +107,8 @@ fn validate_in_scratch(config: &toml::Table) -> Result<(), String> {
 
 /// The file inside `dir` that `msg` says does not exist.
 fn missing_file(msg: &str, dir: &Path) -> Option<PathBuf> {
-    let start = msg.find(dir.to_str()?)?;
-    let end = start + msg[start..].find(" does not exist")?;
+    let end = msg.find(" does not exist")?;
+    let start = msg[..end].rfind(dir.to_str()?)?;
     let p = PathBuf::from(&msg[start..end]);
     (!p.exists()).then_some(p)
 }
@@ -120,19 +126,21 @@ fn every_toml_block_in_every_readme_is_a_valid_config() {
         let rel = file.strip_prefix(root).unwrap();
         for (line, block) in toml_blocks(&text) {
             let at = format!("{}:{line}", rel.display());
-            let mut fragment: toml::Table = match toml::from_str(&block) {
+            let fragment: toml::Table = match toml::from_str(&block) {
                 Ok(t) => t,
                 Err(e) => {
                     failures.push(format!("{at}: not TOML: {e}"));
                     continue;
                 }
             };
-            if is_cargo_manifest(&fragment) || is_feature_gated(rel) {
+            // `[plugins] load` names a library on the reader's machine;
+            // tests/dynamic_plugin.rs loads real ones through such configs.
+            if is_cargo_manifest(&fragment)
+                || is_feature_gated(rel)
+                || fragment.contains_key("plugins")
+            {
                 continue;
             }
-            // `[plugins] load` names a library on the reader's machine;
-            // tests/dynamic_plugin.rs loads real ones.
-            fragment.remove("plugins");
             if let Err(e) = validate_in_scratch(&inherit(&base, &fragment)) {
                 failures.push(format!("{at}: {e}"));
             }
