@@ -8,6 +8,7 @@
 #![warn(missing_docs)]
 
 pub mod abi;
+pub mod atomic;
 pub mod data;
 pub mod error;
 #[cfg(test)]
