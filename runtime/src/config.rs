@@ -13,7 +13,8 @@ use crate::error::{Result, RuntimeError};
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunConfig {
-    /// Run name; outputs go to `runs/<name>/`.
+    /// Run name; outputs go to `runs/<name>/`, so it is one folder name
+    /// (checked by [`check_name`]).
     #[serde(default = "default_name")]
     pub name: String,
     /// Seed of everything random in the run.
@@ -127,6 +128,7 @@ impl Composition {
                     e.into_inner().to_string(),
                 )
             })?;
+        check_name(&config.name).map_err(|m| cfg_err("name".into(), m))?;
         let mut registry = Registry::with_builtins()?;
         for lib in &config.plugins.load {
             let path = if lib.is_absolute() {
@@ -256,6 +258,23 @@ impl Composition {
     }
 }
 
+/// A run name is one folder name under `runs/`: not empty, no `/` or `\\`,
+/// not `.` or `..`, so `runs/<name>` cannot point anywhere else.
+pub fn check_name(name: &str) -> std::result::Result<(), String> {
+    let bad = name.is_empty()
+        || name == "."
+        || name == ".."
+        || name.contains(['/', '\\', '\0'])
+        || Path::new(name).is_absolute();
+    if bad {
+        return Err(format!(
+            "`{name}` is not a run name: outputs go to runs/<name>, so it must be one \
+             folder name (not empty, no `/` or `\\`, not `.` or `..`), e.g. name = \"pick-place-aln\""
+        ));
+    }
+    Ok(())
+}
+
 /// Parses `cpu`, `cuda`, `cuda:N`.
 pub fn parse_device(s: &str) -> Option<tch::Device> {
     match s {
@@ -298,4 +317,31 @@ pub fn check_action_steps(ctx: &BuildContext, table: &toml::Table, prefix: &str)
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const POLICY: &str =
+        "[policy]\nstate_dim = 3\naction_dim = 2\nhorizon = 8\nn_obs_steps = 2\nn_action_steps = 4\n";
+
+    fn load(name: &str) -> Result<Composition> {
+        let src = format!("name = {}\n{POLICY}", toml::Value::String(name.into()));
+        Composition::from_str(Path::new("run.toml"), &src)
+    }
+
+    #[test]
+    fn a_run_name_cannot_leave_runs() {
+        for bad in ["", ".", "..", "../x", "a/b", "/tmp/x", "a\\b", "x/../.."] {
+            let e = load(bad).err().expect(bad).to_string();
+            assert!(
+                e.starts_with("run.toml: `name`:") && e.contains("one folder name"),
+                "{bad}: {e}"
+            );
+        }
+        for good in ["demo", "pick-place.v2", "..x", "run 1"] {
+            assert_eq!(load(good).unwrap().config.name, good);
+        }
+    }
 }

@@ -33,7 +33,7 @@ mod state;
 pub mod summary;
 
 pub use options::{lr_factor, DecayOn, TrainOptions};
-pub use parts::{RunSpec, TrainParts};
+pub use parts::{outputs, RunSpec, TrainParts};
 pub use summary::{MetricsLine, TrainSummary};
 
 /// One training step's outcome.

@@ -24,6 +24,18 @@ pub struct TrainParts {
     pub device: Device,
 }
 
+/// The names a run writes into its run directory.
+pub mod outputs {
+    /// One JSON line per logged step.
+    pub const METRICS: &str = "metrics.jsonl";
+    /// The run summary.
+    pub const SUMMARY: &str = "summary.json";
+    /// The checkpoint directories (`step_*`, `last`).
+    pub const CHECKPOINTS: &str = "checkpoints";
+    /// All of them.
+    pub const ALL: [&str; 3] = [METRICS, SUMMARY, CHECKPOINTS];
+}
+
 /// Where a run writes and what it continues from.
 #[derive(Debug, Clone, Default)]
 pub struct RunSpec {

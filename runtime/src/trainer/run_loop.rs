@@ -5,6 +5,9 @@ use std::io::Write as _;
 use std::path::Path;
 use std::time::Instant;
 
+use vadf_api::atomic;
+
+use super::parts::outputs;
 use super::summary::{entropy, LossBuckets, MetricsLine, TrainSummary};
 use super::{StepResult, Trainer};
 use crate::error::{Result, RuntimeError};
@@ -20,8 +23,11 @@ struct LogWindow {
 /// Validation loss and its per-sample `(k, loss)` pairs.
 type Validation = (f64, Vec<(i64, f32)>);
 
-/// Opens `metrics.jsonl` for appending; on resume, the lines after the
-/// checkpoint's step (logged by the interrupted run) are dropped first.
+/// Opens `metrics.jsonl` for appending. Lines are appended whole and fsynced
+/// ([`append_line`]), so a kill can tear only the last one; on resume the file
+/// is first rewritten atomically with the complete lines up to the
+/// checkpoint's step (a torn line, and the lines the interrupted run logged
+/// after its checkpoint, are dropped).
 fn open_metrics(path: &Path, resumed_at: usize) -> Result<fs::File> {
     if path.is_file() {
         let text = fs::read_to_string(path).map_err(|e| RuntimeError::io(path, e))?;
@@ -30,12 +36,22 @@ fn open_metrics(path: &Path, resumed_at: usize) -> Result<fs::File> {
             .filter(|l| serde_json::from_str::<MetricsLine>(l).is_ok_and(|m| m.step <= resumed_at))
             .map(|l| format!("{l}\n"))
             .collect();
-        fs::write(path, kept).map_err(|e| RuntimeError::io(path, e))?;
+        atomic::write_atomic(path, kept.as_bytes())?;
     }
     fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(path)
+        .map_err(|e| RuntimeError::io(path, e))
+}
+
+/// Appends `line` as one JSON line in a single write, then fsyncs.
+fn append_line(f: &mut fs::File, path: &Path, line: &MetricsLine) -> Result<()> {
+    let mut js =
+        serde_json::to_string(line).map_err(|e| RuntimeError::invalid("metrics", e.to_string()))?;
+    js.push('\n');
+    f.write_all(js.as_bytes())
+        .and_then(|_| f.sync_data())
         .map_err(|e| RuntimeError::io(path, e))
 }
 
@@ -58,7 +74,7 @@ fn progress_bar(show: bool, total: usize, start: usize) -> indicatif::ProgressBa
 fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
     let js = serde_json::to_string_pretty(value)
         .map_err(|e| RuntimeError::invalid("summary", e.to_string()))?;
-    fs::write(path, js).map_err(|e| RuntimeError::io(path, e))
+    Ok(atomic::write_atomic(path, js.as_bytes())?)
 }
 
 /// Mean of the last `n` losses (NaN when there are none).
@@ -94,11 +110,14 @@ struct Progress {
 impl Trainer {
     /// Runs to `opts.steps`: logs, validates, checkpoints, writes
     /// `metrics.jsonl` (on resume, lines after the checkpoint's step are
-    /// dropped and the new ones appended) and `summary.json`.
+    /// dropped and the new ones appended) and `summary.json`. Checkpoints
+    /// left half-saved by a killed run are recovered first.
     pub fn run(&mut self) -> Result<TrainSummary> {
         let run_dir = self.run.run_dir.clone();
         fs::create_dir_all(&run_dir).map_err(|e| RuntimeError::io(&run_dir, e))?;
-        let metrics_path = run_dir.join("metrics.jsonl");
+        let ck_root = run_dir.join(outputs::CHECKPOINTS);
+        crate::checkpoint::recover_all(&ck_root)?;
+        let metrics_path = run_dir.join(outputs::METRICS);
         let total = self.opts.steps;
         let mut p = Progress {
             metrics: open_metrics(&metrics_path, self.step)?,
@@ -115,7 +134,6 @@ impl Trainer {
             total_time_ms: 0.0,
             last_checkpoint: None,
         };
-        let ck_root = run_dir.join("checkpoints");
         while self.step < total {
             let t0 = Instant::now();
             let r = self.train_step()?;
@@ -135,7 +153,7 @@ impl Trainer {
             p.last_checkpoint = Some(dir);
         }
         let summary = self.summary(p)?;
-        write_json(&run_dir.join("summary.json"), &summary)?;
+        write_json(&run_dir.join(outputs::SUMMARY), &summary)?;
         Ok(summary)
     }
 
@@ -161,9 +179,7 @@ impl Trainer {
         }
         if s % self.opts.log_every == 0 || s == total || val.is_some() {
             let line = self.metrics_line(&p.window, val.as_ref().map(|v| v.0), r.lr);
-            let js = serde_json::to_string(&line)
-                .map_err(|e| RuntimeError::invalid("metrics", e.to_string()))?;
-            writeln!(p.metrics, "{js}").map_err(|e| RuntimeError::io(&p.metrics_path, e))?;
+            append_line(&mut p.metrics, &p.metrics_path, &line)?;
             p.bar.set_message(format!(
                 "loss {:.4}{}",
                 line.loss,
@@ -228,5 +244,59 @@ impl Trainer {
             }
             None => train.rows(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn line(step: usize) -> MetricsLine {
+        MetricsLine {
+            step,
+            loss: 0.5,
+            val_loss: None,
+            lr: 1e-3,
+            sampler_entropy: 1.0,
+            step_time_ms: 2.0,
+        }
+    }
+
+    fn steps(path: &Path) -> Vec<usize> {
+        fs::read_to_string(path)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<MetricsLine>(l).unwrap().step)
+            .collect()
+    }
+
+    #[test]
+    fn a_torn_metrics_line_is_dropped_on_resume() {
+        let d = tempfile::tempdir().unwrap();
+        let path = d.path().join("metrics.jsonl");
+        let mut f = open_metrics(&path, 0).unwrap();
+        for s in 1..=4 {
+            append_line(&mut f, &path, &line(s)).unwrap();
+        }
+        drop(f);
+        // a kill in the middle of writing line 5
+        let whole = serde_json::to_string(&line(5)).unwrap();
+        let mut text = fs::read_to_string(&path).unwrap();
+        text.push_str(&whole[..whole.len() / 2]);
+        fs::write(&path, text).unwrap();
+        // resumed from the checkpoint of step 3: lines 4 and the torn 5 go
+        let mut f = open_metrics(&path, 3).unwrap();
+        assert_eq!(steps(&path), [1, 2, 3]);
+        append_line(&mut f, &path, &line(4)).unwrap();
+        assert_eq!(steps(&path), [1, 2, 3, 4]);
+        // resumed from step 4 with the torn line last: it is dropped too
+        let mut text = fs::read_to_string(&path).unwrap();
+        text.push_str(&whole[..whole.len() / 3]);
+        fs::write(&path, text).unwrap();
+        let mut f = open_metrics(&path, 4).unwrap();
+        append_line(&mut f, &path, &line(5)).unwrap();
+        assert_eq!(steps(&path), [1, 2, 3, 4, 5]);
+        let left: Vec<_> = fs::read_dir(d.path()).unwrap().collect();
+        assert_eq!(left.len(), 1, "no temp file left");
     }
 }

@@ -126,7 +126,7 @@ impl Trainer {
     fn restore_ema(&mut self, dir: &Path, ema_step: Option<u64>) -> Result<()> {
         match (&mut self.ema, ema_step) {
             (Some(ema), Some(s)) => {
-                let t = checkpoint::read_tensors(&dir.join(checkpoint::files::EMA))?;
+                let t = checkpoint::read_ema(dir)?;
                 ema.load(s, &t)?;
             }
             (None, None) => {}

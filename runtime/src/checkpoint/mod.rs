@@ -1,4 +1,4 @@
-//! Checkpoint directories, written atomically.
+//! Checkpoint directories, written crash-safely and checked when read.
 //!
 //! ```text
 //! <dir>/model.safetensors          the model's variables
@@ -7,23 +7,34 @@
 //! <dir>/config.toml                the resolved run config, as the caller gave it
 //! <dir>/trainer_state.json         step, RNG state, optimiser step, EMA step, sampler JSON states
 //! <dir>/trainer_state.safetensors  optimiser moments and sampler tensors
+//! <dir>/manifest.json              every other file's name, size and SHA-256
 //! ```
 //!
-//! The directory is first written next to the target (`.<name>.tmp-<pid>`),
-//! every file fsynced, then renamed into place; an existing target is moved
-//! aside first and removed after the rename, so at every instant either the
-//! old or the new complete checkpoint is on disk.
+//! The directory is written next to the target (`.<name>.tmp-<pid>-<n>`),
+//! the manifest last, the whole tree fsynced, then committed with
+//! [`vadf_api::atomic::commit_dir`] (an existing target moved aside, the new
+//! one renamed into place, the old one removed), so a `kill -9` at any
+//! instant leaves the old or the new complete checkpoint. Writers and readers
+//! first [`vadf_api::atomic::recover`] the directory: a target missing while
+//! a dead writer's moved-aside copy exists is put back, dead writers' temps
+//! are removed. Every file read is checked against the manifest.
+//!
+//! Test hook: besides the protocol's points ([`vadf_api::atomic::CRASH_POINTS`]),
+//! `VADF_TEST_CRASH_AT=checkpoint-partial` (debug builds) kills the process
+//! when the temporary directory holds the model weights only.
 use std::fs;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Tensor};
-use vadf_api::{rng::Rng, PolicyDims};
+use vadf_api::{atomic, rng::Rng, PolicyDims};
 
 use crate::data::LinearNormalizer;
 use crate::error::{Result, RuntimeError};
 /// The tensors under `prefix.`, the prefix removed (the trainer state's parts).
 pub use vadf_nn::strip_prefix;
+
+pub mod manifest;
 
 /// File names inside a checkpoint directory.
 pub mod files {
@@ -39,6 +50,8 @@ pub mod files {
     pub const TRAINER_JSON: &str = "trainer_state.json";
     /// Trainer state (tensor part).
     pub const TRAINER_TENSORS: &str = "trainer_state.safetensors";
+    /// Names, sizes and SHA-256 of the other files.
+    pub const MANIFEST: &str = "manifest.json";
 }
 
 /// The data normalisers of a policy and the shapes they belong to.
@@ -106,12 +119,6 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RuntimeError + '_ {
     move |e| RuntimeError::io(path, e)
 }
 
-fn fsync(path: &Path) -> Result<()> {
-    fs::File::open(path)
-        .and_then(|f| f.sync_all())
-        .map_err(io(path))
-}
-
 fn write_tensors(path: &Path, tensors: &[(String, Tensor)]) -> Result<()> {
     let cpu: Vec<(String, Tensor)> = tensors
         .iter()
@@ -124,13 +131,13 @@ fn write_tensors(path: &Path, tensors: &[(String, Tensor)]) -> Result<()> {
         .collect();
     Tensor::write_safetensors(&cpu, path).map_err(|e| {
         RuntimeError::invalid(path.display().to_string(), format!("cannot write: {e}"))
-    })?;
-    fsync(path)
+    })
 }
 
-fn write_text(path: &Path, text: &str) -> Result<()> {
-    fs::write(path, text).map_err(io(path))?;
-    fsync(path)
+fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let js = serde_json::to_string_pretty(value)
+        .map_err(|e| RuntimeError::invalid(path.display().to_string(), e.to_string()))?;
+    fs::write(path, js).map_err(io(path))
 }
 
 fn sorted_vars(vs: &VarStore) -> Vec<(String, Tensor)> {
@@ -139,76 +146,81 @@ fn sorted_vars(vs: &VarStore) -> Vec<(String, Tensor)> {
     v
 }
 
-/// Writes a checkpoint directory atomically (see the module docs).
-pub fn write_checkpoint(dir: &Path, data: &CheckpointData) -> Result<()> {
-    let parent = dir
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    fs::create_dir_all(parent).map_err(io(parent))?;
-    let name = dir
-        .file_name()
-        .ok_or_else(|| {
-            RuntimeError::invalid("checkpoint path", format!("{} has no name", dir.display()))
-        })?
-        .to_string_lossy()
-        .to_string();
-    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+/// Every file of `data` and the manifest into the (new, empty) directory `tmp`.
+fn write_files(tmp: &Path, target: &Path, data: &CheckpointData) -> Result<()> {
+    write_tensors(&tmp.join(files::MODEL), &sorted_vars(data.model))?;
+    atomic::crash_point("checkpoint-partial", target);
+    if let Some(ema) = &data.ema {
+        write_tensors(&tmp.join(files::EMA), ema)?;
     }
+    write_json(&tmp.join(files::NORMALIZER), data.normalizers)?;
+    let cfg = tmp.join(files::CONFIG);
+    fs::write(&cfg, data.config).map_err(io(&cfg))?;
+    if let Some((state, tensors)) = &data.trainer {
+        write_json(&tmp.join(files::TRAINER_JSON), state)?;
+        write_tensors(&tmp.join(files::TRAINER_TENSORS), tensors)?;
+    }
+    manifest::write(tmp)?;
+    Ok(atomic::sync_tree(tmp)?)
+}
+
+/// Writes a checkpoint directory crash-safely (see the module docs).
+pub fn write_checkpoint(dir: &Path, data: &CheckpointData) -> Result<()> {
+    if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+        fs::create_dir_all(parent).map_err(io(parent))?;
+    }
+    atomic::recover(dir)?;
+    let tmp = atomic::temp_sibling(dir)?;
     fs::create_dir(&tmp).map_err(io(&tmp))?;
-    let res = (|| -> Result<()> {
-        write_tensors(&tmp.join(files::MODEL), &sorted_vars(data.model))?;
-        if let Some(ema) = &data.ema {
-            write_tensors(&tmp.join(files::EMA), ema)?;
-        }
-        let norm = serde_json::to_string_pretty(data.normalizers)
-            .map_err(|e| RuntimeError::invalid("normalizer.json", e.to_string()))?;
-        write_text(&tmp.join(files::NORMALIZER), &norm)?;
-        write_text(&tmp.join(files::CONFIG), data.config)?;
-        if let Some((state, tensors)) = &data.trainer {
-            let js = serde_json::to_string_pretty(state)
-                .map_err(|e| RuntimeError::invalid("trainer_state.json", e.to_string()))?;
-            write_text(&tmp.join(files::TRAINER_JSON), &js)?;
-            write_tensors(&tmp.join(files::TRAINER_TENSORS), tensors)?;
-        }
-        fsync(&tmp)?;
-        Ok(())
-    })();
-    if let Err(e) = res {
+    if let Err(e) = write_files(&tmp, dir, data) {
         let _ = fs::remove_dir_all(&tmp);
         return Err(e);
     }
-    let old = parent.join(format!(".{name}.old-{}", std::process::id()));
-    let had_old = dir.exists();
-    if had_old {
-        if old.exists() {
-            fs::remove_dir_all(&old).map_err(io(&old))?;
-        }
-        fs::rename(dir, &old).map_err(io(dir))?;
+    if let Err(e) = atomic::commit_dir(&tmp, dir) {
+        let _ = fs::remove_dir_all(&tmp);
+        return Err(e.into());
     }
-    fs::rename(&tmp, dir).map_err(io(dir))?;
-    if had_old {
-        fs::remove_dir_all(&old).map_err(io(&old))?;
-    }
-    fsync(parent)?;
     Ok(())
 }
 
-fn need(dir: &Path, file: &str) -> Result<PathBuf> {
+/// Recovers every checkpoint under `dir` (a run's `checkpoints/`) from saves
+/// a crash cut short; what was put back or removed is logged.
+pub fn recover_all(dir: &Path) -> Result<()> {
+    for r in atomic::recover_children(dir)? {
+        if let Some(p) = &r.restored {
+            tracing::warn!(
+                "restored a checkpoint an interrupted save had moved aside: {}",
+                p.display()
+            );
+        }
+        for p in &r.removed {
+            tracing::info!("removed what an interrupted save left: {}", p.display());
+        }
+    }
+    Ok(())
+}
+
+/// The path of `file` in the checkpoint `dir` (recovered first), checked
+/// against the manifest; `missing` says why the file could be absent.
+fn checked(dir: &Path, file: &str, missing: &str) -> Result<PathBuf> {
+    atomic::recover(dir)?;
     let p = dir.join(file);
     if !p.is_file() {
         return Err(RuntimeError::invalid(
             "checkpoint",
-            format!(
-                "{} is missing; {} is not a complete vadf checkpoint directory",
-                p.display(),
-                dir.display()
-            ),
+            format!("{} is missing; {missing}", p.display()),
         ));
     }
+    manifest::verify(dir, file)?;
     Ok(p)
+}
+
+fn need(dir: &Path, file: &str) -> Result<PathBuf> {
+    let why = format!(
+        "{} is not a complete vadf checkpoint directory",
+        dir.display()
+    );
+    checked(dir, file, &why)
 }
 
 /// Reads a safetensors file as named tensors.
@@ -241,25 +253,22 @@ pub fn load_strict(
         })
 }
 
+/// The EMA weights of a checkpoint.
+pub fn read_ema(dir: &Path) -> Result<Vec<(String, Tensor)>> {
+    let why = "trained without EMA? load the model weights instead";
+    read_tensors(&checked(dir, files::EMA, why)?)
+}
+
 /// Loads the chosen weights of a checkpoint into `vs` (strict names and shapes).
 pub fn load_weights(dir: &Path, vs: &mut VarStore, which: Weights) -> Result<()> {
-    let file = match which {
-        Weights::Ema => {
-            let p = dir.join(files::EMA);
-            if !p.is_file() {
-                return Err(RuntimeError::invalid(
-                    "checkpoint",
-                    format!(
-                        "{} is missing (trained without EMA?); load the model weights instead",
-                        p.display()
-                    ),
-                ));
-            }
-            p
+    let (file, t) = match which {
+        Weights::Ema => (dir.join(files::EMA), read_ema(dir)?),
+        Weights::Model => {
+            let p = need(dir, files::MODEL)?;
+            let t = read_tensors(&p)?;
+            (p, t)
         }
-        Weights::Model => need(dir, files::MODEL)?,
     };
-    let t = read_tensors(&file)?;
     load_strict(vs, &t, &file.display().to_string(), &str::to_string)
 }
 
@@ -332,13 +341,8 @@ mod tests {
         }
     }
 
-    #[test]
-    fn round_trip_and_overwrite_atomically() {
-        let d = tempfile::tempdir().unwrap();
-        let dir = d.path().join("ck");
-        let a = model(4);
-        let n = norms();
-        let state = TrainerState {
+    fn state() -> TrainerState {
+        TrainerState {
             step: 7,
             total_steps: 10,
             seed: 1,
@@ -348,20 +352,34 @@ mod tests {
             timestep_sampler: serde_json::json!({"kind": "uniform"}),
             episode_sampler: serde_json::json!({}),
             n_train_episodes: 3,
-        };
-        let data = CheckpointData {
-            model: &a,
-            ema: Some(sorted_vars(&a)),
-            normalizers: &n,
+        }
+    }
+
+    /// Every file a training checkpoint has.
+    fn full<'a>(a: &'a VarStore, n: &'a Normalizers) -> CheckpointData<'a> {
+        CheckpointData {
+            model: a,
+            ema: Some(sorted_vars(a)),
+            normalizers: n,
             config: "[train]\nsteps = 10\n",
             trainer: Some((
-                state.clone(),
+                state(),
                 vec![(
                     "optimizer.x".into(),
                     Tensor::ones([2], tch::kind::FLOAT_CPU),
                 )],
             )),
-        };
+        }
+    }
+
+    #[test]
+    fn round_trip_and_overwrite_atomically() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("ck");
+        let a = model(4);
+        let n = norms();
+        let state = state();
+        let data = full(&a, &n);
         write_checkpoint(&dir, &data).unwrap();
         write_checkpoint(&dir, &data).unwrap(); // over an existing one
         let left: Vec<_> = fs::read_dir(d.path()).unwrap().collect();
@@ -454,10 +472,80 @@ mod tests {
             serde_json::to_string(&bad).unwrap(),
         )
         .unwrap();
+        manifest::write(&dir).unwrap(); // as if written so
         let e = read_normalizers(&dir).unwrap_err().to_string();
         assert!(
             e.contains("obs normaliser") && e.contains("3 dimensions"),
             "{e}"
         );
+    }
+
+    /// Each reader of one file, as `vadf` loads a checkpoint.
+    fn read(dir: &Path, file: &str) -> Result<()> {
+        match file {
+            files::MODEL => load_weights(dir, &mut model(4), Weights::Model),
+            files::EMA => load_weights(dir, &mut model(4), Weights::Ema),
+            files::NORMALIZER => read_normalizers(dir).map(|_| ()),
+            files::CONFIG => read_config(dir).map(|_| ()),
+            _ => read_trainer_state(dir).map(|_| ()),
+        }
+    }
+
+    #[test]
+    fn a_flipped_byte_in_any_file_is_refused_naming_it() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("ck");
+        let (a, n) = (model(4), norms());
+        write_checkpoint(&dir, &full(&a, &n)).unwrap();
+        let m = manifest::read(&dir).unwrap().unwrap();
+        let listed: Vec<&str> = m.files.iter().map(|f| f.name.as_str()).collect();
+        let all = [
+            files::CONFIG,
+            files::EMA,
+            files::MODEL,
+            files::NORMALIZER,
+            files::TRAINER_JSON,
+            files::TRAINER_TENSORS,
+        ];
+        assert_eq!(listed, all);
+        for file in all {
+            read(&dir, file).unwrap();
+            let p = dir.join(file);
+            let good = fs::read(&p).unwrap();
+            let mut bad = good.clone();
+            bad[good.len() / 2] ^= 0x01;
+            fs::write(&p, &bad).unwrap();
+            let e = read(&dir, file).unwrap_err().to_string();
+            assert!(
+                e.contains(&p.display().to_string())
+                    && e.contains("SHA-256")
+                    && e.contains("corrupt"),
+                "{file}: {e}"
+            );
+            fs::write(&p, &good).unwrap();
+        }
+        // a checkpoint of an older vadf (no manifest) still loads
+        fs::remove_file(dir.join(files::MANIFEST)).unwrap();
+        read(&dir, files::MODEL).unwrap();
+    }
+
+    #[test]
+    fn loading_puts_back_a_checkpoint_a_killed_save_moved_aside() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("last");
+        let (a, n) = (model(4), norms());
+        write_checkpoint(&dir, &full(&a, &n)).unwrap();
+        // what a save killed between moving `last` aside and renaming the
+        // new one in leaves (pid 4194999 cannot exist on Linux: dead)
+        fs::rename(&dir, d.path().join(".last.old-4194999-0")).unwrap();
+        fs::create_dir(d.path().join(".last.tmp-4194999-1")).unwrap();
+        assert_eq!(read_normalizers(&dir).unwrap(), n);
+        let left: Vec<_> = fs::read_dir(d.path()).unwrap().collect();
+        assert_eq!(left.len(), 1, "only `last` is left");
+        // and a save does the same before writing
+        fs::rename(&dir, d.path().join(".last.old-4194999-2")).unwrap();
+        write_checkpoint(&dir, &full(&a, &n)).unwrap();
+        let left: Vec<_> = fs::read_dir(d.path()).unwrap().collect();
+        assert_eq!(left.len(), 1, "only `last` is left");
     }
 }
