@@ -17,8 +17,10 @@
 //! Test hook: in debug builds (`debug_assertions`, what `cargo test` builds)
 //! `VADF_TEST_CRASH_AT=<point>` or `<point>@<name>` makes the process SIGKILL
 //! itself when a save reaches `<point>` (of a target named `<name>`), so tests
-//! can stop a save at each step of the protocol. [`CRASH_POINTS`] lists the
-//! points of this module; release builds ignore the variable.
+//! can stop a save at each step of the protocol, and
+//! `VADF_TEST_CRASH_PAUSE_MS=<ms>` sleeps at every point, so that kills at
+//! random instants land inside saves. [`CRASH_POINTS`] lists the points of
+//! this module; release builds ignore both variables.
 use std::fs;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -33,10 +35,17 @@ use crate::error::{Result, VadfError};
 /// one not yet removed).
 pub const CRASH_POINTS: [&str; 4] = ["file-written", "dir-written", "moved-aside", "committed"];
 
-/// The test hook (see the module docs): SIGKILLs this process when
-/// `VADF_TEST_CRASH_AT` names `point` (optionally `@` the file name of
-/// `target`). Does nothing in release builds.
+/// The test hook (see the module docs): sleeps `VADF_TEST_CRASH_PAUSE_MS`,
+/// then SIGKILLs this process when `VADF_TEST_CRASH_AT` names `point`
+/// (optionally `@` the file name of `target`). Does nothing in release builds.
 pub fn crash_point(point: &str, target: &Path) {
+    #[cfg(debug_assertions)]
+    if let Some(ms) = std::env::var("VADF_TEST_CRASH_PAUSE_MS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        std::thread::sleep(std::time::Duration::from_millis(ms));
+    }
     #[cfg(debug_assertions)]
     if let Ok(want) = std::env::var("VADF_TEST_CRASH_AT") {
         let name = target.file_name().map(|n| n.to_string_lossy());
