@@ -104,6 +104,9 @@ pub enum DataError {
         #[source]
         source: std::io::Error,
     },
+    /// A crash-safe write (`vadf_api::atomic`) failed.
+    #[error(transparent)]
+    Api(#[from] vadf_api::VadfError),
 }
 
 impl From<DataError> for vadf_api::VadfError {

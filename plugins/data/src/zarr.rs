@@ -17,7 +17,7 @@ use std::sync::Arc;
 
 use serde::Deserialize;
 use serde_json::json;
-use vadf_api::{BuildContext, Dataset, EpisodeBuffer, RgbFrame};
+use vadf_api::{atomic, BuildContext, Dataset, EpisodeBuffer, RgbFrame};
 use zarrs::array::data_type::{
     Float32DataType, Float64DataType, Int16DataType, Int32DataType, Int64DataType, Int8DataType,
     UInt16DataType, UInt32DataType, UInt64DataType, UInt8DataType,
@@ -665,8 +665,9 @@ fn write_array<T: zarrs::array::Element>(
 /// `meta/episode_ends` int64; blosc lz4 as numcodecs' default. Python's
 /// `ReplayBuffer.create_from_path(path)` opens it.
 ///
-/// The store is written to a temporary sibling directory and renamed into
-/// place, so a reader never sees a half-written store; an existing zarr store at
+/// The store is written to a temporary sibling directory, fsynced and renamed
+/// into place (`vadf_api::atomic`), so a reader never sees a half-written
+/// store and a crash leaves the old or the new one; an existing zarr store at
 /// `path` is replaced, any other existing file or directory is an error.
 pub fn write_replay_zarr(
     buffer: &EpisodeBuffer,
@@ -705,41 +706,19 @@ pub fn write_replay_zarr(
                 .into(),
         });
     }
-    let parent = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(io_err(parent))?;
-    let name = path
-        .file_name()
-        .and_then(|n| n.to_str())
-        .ok_or_else(|| bad("path", "needs a UTF-8 file name".into()))?;
-    let nonce = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos())
-        .unwrap_or(0);
-    let tmp = parent.join(format!(".{name}.tmp-{}-{nonce}", std::process::id()));
-    let res = write_store(buffer, &tmp, keys);
-    if let Err(e) = res {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(io_err(parent))?;
+    }
+    atomic::recover(path)?;
+    let tmp = atomic::temp_sibling(path)?;
+    let res = write_store(buffer, &tmp, keys).and_then(|_| {
+        atomic::sync_tree(&tmp)?;
+        Ok(atomic::commit_dir(&tmp, path)?)
+    });
+    if res.is_err() {
         let _ = std::fs::remove_dir_all(&tmp);
-        return Err(e);
     }
-    if path.exists() {
-        let old = parent.join(format!(".{name}.old-{}-{nonce}", std::process::id()));
-        std::fs::rename(path, &old).map_err(io_err(path))?;
-        if let Err(e) = std::fs::rename(&tmp, path) {
-            let _ = std::fs::rename(&old, path);
-            let _ = std::fs::remove_dir_all(&tmp);
-            return Err(io_err(path)(e));
-        }
-        let _ = std::fs::remove_dir_all(&old);
-    } else {
-        std::fs::rename(&tmp, path).map_err(|e| {
-            let _ = std::fs::remove_dir_all(&tmp);
-            io_err(path)(e)
-        })?;
-    }
-    Ok(())
+    res
 }
 
 fn write_store(buffer: &EpisodeBuffer, tmp: &Path, keys: &ReplayKeys) -> Result<(), DataError> {

@@ -287,6 +287,8 @@ fn demo_buffer(frames: bool) -> EpisodeBuffer {
 fn writer_round_trips_and_replaces_atomically() {
     let tmp = tempfile::tempdir().unwrap();
     let p = tmp.path().join("demos.zarr");
+    // what a killed writer left (pid 4194999 cannot exist on Linux: dead)
+    std::fs::create_dir_all(tmp.path().join(".demos.zarr.tmp-4194999-0/data")).unwrap();
     let b = demo_buffer(true);
     write_replay_zarr(&b, &p, &ReplayKeys::default()).unwrap();
     let keys = ZarrKeys {
@@ -298,7 +300,8 @@ fn writer_round_trips_and_replaces_atomically() {
         .unwrap();
     assert_eq!(back, b);
 
-    // Replacing an existing store leaves only the new one, no temp dirs.
+    // Replacing an existing store leaves only the new one, no temp dirs
+    // (the killed writer's went first).
     let b2 = demo_buffer(false);
     write_replay_zarr(&b2, &p, &ReplayKeys::default()).unwrap();
     assert_eq!(read_replay_zarr(&p, &ZarrKeys::default()).unwrap(), b2);

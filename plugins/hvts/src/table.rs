@@ -77,24 +77,12 @@ fn parse(text: &str) -> std::result::Result<ScheduleTable, String> {
     })
 }
 
-/// Writes a table atomically (temp file, fsync, rename) with an explanatory header.
+/// Writes a table crash-safely (`vadf_api::atomic::write_atomic`: temp
+/// file, fsync, rename) with an explanatory header.
 pub fn save(table: &ScheduleTable, path: &Path) -> Result<()> {
     let body = toml::to_string_pretty(table).map_err(|e| table_err(path, e.to_string()))?;
-    let body = format!("format = {FORMAT}\n{body}");
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| VadfError::io(dir, e))?;
-    }
-    let tmp = path.with_extension("toml.tmp");
-    {
-        use std::io::Write;
-        let mut f = std::fs::File::create(&tmp).map_err(|e| VadfError::io(&tmp, e))?;
-        f.write_all(HEADER.as_bytes())
-            .and_then(|_| f.write_all(b"\n"))
-            .and_then(|_| f.write_all(body.as_bytes()))
-            .and_then(|_| f.sync_all())
-            .map_err(|e| VadfError::io(&tmp, e))?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| VadfError::io(path, e))
+    let text = format!("{HEADER}\nformat = {FORMAT}\n{body}");
+    vadf_api::atomic::write_atomic(path, text.as_bytes())
 }
 
 /// Builds the table with `oracle` (decompose, then assign), or reuses the

@@ -214,9 +214,13 @@ fn tables_round_trip_on_disk_and_old_ones_are_refused() {
         n_action_steps: [8, 15],
         n_denoise_steps: [20, 40],
     };
+    // what a `vadf hvts plan` killed mid-write left (pid 4194999 cannot exist)
+    std::fs::write(dir.path().join(".t.toml.tmp-4194999-0"), "format = 2\n[[st").unwrap();
     let planned = table::plan(&o, &task(0..3), &r, &path, false).unwrap();
     let text = std::fs::read_to_string(&path).unwrap();
     assert!(text.contains("format = 2"), "{text}");
+    let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+    assert_eq!(names.len(), 1, "only the table, its dead temp removed");
     let loaded = table::load(&path).unwrap();
     assert_eq!(loaded, planned);
     // The loaded table classifies on its own.
