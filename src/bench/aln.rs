@@ -725,10 +725,9 @@ impl AlnBenchReport {
 pub fn write_report(out: &Path, report: &AlnBenchReport) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(out).map_err(|e| VadfError::io(out, e))?;
     let js = out.join("report.json");
-    let text = serde_json::to_string_pretty(report).map_err(|e| toml_err("report", e))?;
-    std::fs::write(&js, text).map_err(|e| VadfError::io(&js, e))?;
+    crate::report::write_json(&js, report)?;
     let md = out.join("report.md");
-    std::fs::write(&md, report.markdown()).map_err(|e| VadfError::io(&md, e))?;
+    crate::report::write_text(&md, &report.markdown())?;
     let svg = out.join("val_loss.svg");
     curve_plot(&svg, report)?;
     Ok(vec![js, md, svg])

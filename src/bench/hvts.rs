@@ -204,12 +204,8 @@ pub fn bench_hvts(
         verdicts: verdicts(&kinds, &eval.rows),
         rows: eval.rows,
     };
-    std::fs::write(out.join("bench-hvts.md"), bench.markdown())
-        .map_err(|e| VadfError::io(out.join("bench-hvts.md"), e))?;
-    let json = serde_json::to_string_pretty(&bench)
-        .map_err(|e| VadfError::invalid("bench-hvts.json", e.to_string()))?;
-    std::fs::write(out.join("bench-hvts.json"), json)
-        .map_err(|e| VadfError::io(out.join("bench-hvts.json"), e))?;
+    crate::report::write_text(&out.join("bench-hvts.md"), &bench.markdown())?;
+    crate::report::write_json(&out.join("bench-hvts.json"), &bench)?;
     Ok(bench)
 }
 

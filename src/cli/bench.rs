@@ -79,7 +79,7 @@ pub enum Command {
 fn built_in_config(out: &Path, name: &str, text: &str) -> Result<PathBuf> {
     std::fs::create_dir_all(out).map_err(|e| VadfError::io(out, e))?;
     let path = out.join(name);
-    std::fs::write(&path, text).map_err(|e| VadfError::io(&path, e))?;
+    crate::report::write_text(&path, text)?;
     Ok(path)
 }
 

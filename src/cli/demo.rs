@@ -79,7 +79,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<PathBuf> {
     let file = out.join("config.toml");
     let text =
         toml::to_string(&config).map_err(|e| VadfError::invalid("demo config", e.to_string()))?;
-    std::fs::write(&file, &text).map_err(|e| VadfError::io(&file, e))?;
+    crate::report::write_text(&file, &text)?;
     let comp = Composition::load(&file)?;
     comp.validate()?;
 
@@ -95,11 +95,10 @@ pub fn run_demo(opts: &DemoOptions) -> Result<PathBuf> {
         train.remove("timestep_sampler");
         train.remove("episode_sampler");
         let f = out.join("config-uniform.toml");
-        std::fs::write(
+        crate::report::write_text(
             &f,
-            toml::to_string(&c).map_err(|e| VadfError::invalid("demo config", e.to_string()))?,
-        )
-        .map_err(|e| VadfError::io(&f, e))?;
+            &toml::to_string(&c).map_err(|e| VadfError::invalid("demo config", e.to_string()))?,
+        )?;
         Some(train_and_plot(
             &Composition::load(&f)?,
             &out.join("train-uniform"),
@@ -208,8 +207,7 @@ fn write_demo_report(
     for p in &eval.plots {
         md.push_str(&format!("![{p}]({p})\n"));
     }
-    std::fs::write(out.join("report.md"), md)
-        .map_err(|e| VadfError::io(out.join("report.md"), e))?;
+    crate::report::write_text(&out.join("report.md"), &md)?;
     let json = serde_json::json!({
         "name": comp.config.name,
         "seed": comp.config.seed,
@@ -218,8 +216,5 @@ fn write_demo_report(
         "eval": { "rows": eval.rows, "plots": eval.plots },
         "plots": plots,
     });
-    let s = serde_json::to_string_pretty(&json)
-        .map_err(|e| VadfError::invalid("report.json", e.to_string()))?;
-    std::fs::write(out.join("report.json"), s)
-        .map_err(|e| VadfError::io(out.join("report.json"), e))
+    crate::report::write_json(&out.join("report.json"), &json)
 }

@@ -1,9 +1,10 @@
 //! `vadf train`: train a config's backbone (ALN when the config says so),
-//! then plot the run.
+//! then plot the run. A run directory that already holds files is refused
+//! unless `--resume` (continue it) or `--force` (start it over) says which.
 use std::path::{Path, PathBuf};
 
-use vadf_api::Result;
-use vadf_runtime::trainer::TrainSummary;
+use vadf_api::{Result, VadfError};
+use vadf_runtime::trainer::{outputs, TrainSummary};
 use vadf_runtime::{train, Composition};
 
 use crate::report::plots;
@@ -16,9 +17,14 @@ pub struct Args {
     /// Run directory (default: runs/<name>).
     #[arg(long)]
     run_dir: Option<PathBuf>,
-    /// Continue from this checkpoint directory.
-    #[arg(long)]
+    /// Continue from this checkpoint directory (the run directory may hold
+    /// the run being continued).
+    #[arg(long, conflicts_with = "force")]
     resume: Option<PathBuf>,
+    /// Train from scratch into a run directory that holds a previous run,
+    /// deleting its outputs (metrics, summary, checkpoints, plots) first.
+    #[arg(long)]
+    force: bool,
     /// Train once per seed (comma-separated) into <run_dir>/seed-<s>.
     #[arg(long, value_delimiter = ',')]
     seeds: Vec<u64>,
@@ -43,12 +49,78 @@ fn val(v: Option<f64>) -> String {
         .unwrap_or_else(|| "none (no held-out episodes)".into())
 }
 
+/// Deletes what a run writes into `dir` (`--force`); other files stay.
+fn remove_outputs(dir: &Path) -> Result<()> {
+    for name in outputs::ALL.iter().chain(&plots::TRAIN_PLOTS) {
+        let p = dir.join(name);
+        let r = if p.is_dir() {
+            std::fs::remove_dir_all(&p)
+        } else {
+            std::fs::remove_file(&p)
+        };
+        match r {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(VadfError::io(p, e)),
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+/// Refuses a run directory that already holds files, unless resuming; with
+/// `force`, deletes a previous run's outputs first.
+fn prepare_run_dir(dir: &Path, resuming: bool, force: bool) -> Result<()> {
+    if resuming {
+        return Ok(());
+    }
+    if force {
+        return remove_outputs(dir);
+    }
+    let mut held: Vec<String> = match std::fs::read_dir(dir) {
+        Ok(entries) => entries
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(VadfError::io(dir, e)),
+    };
+    if held.is_empty() {
+        return Ok(());
+    }
+    held.sort();
+    if held.len() > 6 {
+        held.truncate(5);
+        held.push("...".into());
+    }
+    Err(VadfError::invalid(
+        "run directory",
+        format!(
+            "{} is not empty (it holds {}); pass --resume <checkpoint> to continue that run \
+             (e.g. --resume {}), or --force to delete its outputs and train from scratch, \
+             or choose another --run-dir",
+            dir.display(),
+            held.join(", "),
+            dir.join(outputs::CHECKPOINTS).join("last").display()
+        ),
+    ))
+}
+
 /// Trains once, or once per seed.
 pub fn run(a: Args) -> Result<()> {
     let comp = Composition::load(&a.config)?;
     let dir = a
         .run_dir
         .unwrap_or_else(|| PathBuf::from("runs").join(&comp.config.name));
+    let dirs: Vec<PathBuf> = if a.seeds.is_empty() {
+        vec![dir.clone()]
+    } else {
+        a.seeds
+            .iter()
+            .map(|s| dir.join(format!("seed-{s}")))
+            .collect()
+    };
+    for d in &dirs {
+        prepare_run_dir(d, a.resume.is_some(), a.force)?;
+    }
     if a.seeds.is_empty() {
         let s = train_and_plot(&comp, &dir, a.resume)?;
         println!(
@@ -60,10 +132,9 @@ pub fn run(a: Args) -> Result<()> {
         );
         return Ok(());
     }
-    for seed in a.seeds {
+    for (seed, d) in a.seeds.into_iter().zip(dirs) {
         let mut c = Composition::load(&a.config)?;
         c.config.seed = seed;
-        let d = dir.join(format!("seed-{seed}"));
         let s = train_and_plot(&c, &d, a.resume.clone())?;
         println!(
             "seed {seed}: loss {:.5}, val {} -> {}",

@@ -11,24 +11,33 @@ use vadf_runtime::trainer::TrainSummary;
 use super::tables::ReportRow;
 use super::write::perr;
 
+/// The training plots [`write_plots`] writes.
+pub const TRAIN_PLOTS: [&str; 4] = [
+    "loss.svg",
+    "pi_heatmap.svg",
+    "loss_per_timestep.svg",
+    "trajectory_weights.svg",
+];
+
 /// Writes `loss.svg`, `pi_heatmap.svg`, `loss_per_timestep.svg` and
 /// `trajectory_weights.svg` into `dir` (each only when it has data); returns
 /// the files written.
 pub fn write_plots(dir: &Path, s: &TrainSummary) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir).map_err(|e| VadfError::io(dir, e))?;
+    let [loss, pi, buckets, weights] = TRAIN_PLOTS.map(|f| dir.join(f));
     let mut out = Vec::new();
     if !s.losses.is_empty() {
-        let p = dir.join("loss.svg");
+        let p = loss;
         loss_plot(&p, s)?;
         out.push(p);
     }
     if s.pi_history.len() >= 2 {
-        let p = dir.join("pi_heatmap.svg");
+        let p = pi;
         pi_heatmap(&p, s)?;
         out.push(p);
     }
     if !s.loss_per_bucket.is_empty() {
-        let p = dir.join("loss_per_timestep.svg");
+        let p = buckets;
         let bars: Vec<(String, f64)> = s
             .loss_per_bucket
             .iter()
@@ -44,7 +53,7 @@ pub fn write_plots(dir: &Path, s: &TrainSummary) -> Result<Vec<PathBuf>> {
         out.push(p);
     }
     if !s.trajectory_weights.is_empty() {
-        let p = dir.join("trajectory_weights.svg");
+        let p = weights;
         let bars: Vec<(String, f64)> = s
             .trajectory_weights
             .iter()

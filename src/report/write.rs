@@ -4,9 +4,10 @@ use std::path::Path;
 use serde::Serialize;
 use vadf_api::{Result, VadfError};
 
-/// Writes a text file; the error names it.
+/// Writes a text file crash-safely (`vadf_api::atomic::write_atomic`); the
+/// error names it.
 pub fn write_text(path: &Path, s: &str) -> Result<()> {
-    std::fs::write(path, s).map_err(|e| VadfError::io(path, e))
+    vadf_api::atomic::write_atomic(path, s.as_bytes())
 }
 
 /// Writes `v` as pretty JSON; the error names the file.
