@@ -124,22 +124,23 @@ fn all_checkpoints() -> Vec<String> {
 struct Reference {
     cfg: PathBuf,
     run: PathBuf,
-    _dir: tempfile::TempDir,
 }
 
+/// Made once per test process in a pid-named folder of the target's tmp
+/// (a static is never dropped), so the next process removes it with
+/// `vadf_api::atomic::recover` as it would a dead writer's temp.
 fn reference() -> &'static Reference {
     static R: OnceLock<Reference> = OnceLock::new();
     R.get_or_init(|| {
-        let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
-        let cfg = dir.path().join("tiny.toml");
+        let base = Path::new(env!("CARGO_TARGET_TMPDIR")).join("crash-safety-reference");
+        vadf_api::atomic::recover(&base).unwrap();
+        let dir = vadf_api::atomic::temp_sibling(&base).unwrap();
+        std::fs::create_dir_all(&dir).unwrap();
+        let cfg = dir.join("tiny.toml");
         std::fs::write(&cfg, CONFIG).unwrap();
-        let run = dir.path().join("reference");
+        let run = dir.join("reference");
         ok(train(&cfg, &run, &[]).output().unwrap());
-        Reference {
-            cfg,
-            run,
-            _dir: dir,
-        }
+        Reference { cfg, run }
     })
 }
 
