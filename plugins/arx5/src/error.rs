@@ -105,3 +105,17 @@ impl From<Arx5Error> for VadfError {
         VadfError::plugin("vadf-arx5", e)
     }
 }
+
+/// Turns a failed reply check (`Err(what was wrong)`) into the error for the
+/// reply to `op`.
+pub(crate) fn bad_reply(op: &str, c: Result<(), String>) -> Result<(), Arx5Error> {
+    c.map_err(|detail| reply_error(op, detail))
+}
+
+/// The error for a reply to `op` that is not what the protocol promises.
+pub(crate) fn reply_error(op: &str, detail: String) -> Arx5Error {
+    Arx5Error::BadReply {
+        op: op.into(),
+        detail: format!("{detail}; the sidecar is broken or not the one shipped with this crate"),
+    }
+}

@@ -7,7 +7,7 @@ use std::time::Duration;
 use serde::Deserialize;
 use serde_json::{json, Map, Value};
 
-use crate::validate::bad_reply;
+use crate::error::bad_reply;
 use crate::Arx5Error;
 
 /// Protocol version this client speaks; the sidecar must speak the same.

@@ -9,12 +9,13 @@ use vadf_api::{BuildContext, Observation, Result, RobotIo, RobotSpec, StepOutcom
 
 use crate::camera::{self, CameraSource};
 use crate::error::Arx5Error;
+use crate::error::{bad_reply, reply_error};
 use crate::heartbeat::Heartbeat;
 use crate::params::{params_from, ActionMode, Arx5Params, CameraKind, CameraParams, StateField};
 use crate::protocol::{ArmState, Conn, Hello, Role};
 use crate::safety::{self, finite_action, Clipped, StepLimits};
 use crate::sidecar::{self, SidecarProcess};
-use crate::validate::{bad_reply, reply_error, vector};
+use crate::validate::vector;
 
 /// A fault that is never retried: every later call gives its error.
 #[derive(Debug, Clone, PartialEq)]

@@ -1,8 +1,7 @@
 //! Checks of every number the sidecar reports (`hello`, `get_state`,
 //! command replies): lengths, finiteness and ranges. A reply that fails is a
-//! [`Arx5Error::BadReply`] naming the field; nothing in it is used.
+//! [`crate::Arx5Error::BadReply`] naming the field; nothing in it is used.
 use crate::protocol::{ArmState, Hello, Limits, MAX_DOF, MAX_WATCHDOG_MS};
-use crate::Arx5Error;
 
 /// What is wrong with one field.
 type Check = Result<(), String>;
@@ -50,19 +49,6 @@ fn positive_vector(key: &str, v: &[f64], n: usize) -> Check {
     match v.iter().position(|&x| x <= 0.0) {
         Some(i) => Err(format!("`{key}[{i}]` = {} must be positive", v[i])),
         None => Ok(()),
-    }
-}
-
-/// Turns a failed check into the error for the reply to `op`.
-pub(crate) fn bad_reply(op: &str, c: Check) -> Result<(), Arx5Error> {
-    c.map_err(|detail| reply_error(op, detail))
-}
-
-/// The error for a reply to `op` that is not what the protocol promises.
-pub(crate) fn reply_error(op: &str, detail: String) -> Arx5Error {
-    Arx5Error::BadReply {
-        op: op.into(),
-        detail: format!("{detail}; the sidecar is broken or not the one shipped with this crate"),
     }
 }
 
@@ -151,6 +137,7 @@ impl ArmState {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::error::bad_reply;
 
     fn limits() -> Limits {
         Limits {
