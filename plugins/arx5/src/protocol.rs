@@ -9,10 +9,19 @@ use serde_json::{json, Map, Value};
 use vadf_api::lines::{read_line_limited, Deadline, LineError};
 use vadf_api::text::excerpt;
 
+use crate::error::bad_reply;
 use crate::Arx5Error;
 
 /// Protocol version this client speaks; the sidecar must speak the same.
-pub const PROTOCOL_VERSION: u32 = 1;
+/// 2: `hello` carries the session token; `stop` needs the control role;
+/// `get_state` and `heartbeat` report the watchdog's heartbeat.
+pub const PROTOCOL_VERSION: u32 = 2;
+
+/// The sidecar's watchdog deadline is at most this, ms.
+pub const MAX_WATCHDOG_MS: f64 = 200.0;
+
+/// More joints than any arm the SDK knows: a larger `joint_dof` is a bad reply.
+pub(crate) const MAX_DOF: usize = 16;
 
 /// The longest reply line accepted (the largest, `hello`, is a few KiB).
 pub const MAX_REPLY_BYTES: usize = 1 << 20;
@@ -49,6 +58,8 @@ pub struct Hello {
     pub backend: String,
     /// Robot model (`X5`, `L5`...).
     pub robot_model: String,
+    /// CAN interface the sidecar holds the lock of.
+    pub can_interface: String,
     /// Joints (6 for X5/L5).
     pub joint_dof: usize,
     /// SDK controller period, s (0.002).
@@ -96,6 +107,9 @@ pub struct ArmState {
     pub target: Option<Vec<f64>>,
     /// Time since the controlling client's last command, ms.
     pub last_cmd_age_ms: f64,
+    /// Time since the sidecar's watchdog last finished a check, ms: older
+    /// than the watchdog deadline means nothing would damp a silent client.
+    pub watchdog_age_ms: f64,
     /// How many times the watchdog fired.
     pub watchdog_fired: u64,
     /// Silence the watchdog measured when it last fired, ms.
@@ -122,6 +136,8 @@ pub struct Conn {
     timeout: Duration,
     next_id: u64,
     broken: Option<String>,
+    /// Joints of the arm, from `hello`: every state is checked against it.
+    dof: Option<usize>,
 }
 
 impl Conn {
@@ -149,6 +165,7 @@ impl Conn {
             timeout,
             next_id: 1,
             broken: None,
+            dof: None,
         })
     }
 
@@ -266,8 +283,9 @@ impl Conn {
         })
     }
 
-    /// The `hello` exchange; checks the sidecar's protocol version.
-    pub fn hello(&mut self, role: Role) -> Result<Hello, Arx5Error> {
+    /// The `hello` exchange with the sidecar's session `token`; checks the
+    /// protocol version, every field and the granted role.
+    pub fn hello(&mut self, role: Role, token: &str) -> Result<Hello, Arx5Error> {
         let role = match role {
             Role::Control => "control",
             Role::Observer => "observer",
@@ -276,11 +294,20 @@ impl Conn {
             "hello",
             json!({
                 "protocol": PROTOCOL_VERSION,
+                "token": token,
                 "role": role,
                 "client": format!("vadf-arx5 {}", env!("CARGO_PKG_VERSION")),
             }),
         )?;
-        check_hello(&self.addr, v)
+        let h = check_hello(&self.addr, v)?;
+        if h.role != role {
+            return Err(Arx5Error::BadReply {
+                op: "hello".into(),
+                detail: format!("asked for role {role}, granted {:?}", h.role),
+            });
+        }
+        self.dof = Some(h.joint_dof);
+        Ok(h)
     }
 
     /// Ends the connection and waits (up to the reply timeout) until the
@@ -299,10 +326,21 @@ impl Conn {
         }
     }
 
-    /// `get_state`.
+    /// `get_state`, checked against the arm of `hello`.
     pub fn state(&mut self) -> Result<ArmState, Arx5Error> {
         let v = self.request("get_state", Value::Null)?;
-        parse("get_state", v)
+        self.parse_state("get_state", v)
+    }
+
+    /// A state reply (`get_state`, `reset_to_home`), every field checked.
+    pub fn parse_state(&self, op: &str, v: Value) -> Result<ArmState, Arx5Error> {
+        let s: ArmState = parse(op, v)?;
+        let dof = self.dof.ok_or_else(|| Arx5Error::BadReply {
+            op: op.into(),
+            detail: "a state before `hello`".into(),
+        })?;
+        bad_reply(op, s.check(dof))?;
+        Ok(s)
     }
 }
 
@@ -334,71 +372,6 @@ pub fn check_hello(addr: &str, v: Value) -> Result<Hello, Arx5Error> {
         });
     }
     let h: Hello = parse("hello", v)?;
-    let d = h.joint_dof;
-    let l = &h.limits;
-    let lens_ok = [
-        l.joint_pos_min.len(),
-        l.joint_pos_max.len(),
-        l.joint_vel_max.len(),
-        h.home_joint_pos.len(),
-    ]
-    .iter()
-    .all(|&n| n == d)
-        && h.home_pose.len() == 6;
-    if d == 0 || !lens_ok {
-        return Err(Arx5Error::BadReply {
-            op: "hello".into(),
-            detail: format!("limits and home pose do not match joint_dof = {d}"),
-        });
-    }
-    let positive = [
-        ("controller_dt", h.controller_dt),
-        ("watchdog_ms", h.watchdog_ms),
-        ("limits.gripper_width", l.gripper_width),
-    ];
-    if let Some((name, x)) = positive.iter().find(|(_, x)| !(x.is_finite() && *x > 0.0)) {
-        return Err(Arx5Error::BadReply {
-            op: "hello".into(),
-            detail: format!("{name} = {x}: expected a positive number"),
-        });
-    }
-    let limits = l
-        .joint_pos_min
-        .iter()
-        .chain(&l.joint_pos_max)
-        .chain(&h.home_joint_pos);
-    if limits.chain(&h.home_pose).any(|x| !x.is_finite()) {
-        return Err(Arx5Error::BadReply {
-            op: "hello".into(),
-            detail: "joint limits or the home pose hold a non-finite number".into(),
-        });
-    }
+    bad_reply("hello", h.check())?;
     Ok(h)
-}
-
-impl ArmState {
-    /// The state if its lists fit an arm of `dof` joints (pose: 6 values),
-    /// else the reply to `op` is refused.
-    pub fn checked(self, op: &str, dof: usize) -> Result<ArmState, Arx5Error> {
-        let joints = [
-            ("joint_pos", self.joint_pos.len()),
-            ("joint_vel", self.joint_vel.len()),
-            ("joint_torque", self.joint_torque.len()),
-        ];
-        let bad = joints
-            .into_iter()
-            .find(|&(_, n)| n != dof)
-            .map(|(name, n)| format!("{name} has {n} values, the arm has {dof} joints"))
-            .or_else(|| {
-                (self.eef_pose.len() != 6)
-                    .then(|| format!("eef_pose has {} values, expected 6", self.eef_pose.len()))
-            });
-        match bad {
-            Some(detail) => Err(Arx5Error::BadReply {
-                op: op.into(),
-                detail,
-            }),
-            None => Ok(self),
-        }
-    }
 }
