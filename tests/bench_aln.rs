@@ -1,39 +1,21 @@
 //! `vadf bench aln` end to end on a tiny DP-C and a handful of pick-place
 //! demos: both arms, every seed, the same held-out episodes per seed, the
 //! report files; and its input errors. Nothing here asserts on time.
+#[macro_use]
+mod common;
+
 use std::path::Path;
 
 use vadf::bench::aln::{bench_aln, AlnBenchOptions, AlnBenchReport};
 
-const TINY: &str = r#"
+const TINY: &str = concat!(
+    r#"
 name = "bench-aln-tiny"
 seed = 5
 device = "cpu"
-
-[policy]
-state_dim = 8
-action_dim = 3
-horizon = 16
-n_obs_steps = 2
-n_action_steps = 8
-
-[backbone]
-kind = "dp-unet"
-diffusion_step_embed_dim = 8
-down_dims = [8, 16]
-kernel_size = 3
-n_groups = 4
-
-[noise]
-kind = "ddpm"
-num_train_timesteps = 20
-
-[dataset]
-kind = "sim-expert"
-task = "pick-place"
-episodes = 4
-seed = 0
-
+"#,
+    tiny_dpc_tables!(),
+    r#"
 [train]
 steps = 6
 batch_size = 8
@@ -43,17 +25,9 @@ val_ratio = 0.25
 val_every = 3
 val_max_windows = 16
 log_every = 3
-
-[train.timestep_sampler]
-kind = "aln"
-num_train_timesteps = 20
-embed_dim = 8
-hidden = 16
-warmup_steps = 2
-
-[train.episode_sampler]
-kind = "aln-reweight"
-"#;
+"#,
+    tiny_aln_samplers!(),
+);
 
 fn write_config(dir: &Path, text: &str) -> std::path::PathBuf {
     let p = dir.join("bench.toml");

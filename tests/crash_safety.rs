@@ -5,6 +5,9 @@
 //! i.e. the SHA-256 of every file, and every metrics line's loss); and the
 //! refusals around it: a non-empty run directory, a run name that leaves
 //! `runs/`, a corrupt checkpoint file.
+#[macro_use]
+mod common;
+
 use std::os::unix::process::ExitStatusExt as _;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -19,35 +22,14 @@ const STEPS: usize = 8;
 
 /// A tiny DP-C on four pick-place demos, ALN samplers (state to restore), a
 /// checkpoint every step.
-const CONFIG: &str = r#"
+const CONFIG: &str = concat!(
+    r#"
 name = "crash-tiny"
 seed = 3
 device = "cpu"
-
-[policy]
-state_dim = 8
-action_dim = 3
-horizon = 16
-n_obs_steps = 2
-n_action_steps = 8
-
-[backbone]
-kind = "dp-unet"
-diffusion_step_embed_dim = 8
-down_dims = [8, 16]
-kernel_size = 3
-n_groups = 4
-
-[noise]
-kind = "ddpm"
-num_train_timesteps = 20
-
-[dataset]
-kind = "sim-expert"
-task = "pick-place"
-episodes = 4
-seed = 0
-
+"#,
+    tiny_dpc_tables!(),
+    r#"
 [train]
 steps = 8
 batch_size = 8
@@ -59,17 +41,9 @@ val_max_windows = 16
 log_every = 1
 checkpoint_every = 1
 progress = false
-
-[train.timestep_sampler]
-kind = "aln"
-num_train_timesteps = 20
-embed_dim = 8
-hidden = 16
-warmup_steps = 2
-
-[train.episode_sampler]
-kind = "aln-reweight"
-"#;
+"#,
+    tiny_aln_samplers!(),
+);
 
 /// Milliseconds every crash point of a save sleeps (`VADF_TEST_CRASH_PAUSE_MS`),
 /// so that random kills land inside saves.

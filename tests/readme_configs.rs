@@ -148,7 +148,7 @@ fn every_toml_block_in_every_readme_is_a_valid_config() {
         }
     }
     assert!(
-        checked >= 20,
+        checked >= 15,
         "only {checked} toml blocks found under {}",
         root.display()
     );

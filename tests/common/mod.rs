@@ -1,7 +1,58 @@
 //! Helpers shared by the integration tests.
-#![allow(dead_code)]
+#![allow(dead_code, unused_macros)]
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+/// The tables of a tiny DP-C on four pick-place demos from the sim's
+/// expert (`[policy]`, `[backbone]`, `[noise]`, `[dataset]`), for
+/// `concat!` into a test's config (`#[macro_use] mod common;`).
+macro_rules! tiny_dpc_tables {
+    () => {
+        r#"
+[policy]
+state_dim = 8
+action_dim = 3
+horizon = 16
+n_obs_steps = 2
+n_action_steps = 8
+
+[backbone]
+kind = "dp-unet"
+diffusion_step_embed_dim = 8
+down_dims = [8, 16]
+kernel_size = 3
+n_groups = 4
+
+[noise]
+kind = "ddpm"
+num_train_timesteps = 20
+
+[dataset]
+kind = "sim-expert"
+task = "pick-place"
+episodes = 4
+seed = 0
+"#
+    };
+}
+
+/// ALN's two samplers at the tiny DP-C's size, for `concat!` after `[train]`.
+
+macro_rules! tiny_aln_samplers {
+    () => {
+        r#"
+[train.timestep_sampler]
+kind = "aln"
+num_train_timesteps = 20
+embed_dim = 8
+hidden = 16
+warmup_steps = 2
+
+[train.episode_sampler]
+kind = "aln-reweight"
+"#
+    };
+}
 
 /// Repository root.
 pub fn root() -> PathBuf {
