@@ -9,9 +9,7 @@ fn mlp_denoiser_conforms() {
     let mut registrar = Registrar::new();
     super::register(&mut registrar);
     let mut reg = Registry::empty();
-    for e in registrar.into_entries() {
-        reg.add(e, Origin::Builtin).unwrap();
-    }
+    reg.add_library(registrar, Origin::Builtin).unwrap();
     let dims = fixtures::dims(3, 2, 4);
     let ctx = fixtures::context(&reg, dims.clone()).with_seed(5);
     let table = "kind = \"mlp-denoiser\"\nhidden = 16\nlayers = 1\ntime_embed_dim = 8"
