@@ -1,7 +1,6 @@
 //! The receding-horizon loop: chunk indexing, budgets, safe stop on every exit path.
 use vadf_api::{
-    ActionChunk, Budget, ChunkPlan, Observation, Result, RobotIo, RobotSpec, Scheduler,
-    StepOutcome,
+    ActionChunk, Budget, ChunkPlan, Observation, Result, RobotIo, RobotSpec, Scheduler, StepOutcome,
 };
 use vadf_runtime::rollout::{run_episode, ChunkPolicy};
 

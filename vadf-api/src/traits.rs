@@ -6,8 +6,8 @@ use tch::{nn::VarStore, Tensor};
 use crate::rng::Rng;
 use crate::{
     BudgetRanges, ChunkPlan, ComponentState, DemoTrace, EpisodeBuffer, ObsBatch, Observation,
-    PredictionType, Result, RobotSpec, StageBelief, StageBudget, StageQuery,
-    StageTemplate, StepOutcome, TaskContext, TrainProgress, VlmReply, VlmRequest,
+    PredictionType, Result, RobotSpec, StageBelief, StageBudget, StageQuery, StageTemplate,
+    StepOutcome, TaskContext, TrainProgress, VlmReply, VlmRequest,
 };
 
 /// The backbone: turns observations into a condition and predicts ε (or x₀)

@@ -114,7 +114,10 @@ fn fixed_scheduler_conforms() {
     let reg = Registry::with_builtins().unwrap();
     let c = ctx(&reg);
     let mut s = reg
-        .build_scheduler(&c, &"kind = \"fixed\"\nn_denoise_steps = 10".parse().unwrap())
+        .build_scheduler(
+            &c,
+            &"kind = \"fixed\"\nn_denoise_steps = 10".parse().unwrap(),
+        )
         .unwrap();
     let obs: Vec<Observation> = (0..20).map(|i| fixtures::observation(8, None, i)).collect();
     scheduler::assert_conforms(s.as_mut(), &c.policy, &obs, 1);

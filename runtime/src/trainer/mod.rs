@@ -16,9 +16,9 @@
 //! summary), [`summary`] (what a run reports).
 use rand::Rng as _;
 use tch::{Device, Kind, Tensor};
-use vadf_nn::optim::{Adam, AdamConfig};
 use vadf_api::rng::{seeded, Rng};
 use vadf_api::{EpisodeBuffer, PolicyDims, TrainProgress};
+use vadf_nn::optim::{Adam, AdamConfig};
 
 use crate::checkpoint::Normalizers;
 use crate::data::{split_episodes, windows, LinearNormalizer, Window};

@@ -3,8 +3,8 @@
 use vadf_api::testing::conformance::{stage_oracle::check, ConformanceFailure};
 use vadf_api::testing::fixtures::episodes;
 use vadf_api::{
-    async_trait, BudgetRanges, DemoTrace, OracleData, Result, StageBelief, StageBudget, StageOracle,
-    StageQuery, StageTemplate, TaskContext, VadfError,
+    async_trait, BudgetRanges, DemoTrace, OracleData, Result, StageBelief, StageBudget,
+    StageOracle, StageQuery, StageTemplate, TaskContext, VadfError,
 };
 
 use crate::{fails_with, passes};
