@@ -70,27 +70,23 @@ fn a_correct_dataset_passes() {
 }
 
 #[test]
-fn episode_ends_disagreeing_with_the_arrays_fail() {
-    fails_with(
-        run(Some(Flaw::WrongEpisodeEnds)),
-        "validate() of the loaded buffer failed",
-    );
-}
-
-#[test]
-fn a_nan_state_fails() {
-    fails_with(run(Some(Flaw::NanState)), "a state value is not finite");
-}
-
-#[test]
-fn a_demo_shorter_than_its_episode_fails() {
-    fails_with(run(Some(Flaw::ShortDemo)), "episode 0 has 4 steps");
-}
-
-#[test]
-fn loads_that_differ_fail() {
-    fails_with(
-        run(Some(Flaw::ChangesBetweenLoads)),
-        "two loads gave different buffers",
-    );
+fn each_broken_variant_fails_naming_its_flaw() {
+    for (flaw, text) in [
+        // episode ends disagreeing with the arrays fail
+        (
+            Flaw::WrongEpisodeEnds,
+            "validate() of the loaded buffer failed",
+        ),
+        // a nan state fails
+        (Flaw::NanState, "a state value is not finite"),
+        // a demo shorter than its episode fails
+        (Flaw::ShortDemo, "episode 0 has 4 steps"),
+        // loads that differ fail
+        (
+            Flaw::ChangesBetweenLoads,
+            "two loads gave different buffers",
+        ),
+    ] {
+        fails_with(run(Some(flaw)), text);
+    }
 }

@@ -143,21 +143,26 @@ fn a_correct_denoiser_passes() {
 }
 
 #[test]
-fn a_flattened_output_fails() {
-    fails_with(run(Some(Flaw::FlatOutput)), "shaped like the sample");
-}
-
-#[test]
-fn unseeded_weights_fail() {
-    fails_with(
-        run(Some(Flaw::Unseeded)),
-        "seed must fix the initial weights",
-    );
-}
-
-#[test]
-fn unchecked_shapes_fail_as_panics() {
-    fails_with(run(Some(Flaw::NoShapeChecks)), "panicked");
+fn each_broken_variant_fails_naming_its_flaw() {
+    for (flaw, text) in [
+        // a flattened output fails
+        (Flaw::FlatOutput, "shaped like the sample"),
+        // unseeded weights fail
+        (Flaw::Unseeded, "seed must fix the initial weights"),
+        // unchecked shapes fail as panics
+        (Flaw::NoShapeChecks, "panicked"),
+        // dropout in eval mode fails
+        (Flaw::EvalDropout, "eval mode gave two different results"),
+        // a mode left on after training fails
+        (
+            Flaw::StaysInTrainMode,
+            "a train-mode call changed eval-mode results",
+        ),
+        // a train mode without gradients fails
+        (Flaw::NoGradInTrain, "without a gradient graph"),
+    ] {
+        fails_with(run(Some(flaw)), text);
+    }
 }
 
 #[test]
@@ -170,25 +175,4 @@ fn a_guard_is_no_substitute_for_shape_checks() {
         )) as Box<dyn Denoiser>)
     });
     fails_with(r, "caught by a guard");
-}
-
-#[test]
-fn dropout_in_eval_mode_fails() {
-    fails_with(
-        run(Some(Flaw::EvalDropout)),
-        "eval mode gave two different results",
-    );
-}
-
-#[test]
-fn a_mode_left_on_after_training_fails() {
-    fails_with(
-        run(Some(Flaw::StaysInTrainMode)),
-        "a train-mode call changed eval-mode results",
-    );
-}
-
-#[test]
-fn a_train_mode_without_gradients_fails() {
-    fails_with(run(Some(Flaw::NoGradInTrain)), "without a gradient graph");
 }

@@ -134,38 +134,25 @@ fn a_correct_sampler_passes() {
 }
 
 #[test]
-fn drawing_an_episode_without_windows_fails() {
-    fails_with(
-        run(Some(Flaw::DrawsEmptyEpisodes)),
-        "only episodes 0, 1 and 3 can be drawn",
-    );
-}
-
-#[test]
-fn load_state_that_restores_nothing_fails() {
-    fails_with(
-        run(Some(Flaw::LoadIgnoresState)),
-        "load_state does not restore",
-    );
-}
-
-#[test]
-fn load_state_of_another_episode_count_fails() {
-    fails_with(
-        run(Some(Flaw::AcceptsForeignState)),
-        "saved for 4 episodes into 2 was accepted",
-    );
-}
-
-#[test]
-fn a_panic_before_init_fails() {
-    fails_with(
-        run(Some(Flaw::PanicsBeforeInit)),
-        "sample before init panicked",
-    );
-}
-
-#[test]
-fn weights_of_the_wrong_length_fail() {
-    fails_with(run(Some(Flaw::ShortWeights)), "3 entries for 4 episodes");
+fn each_broken_variant_fails_naming_its_flaw() {
+    for (flaw, text) in [
+        // drawing an episode without windows fails
+        (
+            Flaw::DrawsEmptyEpisodes,
+            "only episodes 0, 1 and 3 can be drawn",
+        ),
+        // load state that restores nothing fails
+        (Flaw::LoadIgnoresState, "load_state does not restore"),
+        // load state of another episode count fails
+        (
+            Flaw::AcceptsForeignState,
+            "saved for 4 episodes into 2 was accepted",
+        ),
+        // a panic before init fails
+        (Flaw::PanicsBeforeInit, "sample before init panicked"),
+        // weights of the wrong length fail
+        (Flaw::ShortWeights, "3 entries for 4 episodes"),
+    ] {
+        fails_with(run(Some(flaw)), text);
+    }
 }

@@ -171,54 +171,26 @@ fn a_correct_scheduler_passes() {
 }
 
 #[test]
-fn ascending_timesteps_fail() {
-    fails_with(
-        check(&ddim(Some(Flaw::AscendingTimesteps))),
-        "not strictly descending",
-    );
-}
-
-#[test]
-fn a_short_beta_table_fails() {
-    fails_with(check(&ddim(Some(Flaw::ShortBetas))), "one per timestep");
-}
-
-#[test]
-fn alphas_cumprod_that_is_no_cumprod_fails() {
-    fails_with(
-        check(&ddim(Some(Flaw::NotACumprod))),
-        "the product of (1 - β)",
-    );
-}
-
-#[test]
-fn a_wrong_forward_process_fails() {
-    fails_with(
-        check(&ddim(Some(Flaw::WrongNoiseFormula))),
-        "add_noise differs",
-    );
-}
-
-#[test]
-fn accepting_nan_model_output_fails() {
-    fails_with(
-        check(&ddim(Some(Flaw::AcceptsNan))),
-        "NaN model output was accepted",
-    );
-}
-
-#[test]
-fn stepping_without_required_noise_fails() {
-    fails_with(
-        check(&ddim(Some(Flaw::NeedsNoiseButIgnoresIt))),
-        "without the variance noise it needs was accepted",
-    );
-}
-
-#[test]
-fn a_step_drawing_its_own_noise_fails() {
-    fails_with(
-        check(&ddim(Some(Flaw::RandomStep))),
-        "two reverse processes",
-    );
+fn each_broken_variant_fails_naming_its_flaw() {
+    for (flaw, text) in [
+        // ascending timesteps fail
+        (Flaw::AscendingTimesteps, "not strictly descending"),
+        // a short beta table fails
+        (Flaw::ShortBetas, "one per timestep"),
+        // alphas cumprod that is no cumprod fails
+        (Flaw::NotACumprod, "the product of (1 - β)"),
+        // a wrong forward process fails
+        (Flaw::WrongNoiseFormula, "add_noise differs"),
+        // accepting nan model output fails
+        (Flaw::AcceptsNan, "NaN model output was accepted"),
+        // stepping without required noise fails
+        (
+            Flaw::NeedsNoiseButIgnoresIt,
+            "without the variance noise it needs was accepted",
+        ),
+        // a step drawing its own noise fails
+        (Flaw::RandomStep, "two reverse processes"),
+    ] {
+        fails_with(check(&ddim(Some(flaw))), text);
+    }
 }

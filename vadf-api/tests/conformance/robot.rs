@@ -124,46 +124,27 @@ fn a_correct_robot_passes() {
 }
 
 #[test]
-fn a_reset_ignoring_its_seed_fails() {
-    fails_with(
-        run(Some(Flaw::UnseededReset)),
-        "the same seed must give the same initial state",
-    );
-}
-
-#[test]
-fn a_state_longer_than_the_spec_fails() {
-    fails_with(run(Some(Flaw::LongState)), "spec.state_dim is 2");
-}
-
-#[test]
-fn accepting_a_nan_action_fails() {
-    fails_with(
-        run(Some(Flaw::AcceptsNan)),
-        "act with a NaN value was accepted",
-    );
-}
-
-#[test]
-fn a_safe_stop_failing_before_reset_fails() {
-    fails_with(
-        run(Some(Flaw::StopFailsBeforeReset)),
-        "safe_stop before the first reset failed",
-    );
-}
-
-#[test]
-fn a_frame_of_another_size_than_the_spec_fails() {
-    fails_with(
-        run(Some(Flaw::FrameSizeLies)),
-        "spec.frame_size is Some([4, 6])",
-    );
-}
-
-#[test]
-fn limits_of_the_wrong_length_fail() {
-    fails_with(
-        run(Some(Flaw::ShortLimits)),
-        "0 lower and 1 upper action limits",
-    );
+fn each_broken_variant_fails_naming_its_flaw() {
+    for (flaw, text) in [
+        // a reset ignoring its seed fails
+        (
+            Flaw::UnseededReset,
+            "the same seed must give the same initial state",
+        ),
+        // a state longer than the spec fails
+        (Flaw::LongState, "spec.state_dim is 2"),
+        // accepting a nan action fails
+        (Flaw::AcceptsNan, "act with a NaN value was accepted"),
+        // a safe stop failing before reset fails
+        (
+            Flaw::StopFailsBeforeReset,
+            "safe_stop before the first reset failed",
+        ),
+        // a frame of another size than the spec fails
+        (Flaw::FrameSizeLies, "spec.frame_size is Some([4, 6])"),
+        // limits of the wrong length fail
+        (Flaw::ShortLimits, "0 lower and 1 upper action limits"),
+    ] {
+        fails_with(run(Some(flaw)), text);
+    }
 }

@@ -72,16 +72,15 @@ fn a_correct_scheduler_passes() {
 }
 
 #[test]
-fn a_chunk_longer_than_the_horizon_allows_fails() {
-    fails_with(run(Some(Flaw::TooManyActions)), "N_a = 40");
-}
-
-#[test]
-fn zero_denoising_steps_fail() {
-    fails_with(run(Some(Flaw::NoDenoising)), "at least one denoising step");
-}
-
-#[test]
-fn a_reset_that_keeps_the_last_episode_fails() {
-    fails_with(run(Some(Flaw::ResetKeepsHistory)), "got different plans");
+fn each_broken_variant_fails_naming_its_flaw() {
+    for (flaw, text) in [
+        // a chunk longer than the horizon allows fails
+        (Flaw::TooManyActions, "N_a = 40"),
+        // zero denoising steps fail
+        (Flaw::NoDenoising, "at least one denoising step"),
+        // a reset that keeps the last episode fails
+        (Flaw::ResetKeepsHistory, "got different plans"),
+    ] {
+        fails_with(run(Some(flaw)), text);
+    }
 }

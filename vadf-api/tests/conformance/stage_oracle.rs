@@ -148,32 +148,19 @@ async fn a_correct_oracle_passes() {
 }
 
 #[tokio::test]
-async fn duplicate_stage_names_fail() {
-    fails_with(run(Some(Flaw::SameNames)).await, "are not unique");
-}
-
-#[tokio::test]
-async fn more_than_one_hardest_stage_fails() {
-    fails_with(run(Some(Flaw::EveryStageHardest)).await, "exactly one must");
-}
-
-#[tokio::test]
-async fn ranking_an_unknown_stage_fails() {
-    fails_with(
-        run(Some(Flaw::UnknownStage)).await,
-        "which is not one of the stages",
-    );
-}
-
-#[tokio::test]
-async fn classifying_into_no_stages_fails() {
-    fails_with(
-        run(Some(Flaw::AcceptsNoStages)).await,
-        "empty stage list was accepted",
-    );
-}
-
-#[tokio::test]
-async fn a_ranking_worst_first_fails() {
-    fails_with(run(Some(Flaw::WorstFirst)).await, "not sorted best first");
+async fn each_broken_variant_fails_naming_its_flaw() {
+    for (flaw, text) in [
+        // duplicate stage names fail
+        (Flaw::SameNames, "are not unique"),
+        // more than one hardest stage fails
+        (Flaw::EveryStageHardest, "exactly one must"),
+        // ranking an unknown stage fails
+        (Flaw::UnknownStage, "which is not one of the stages"),
+        // classifying into no stages fails
+        (Flaw::AcceptsNoStages, "empty stage list was accepted"),
+        // a ranking worst first fails
+        (Flaw::WorstFirst, "not sorted best first"),
+    ] {
+        fails_with(run(Some(flaw)).await, text);
+    }
 }

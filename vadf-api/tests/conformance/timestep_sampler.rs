@@ -127,45 +127,26 @@ fn a_correct_sampler_passes() {
 }
 
 #[test]
-fn load_state_that_restores_nothing_fails() {
-    fails_with(
-        run(Some(Flaw::LoadIgnoresState)),
-        "load_state does not restore",
-    );
-}
-
-#[test]
-fn load_state_accepting_anything_fails() {
-    fails_with(
-        run(Some(Flaw::AcceptsAnyState)),
-        "load_state of an empty state was accepted",
-    );
-}
-
-#[test]
-fn a_distribution_not_summing_to_one_fails() {
-    fails_with(run(Some(Flaw::Unnormalised)), "not 1");
-}
-
-#[test]
-fn a_distribution_of_the_wrong_length_fails() {
-    fails_with(
-        run(Some(Flaw::LongDistribution)),
-        "one per training timestep",
-    );
-}
-
-#[test]
-fn drawing_k_fails() {
-    fails_with(run(Some(Flaw::DrawsK)), "outside the training timesteps");
-}
-
-#[test]
-fn accepting_nan_losses_fails() {
-    fails_with(run(Some(Flaw::AcceptsNan)), "NaN loss was accepted");
-}
-
-#[test]
-fn ignoring_the_generator_fails() {
-    fails_with(run(Some(Flaw::IgnoresRng)), "from equal generators");
+fn each_broken_variant_fails_naming_its_flaw() {
+    for (flaw, text) in [
+        // load state that restores nothing fails
+        (Flaw::LoadIgnoresState, "load_state does not restore"),
+        // load state accepting anything fails
+        (
+            Flaw::AcceptsAnyState,
+            "load_state of an empty state was accepted",
+        ),
+        // a distribution not summing to one fails
+        (Flaw::Unnormalised, "not 1"),
+        // a distribution of the wrong length fails
+        (Flaw::LongDistribution, "one per training timestep"),
+        // drawing k fails
+        (Flaw::DrawsK, "outside the training timesteps"),
+        // accepting nan losses fails
+        (Flaw::AcceptsNan, "NaN loss was accepted"),
+        // ignoring the generator fails
+        (Flaw::IgnoresRng, "from equal generators"),
+    ] {
+        fails_with(run(Some(flaw)), text);
+    }
 }
