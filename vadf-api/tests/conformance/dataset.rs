@@ -5,8 +5,6 @@ use vadf_api::testing::conformance::{dataset::check, ConformanceFailure};
 use vadf_api::testing::fixtures::episodes;
 use vadf_api::{Dataset, DemoTrace, EpisodeBuffer, Result};
 
-use crate::{fails_with, passes};
-
 #[derive(Clone, Copy, PartialEq)]
 enum Flaw {
     WrongEpisodeEnds,
@@ -64,29 +62,14 @@ fn run(flaw: Option<Flaw>) -> std::result::Result<(), ConformanceFailure> {
     check(&Synthetic(flaw))
 }
 
-#[test]
-fn a_correct_dataset_passes() {
-    passes(run(None));
-}
-
-#[test]
-fn each_broken_variant_fails_naming_its_flaw() {
-    for (flaw, text) in [
-        // episode ends disagreeing with the arrays fail
-        (
-            Flaw::WrongEpisodeEnds,
-            "validate() of the loaded buffer failed",
-        ),
-        // a nan state fails
-        (Flaw::NanState, "a state value is not finite"),
-        // a demo shorter than its episode fails
-        (Flaw::ShortDemo, "episode 0 has 4 steps"),
-        // loads that differ fail
-        (
-            Flaw::ChangesBetweenLoads,
-            "two loads gave different buffers",
-        ),
-    ] {
-        fails_with(run(Some(flaw)), text);
-    }
+suite_cases! {
+    |f| run(f);
+    // episode ends disagreeing with the arrays fail
+    Flaw::WrongEpisodeEnds => "validate() of the loaded buffer failed",
+    // a nan state fails
+    Flaw::NanState => "a state value is not finite",
+    // a demo shorter than its episode fails
+    Flaw::ShortDemo => "episode 0 has 4 steps",
+    // loads that differ fail
+    Flaw::ChangesBetweenLoads => "two loads gave different buffers",
 }

@@ -9,7 +9,7 @@ use vadf_api::testing::conformance::denoiser::check;
 use vadf_api::testing::fixtures::{dims, tensor};
 use vadf_api::{Denoiser, ObsBatch, PolicyDims, Result, VadfError};
 
-use crate::{fails_with, passes};
+use crate::fails_with;
 
 #[derive(Clone, Copy, PartialEq)]
 enum Flaw {
@@ -137,32 +137,20 @@ fn run(
     check(&d, || Ok(Box::new(linear(&d, flaw)) as Box<dyn Denoiser>))
 }
 
-#[test]
-fn a_correct_denoiser_passes() {
-    passes(run(None));
-}
-
-#[test]
-fn each_broken_variant_fails_naming_its_flaw() {
-    for (flaw, text) in [
-        // a flattened output fails
-        (Flaw::FlatOutput, "shaped like the sample"),
-        // unseeded weights fail
-        (Flaw::Unseeded, "seed must fix the initial weights"),
-        // unchecked shapes fail as panics
-        (Flaw::NoShapeChecks, "panicked"),
-        // dropout in eval mode fails
-        (Flaw::EvalDropout, "eval mode gave two different results"),
-        // a mode left on after training fails
-        (
-            Flaw::StaysInTrainMode,
-            "a train-mode call changed eval-mode results",
-        ),
-        // a train mode without gradients fails
-        (Flaw::NoGradInTrain, "without a gradient graph"),
-    ] {
-        fails_with(run(Some(flaw)), text);
-    }
+suite_cases! {
+    |f| run(f);
+    // a flattened output fails
+    Flaw::FlatOutput => "shaped like the sample",
+    // unseeded weights fail
+    Flaw::Unseeded => "seed must fix the initial weights",
+    // unchecked shapes fail as panics
+    Flaw::NoShapeChecks => "panicked",
+    // dropout in eval mode fails
+    Flaw::EvalDropout => "eval mode gave two different results",
+    // a mode left on after training fails
+    Flaw::StaysInTrainMode => "a train-mode call changed eval-mode results",
+    // a train mode without gradients fails
+    Flaw::NoGradInTrain => "without a gradient graph",
 }
 
 #[test]

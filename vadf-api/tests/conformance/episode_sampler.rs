@@ -5,8 +5,6 @@ use vadf_api::rng::Rng;
 use vadf_api::testing::conformance::{episode_sampler::check, ConformanceFailure};
 use vadf_api::{ComponentState, EpisodeSampler, Result, TrainProgress, VadfError};
 
-use crate::{fails_with, passes};
-
 #[derive(Clone, Copy, PartialEq)]
 enum Flaw {
     DrawsEmptyEpisodes,
@@ -128,31 +126,16 @@ fn run(flaw: Option<Flaw>) -> std::result::Result<(), ConformanceFailure> {
     })
 }
 
-#[test]
-fn a_correct_sampler_passes() {
-    passes(run(None));
-}
-
-#[test]
-fn each_broken_variant_fails_naming_its_flaw() {
-    for (flaw, text) in [
-        // drawing an episode without windows fails
-        (
-            Flaw::DrawsEmptyEpisodes,
-            "only episodes 0, 1 and 3 can be drawn",
-        ),
-        // load state that restores nothing fails
-        (Flaw::LoadIgnoresState, "load_state does not restore"),
-        // load state of another episode count fails
-        (
-            Flaw::AcceptsForeignState,
-            "saved for 4 episodes into 2 was accepted",
-        ),
-        // a panic before init fails
-        (Flaw::PanicsBeforeInit, "sample before init panicked"),
-        // weights of the wrong length fail
-        (Flaw::ShortWeights, "3 entries for 4 episodes"),
-    ] {
-        fails_with(run(Some(flaw)), text);
-    }
+suite_cases! {
+    |f| run(f);
+    // drawing an episode without windows fails
+    Flaw::DrawsEmptyEpisodes => "only episodes 0, 1 and 3 can be drawn",
+    // load state that restores nothing fails
+    Flaw::LoadIgnoresState => "load_state does not restore",
+    // load state of another episode count fails
+    Flaw::AcceptsForeignState => "saved for 4 episodes into 2 was accepted",
+    // a panic before init fails
+    Flaw::PanicsBeforeInit => "sample before init panicked",
+    // weights of the wrong length fail
+    Flaw::ShortWeights => "3 entries for 4 episodes",
 }

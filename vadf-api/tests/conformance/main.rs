@@ -2,6 +2,25 @@
 //! deliberately broken variant of it, naming what is wrong.
 use vadf_api::testing::conformance::ConformanceFailure;
 
+/// A suite's self-test: the correct plugin passes, and each broken variant
+/// fails with a failure that mentions its text. `$run` maps `Option<Flaw>`
+/// (`None`: the correct plugin) to the suite's result.
+macro_rules! suite_cases {
+    ($run:expr; $($flaw:expr => $text:expr),+ $(,)?) => {
+        #[test]
+        fn the_correct_plugin_passes() {
+            $crate::passes(($run)(None));
+        }
+
+        #[test]
+        fn each_broken_variant_fails_naming_its_flaw() {
+            for (flaw, text) in [$(($flaw, $text)),+] {
+                $crate::fails_with(($run)(Some(flaw)), text);
+            }
+        }
+    };
+}
+
 mod dataset;
 mod denoiser;
 mod episode_sampler;

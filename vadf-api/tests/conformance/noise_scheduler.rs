@@ -3,8 +3,6 @@ use vadf_api::tch::{Kind, Tensor};
 use vadf_api::testing::conformance::noise_scheduler::check;
 use vadf_api::{NoiseScheduler, PredictionType, Result, VadfError};
 
-use crate::{fails_with, passes};
-
 #[derive(Clone, Copy, PartialEq)]
 enum Flaw {
     AscendingTimesteps,
@@ -165,32 +163,20 @@ impl NoiseScheduler for Ddim {
     }
 }
 
-#[test]
-fn a_correct_scheduler_passes() {
-    passes(check(&ddim(None)));
-}
-
-#[test]
-fn each_broken_variant_fails_naming_its_flaw() {
-    for (flaw, text) in [
-        // ascending timesteps fail
-        (Flaw::AscendingTimesteps, "not strictly descending"),
-        // a short beta table fails
-        (Flaw::ShortBetas, "one per timestep"),
-        // alphas cumprod that is no cumprod fails
-        (Flaw::NotACumprod, "the product of (1 - β)"),
-        // a wrong forward process fails
-        (Flaw::WrongNoiseFormula, "add_noise differs"),
-        // accepting nan model output fails
-        (Flaw::AcceptsNan, "NaN model output was accepted"),
-        // stepping without required noise fails
-        (
-            Flaw::NeedsNoiseButIgnoresIt,
-            "without the variance noise it needs was accepted",
-        ),
-        // a step drawing its own noise fails
-        (Flaw::RandomStep, "two reverse processes"),
-    ] {
-        fails_with(check(&ddim(Some(flaw))), text);
-    }
+suite_cases! {
+    |f| check(&ddim(f));
+    // ascending timesteps fail
+    Flaw::AscendingTimesteps => "not strictly descending",
+    // a short beta table fails
+    Flaw::ShortBetas => "one per timestep",
+    // alphas cumprod that is no cumprod fails
+    Flaw::NotACumprod => "the product of (1 - β)",
+    // a wrong forward process fails
+    Flaw::WrongNoiseFormula => "add_noise differs",
+    // accepting nan model output fails
+    Flaw::AcceptsNan => "NaN model output was accepted",
+    // stepping without required noise fails
+    Flaw::NeedsNoiseButIgnoresIt => "without the variance noise it needs was accepted",
+    // a step drawing its own noise fails
+    Flaw::RandomStep => "two reverse processes",
 }

@@ -5,8 +5,6 @@ use vadf_api::testing::conformance::{robot::check, ConformanceFailure};
 use vadf_api::testing::fixtures::frame;
 use vadf_api::{Observation, Result, RobotIo, RobotSpec, StepOutcome, VadfError};
 
-use crate::{fails_with, passes};
-
 #[derive(Clone, Copy, PartialEq)]
 enum Flaw {
     UnseededReset,
@@ -118,33 +116,18 @@ fn run(flaw: Option<Flaw>) -> std::result::Result<(), ConformanceFailure> {
     check(&mut point(flaw), 3)
 }
 
-#[test]
-fn a_correct_robot_passes() {
-    passes(run(None));
-}
-
-#[test]
-fn each_broken_variant_fails_naming_its_flaw() {
-    for (flaw, text) in [
-        // a reset ignoring its seed fails
-        (
-            Flaw::UnseededReset,
-            "the same seed must give the same initial state",
-        ),
-        // a state longer than the spec fails
-        (Flaw::LongState, "spec.state_dim is 2"),
-        // accepting a nan action fails
-        (Flaw::AcceptsNan, "act with a NaN value was accepted"),
-        // a safe stop failing before reset fails
-        (
-            Flaw::StopFailsBeforeReset,
-            "safe_stop before the first reset failed",
-        ),
-        // a frame of another size than the spec fails
-        (Flaw::FrameSizeLies, "spec.frame_size is Some([4, 6])"),
-        // limits of the wrong length fail
-        (Flaw::ShortLimits, "0 lower and 1 upper action limits"),
-    ] {
-        fails_with(run(Some(flaw)), text);
-    }
+suite_cases! {
+    |f| run(f);
+    // a reset ignoring its seed fails
+    Flaw::UnseededReset => "the same seed must give the same initial state",
+    // a state longer than the spec fails
+    Flaw::LongState => "spec.state_dim is 2",
+    // accepting a nan action fails
+    Flaw::AcceptsNan => "act with a NaN value was accepted",
+    // a safe stop failing before reset fails
+    Flaw::StopFailsBeforeReset => "safe_stop before the first reset failed",
+    // a frame of another size than the spec fails
+    Flaw::FrameSizeLies => "spec.frame_size is Some([4, 6])",
+    // limits of the wrong length fail
+    Flaw::ShortLimits => "0 lower and 1 upper action limits",
 }

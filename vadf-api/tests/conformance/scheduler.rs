@@ -4,8 +4,6 @@ use vadf_api::testing::conformance::{scheduler::check, ConformanceFailure};
 use vadf_api::testing::fixtures::{dims, observation};
 use vadf_api::{Budget, ChunkPlan, Observation, Result, Scheduler};
 
-use crate::{fails_with, passes};
-
 #[derive(Clone, Copy, PartialEq)]
 enum Flaw {
     TooManyActions,
@@ -66,21 +64,12 @@ fn run(flaw: Option<Flaw>) -> std::result::Result<(), ConformanceFailure> {
     check(&mut s, &dims(2, 2, 8), &obs, 5)
 }
 
-#[test]
-fn a_correct_scheduler_passes() {
-    passes(run(None));
-}
-
-#[test]
-fn each_broken_variant_fails_naming_its_flaw() {
-    for (flaw, text) in [
-        // a chunk longer than the horizon allows fails
-        (Flaw::TooManyActions, "N_a = 40"),
-        // zero denoising steps fail
-        (Flaw::NoDenoising, "at least one denoising step"),
-        // a reset that keeps the last episode fails
-        (Flaw::ResetKeepsHistory, "got different plans"),
-    ] {
-        fails_with(run(Some(flaw)), text);
-    }
+suite_cases! {
+    |f| run(f);
+    // a chunk longer than the horizon allows fails
+    Flaw::TooManyActions => "N_a = 40",
+    // zero denoising steps fail
+    Flaw::NoDenoising => "at least one denoising step",
+    // a reset that keeps the last episode fails
+    Flaw::ResetKeepsHistory => "got different plans",
 }

@@ -7,8 +7,6 @@ use vadf_api::rng::Rng;
 use vadf_api::testing::conformance::{timestep_sampler::check, ConformanceFailure};
 use vadf_api::{ComponentState, Result, TimestepSampler, TrainProgress, VadfError};
 
-use crate::{fails_with, passes};
-
 #[derive(Clone, Copy, PartialEq)]
 enum Flaw {
     LoadIgnoresState,
@@ -121,32 +119,20 @@ fn run(flaw: Option<Flaw>) -> std::result::Result<(), ConformanceFailure> {
     })
 }
 
-#[test]
-fn a_correct_sampler_passes() {
-    passes(run(None));
-}
-
-#[test]
-fn each_broken_variant_fails_naming_its_flaw() {
-    for (flaw, text) in [
-        // load state that restores nothing fails
-        (Flaw::LoadIgnoresState, "load_state does not restore"),
-        // load state accepting anything fails
-        (
-            Flaw::AcceptsAnyState,
-            "load_state of an empty state was accepted",
-        ),
-        // a distribution not summing to one fails
-        (Flaw::Unnormalised, "not 1"),
-        // a distribution of the wrong length fails
-        (Flaw::LongDistribution, "one per training timestep"),
-        // drawing k fails
-        (Flaw::DrawsK, "outside the training timesteps"),
-        // accepting nan losses fails
-        (Flaw::AcceptsNan, "NaN loss was accepted"),
-        // ignoring the generator fails
-        (Flaw::IgnoresRng, "from equal generators"),
-    ] {
-        fails_with(run(Some(flaw)), text);
-    }
+suite_cases! {
+    |f| run(f);
+    // load state that restores nothing fails
+    Flaw::LoadIgnoresState => "load_state does not restore",
+    // load state accepting anything fails
+    Flaw::AcceptsAnyState => "load_state of an empty state was accepted",
+    // a distribution not summing to one fails
+    Flaw::Unnormalised => "not 1",
+    // a distribution of the wrong length fails
+    Flaw::LongDistribution => "one per training timestep",
+    // drawing k fails
+    Flaw::DrawsK => "outside the training timesteps",
+    // accepting nan losses fails
+    Flaw::AcceptsNan => "NaN loss was accepted",
+    // ignoring the generator fails
+    Flaw::IgnoresRng => "from equal generators",
 }
