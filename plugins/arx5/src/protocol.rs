@@ -334,14 +334,19 @@ impl Conn {
 
     /// A state reply (`get_state`, `reset_to_home`), every field checked.
     pub fn parse_state(&self, op: &str, v: Value) -> Result<ArmState, Arx5Error> {
-        let s: ArmState = parse(op, v)?;
         let dof = self.dof.ok_or_else(|| Arx5Error::BadReply {
             op: op.into(),
             detail: "a state before `hello`".into(),
         })?;
-        bad_reply(op, s.check(dof))?;
-        Ok(s)
+        check_state(op, v, dof)
     }
+}
+
+/// A state reply of an arm with `dof` joints, every field checked.
+pub fn check_state(op: &str, v: Value, dof: usize) -> Result<ArmState, Arx5Error> {
+    let s: ArmState = parse(op, v)?;
+    bad_reply(op, s.check(dof))?;
+    Ok(s)
 }
 
 /// Parses a reply into `T`, naming the request on failure.

@@ -28,12 +28,13 @@ use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use base64::Engine as _;
 use serde::Deserialize;
 use serde_json::{json, Value};
 use vadf_api::lines::{read_line_limited, LineError};
-use vadf_api::text::excerpt;
 use vadf_api::{BuildContext, Observation, RgbFrame, RobotIo, RobotSpec, StepOutcome};
+
+pub mod protocol;
+pub use protocol::WorkerInfo;
 
 /// Protocol version this crate speaks; the worker reports its own in `hello`.
 pub const PROTOCOL_VERSION: u64 = 1;
@@ -183,33 +184,6 @@ impl GymParams {
             die_with_parent: false,
         }
     }
-}
-
-/// What `hello` reports.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
-pub struct WorkerInfo {
-    /// Protocol version of the worker.
-    pub protocol: u64,
-    /// Python version.
-    pub python: String,
-    /// gymnasium version.
-    pub gymnasium: String,
-    /// numpy version.
-    pub numpy: String,
-    /// Worker process id.
-    pub pid: u32,
-}
-
-#[derive(Debug, Deserialize)]
-struct MakeInfo {
-    obs_dim: usize,
-    #[allow(dead_code)]
-    obs_keys: Option<Vec<String>>,
-    action_dim: usize,
-    action_low: Vec<Option<f64>>,
-    action_high: Vec<Option<f64>>,
-    max_episode_steps: Option<usize>,
-    render_fps: Option<f64>,
 }
 
 /// The worker process and its pipes.
@@ -375,24 +349,7 @@ impl Worker {
             return Err(self.exited(&cmd));
         }
         match self.lines.recv_timeout(timeout) {
-            Ok(Ok(line)) => {
-                let v: Value = serde_json::from_slice(&line).map_err(|e| {
-                    GymError::Protocol(format!(
-                        "answer to `{cmd}` is not JSON ({e}): {}",
-                        excerpt(String::from_utf8_lossy(&line).trim())
-                    ))
-                })?;
-                if let Some(err) = v.get("error") {
-                    let message = err.as_str().map(str::to_string).unwrap_or(err.to_string());
-                    if let Some(tb) = v.get("traceback").and_then(Value::as_str) {
-                        tracing::debug!(target: "vadf_gym::worker", "{tb}");
-                    }
-                    return Err(GymError::Remote { cmd, message });
-                }
-                v.get("ok").cloned().ok_or_else(|| {
-                    GymError::Protocol(format!("answer to `{cmd}` has neither `ok` nor `error`"))
-                })
-            }
+            Ok(Ok(line)) => protocol::answer(&cmd, &line),
             Ok(Err(e @ LineError::TooLong { .. })) => {
                 self.kill();
                 Err(GymError::Protocol(format!(
@@ -451,21 +408,6 @@ fn toml_to_json(t: &toml::Table) -> Value {
     serde_json::to_value(t).unwrap_or(Value::Null)
 }
 
-fn floats(v: &Value, what: &str) -> GResult<Vec<f32>> {
-    let arr = v
-        .as_array()
-        .ok_or_else(|| GymError::Protocol(format!("{what} is not a list")))?;
-    arr.iter()
-        .map(|x| match x {
-            Value::Null => Ok(f32::NAN),
-            x => x
-                .as_f64()
-                .map(|f| f as f32)
-                .ok_or_else(|| GymError::Protocol(format!("{what} holds a non-number {x}"))),
-        })
-        .collect()
-}
-
 impl GymRobot {
     /// Starts the worker, checks the protocol, makes the env.
     pub fn start(p: GymParams) -> GResult<GymRobot> {
@@ -474,16 +416,13 @@ impl GymRobot {
         }
         let mut worker = Worker::spawn(&p)?;
         let startup = Duration::from_secs_f64(p.startup_timeout_s);
-        let hello = worker.request(json!({"cmd": "hello"}), startup)?;
-        let info: WorkerInfo =
-            serde_json::from_value(hello).map_err(|e| GymError::Protocol(format!("hello: {e}")))?;
-        if info.protocol != PROTOCOL_VERSION {
-            worker.kill();
-            return Err(GymError::Protocol(format!(
-                "worker speaks protocol {}, this vadf-gym speaks {PROTOCOL_VERSION}; use the worker script shipped with this build",
-                info.protocol
-            )));
-        }
+        let info = match protocol::hello(worker.request(json!({"cmd": "hello"}), startup)?) {
+            Ok(info) => info,
+            Err(e) => {
+                worker.kill();
+                return Err(e);
+            }
+        };
         let make = worker.request(
             json!({
                 "cmd": "make",
@@ -495,24 +434,7 @@ impl GymRobot {
             }),
             startup,
         )?;
-        let m: MakeInfo =
-            serde_json::from_value(make).map_err(|e| GymError::Protocol(format!("make: {e}")))?;
-        let lim = |v: &[Option<f64>], inf: f32| -> Vec<f32> {
-            v.iter()
-                .map(|x| x.map(|f| f as f32).unwrap_or(inf))
-                .collect()
-        };
-        let mut spec = RobotSpec {
-            name: p.name.clone().unwrap_or_else(|| p.env_id.clone()),
-            state_dim: m.obs_dim,
-            action_dim: m.action_dim,
-            control_hz: p.control_hz.or(m.render_fps).unwrap_or(10.0),
-            action_low: lim(&m.action_low, f32::NEG_INFINITY),
-            action_high: lim(&m.action_high, f32::INFINITY),
-            max_steps: p.max_steps.or(m.max_episode_steps).unwrap_or(1000),
-            frame_size: None,
-            physical: false,
-        };
+        let mut spec = protocol::spec(&p, make)?;
         let mut robot = GymRobot {
             worker,
             info,
@@ -544,28 +466,12 @@ impl GymRobot {
         Duration::from_secs_f64(self.params.timeout_s)
     }
 
-    fn observation(&self, v: &Value) -> GResult<Observation> {
-        let state = floats(&v["obs"], "obs")?;
-        if state.len() != self.spec.state_dim {
-            return Err(GymError::Protocol(format!(
-                "observation has {} values, the env's space declares {}",
-                state.len(),
-                self.spec.state_dim
-            )));
-        }
-        Ok(Observation {
-            state,
-            image: None,
-            points: None,
-        })
-    }
-
     fn reset_inner(&mut self, seed: u64) -> GResult<Observation> {
         let t = self.timeout();
         let v = self
             .worker
             .request(json!({"cmd": "reset", "seed": seed}), t)?;
-        let obs = self.observation(&v)?;
+        let obs = protocol::observation(&v, self.spec.state_dim)?;
         self.steps = 0;
         Ok(obs)
     }
@@ -573,14 +479,7 @@ impl GymRobot {
     fn render_inner(&mut self) -> GResult<RgbFrame> {
         let t = self.timeout();
         let v = self.worker.request(json!({"cmd": "render"}), t)?;
-        let (w, h) = (
-            v["width"].as_u64().unwrap_or(0) as u32,
-            v["height"].as_u64().unwrap_or(0) as u32,
-        );
-        let bytes = base64::engine::general_purpose::STANDARD
-            .decode(v["rgb"].as_str().unwrap_or(""))
-            .map_err(|e| GymError::Protocol(format!("render: bad base64: {e}")))?;
-        RgbFrame::new(w, h, bytes).map_err(|e| GymError::Protocol(format!("render: {e}")))
+        protocol::frame(&v)
     }
 }
 
@@ -614,26 +513,17 @@ impl RobotIo for GymRobot {
         let v = self
             .worker
             .request(json!({"cmd": "step", "action": action}), t)?;
-        let mut observation = self.observation(&v)?;
+        let mut observation = protocol::observation(&v, self.spec.state_dim)?;
         if self.params.render {
             observation.image = Some(self.render_inner()?);
         }
         self.steps += 1;
-        let terminated = v["terminated"].as_bool().unwrap_or(false);
-        let truncated = v["truncated"].as_bool().unwrap_or(false);
-        let success = self
-            .params
-            .success_key
-            .as_ref()
-            .and_then(|k| v["info"].get(k))
-            .and_then(Value::as_bool)
-            .unwrap_or(false);
-        let reward = v["reward"].as_f64().unwrap_or(f64::NAN) as f32;
+        let flags = protocol::step_flags(&v, self.params.success_key.as_deref());
         Ok(StepOutcome {
             observation,
-            reward,
-            done: terminated || truncated || success || self.steps >= self.spec.max_steps,
-            success,
+            reward: flags.reward,
+            done: flags.ended || flags.success || self.steps >= self.spec.max_steps,
+            success: flags.success,
             true_stage: None,
         })
     }
