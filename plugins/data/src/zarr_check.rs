@@ -38,6 +38,13 @@ fn zip_archive(path: &Path) -> Result<(rc_zip::Archive, u64), DataError> {
         if let Some(offset) = fsm.wants_read() {
             f.seek(SeekFrom::Start(offset)).map_err(io_err(path))?;
             let n = f.read(fsm.space()).map_err(io_err(path))?;
+            if n == 0 {
+                // rc-zip asks again forever for bytes past the end.
+                return Err(not_zip(
+                    path,
+                    format!("its directory points at offset {offset}, past the end of the {size}-byte file (truncated or forged zip)"),
+                ));
+            }
             fsm.fill(n);
         }
         match fsm.process().map_err(|e| not_zip(path, e))? {

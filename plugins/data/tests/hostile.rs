@@ -377,3 +377,33 @@ fn lerobot_symlinks_out_of_the_root_are_refused() {
     let b = read_lerobot(&snap, &lerobot_keys(), DEFAULT_MAX_BYTES).unwrap();
     assert_eq!(b.len(), 13);
 }
+
+/// The inputs the fuzz targets found (tests/fixtures/fuzz/<target>/, each a
+/// store or file as the reader sees it) end in an error, in bounded time.
+#[test]
+fn what_the_fuzzers_found_ends_in_an_error_in_bounded_time() {
+    let dir = fixtures().join("../fuzz/zarr_zip");
+    let cases: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert!(!cases.is_empty(), "no cases under {}", dir.display());
+    for case in cases {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let p = case.clone();
+        std::thread::spawn(move || {
+            let _ =
+                tx.send(read_replay_zarr(&p, &ZarrKeys::default(), DEFAULT_MAX_BYTES).map(|_| ()));
+        });
+        let r = rx
+            .recv_timeout(std::time::Duration::from_secs(20))
+            .unwrap_or_else(|_| panic!("{} still reading after 20 s", case.display()));
+        let e = r.expect_err("a fuzz-found input must be refused");
+        assert!(
+            chain(&e).contains("not a readable zip store"),
+            "{}: {}",
+            case.display(),
+            chain(&e)
+        );
+    }
+}
