@@ -41,6 +41,11 @@ pub struct ChunkRecord {
     pub n_denoise_steps: usize,
     /// Wall time of the policy call, milliseconds.
     pub latency_ms: f64,
+    /// Wall time of the scheduler on the control thread for this chunk,
+    /// milliseconds: its `plan` call and the `observe` calls of the steps the
+    /// chunk executed (a blocking stage oracle's classification shows here).
+    #[serde(default)]
+    pub scheduler_ms: f64,
     /// Scheduler note (fallbacks, late oracle).
     pub note: Option<String>,
 }
@@ -66,6 +71,15 @@ impl EpisodeRecord {
     /// Total policy time over the episode, milliseconds.
     pub fn inference_ms(&self) -> f64 {
         self.chunks.iter().map(|c| c.latency_ms).sum()
+    }
+
+    /// Total control-thread time of the method over the episode: policy and
+    /// scheduler, milliseconds (the robot's own stepping is not counted).
+    pub fn control_ms(&self) -> f64 {
+        self.chunks
+            .iter()
+            .map(|c| c.latency_ms + c.scheduler_ms)
+            .sum()
     }
 
     /// Mean denoising steps per chunk.
@@ -140,7 +154,10 @@ fn episode_inner(
     let first = caught(&format!("robot `{}` in `reset`", spec.name), || {
         robot.reset(seed)
     })?;
+    // Scheduler time not yet attributed to a chunk (the first observation's).
+    let t = Instant::now();
     scheduler.observe(0, &first)?;
+    let mut scheduler_ms = elapsed_ms(t);
     let mut history: VecDeque<Observation> = std::iter::repeat_n(first, n_obs).collect();
     let mut rec = EpisodeRecord {
         seed,
@@ -153,14 +170,16 @@ fn episode_inner(
     let mut true_stage = None;
     let mut done = false;
     while !done && rec.steps < limit {
+        let t = Instant::now();
         let plan = scheduler.plan(rec.steps)?;
+        scheduler_ms += elapsed_ms(t);
         let budget = plan.budget;
         let window: Vec<Observation> = history.iter().cloned().collect();
         let t0 = Instant::now();
         let chunk = caught("the policy in `predict`", || {
             policy.predict(&window, budget)
         })?;
-        let latency_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let latency_ms = elapsed_ms(t0);
         let start = n_obs - 1;
         if budget.n_action_steps == 0 || start + budget.n_action_steps > chunk.actions.len() {
             return Err(RuntimeError::invalid(
@@ -172,21 +191,24 @@ fn episode_inner(
                 ),
             ));
         }
-        rec.chunks.push(ChunkRecord {
+        let mut record = ChunkRecord {
             step: rec.steps,
             stage: plan.stage,
             true_stage,
             n_action_steps: budget.n_action_steps,
             n_denoise_steps: budget.n_denoise_steps,
             latency_ms,
+            scheduler_ms: 0.0,
             note: plan.note,
-        });
+        };
         for action in &chunk.actions[start..start + budget.n_action_steps] {
             let out = caught(&act_label, || robot.act(action))?;
             rec.steps += 1;
             rec.max_reward = rec.max_reward.max(out.reward);
             true_stage = out.true_stage;
+            let t = Instant::now();
             scheduler.observe(rec.steps, &out.observation)?;
+            scheduler_ms += elapsed_ms(t);
             history.pop_front();
             history.push_back(out.observation);
             if out.success && !rec.success {
@@ -198,6 +220,12 @@ fn episode_inner(
                 break;
             }
         }
+        record.scheduler_ms = std::mem::take(&mut scheduler_ms);
+        rec.chunks.push(record);
     }
     Ok(rec)
+}
+
+fn elapsed_ms(since: Instant) -> f64 {
+    since.elapsed().as_secs_f64() * 1e3
 }

@@ -11,6 +11,7 @@ use crate::error::{Result, RuntimeError};
 use crate::policy::Policy;
 use crate::rollout::{run_episode, EpisodeRecord};
 
+pub mod interval;
 mod summary;
 
 pub use summary::{EvalSummary, MeanStd};

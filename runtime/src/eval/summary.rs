@@ -1,7 +1,9 @@
 //! Evaluation statistics over many episodes: the columns of the paper's
-//! tables (success, early success, mean N_d, latency, frequency, speedup).
+//! tables (success with its Wilson interval, early success, mean N_d,
+//! latency of the policy and of the scheduler, frequency, speedup).
 use serde::{Deserialize, Serialize};
 
+use super::interval::wilson;
 use crate::rollout::EpisodeRecord;
 
 /// Mean, sample standard deviation (n − 1) and count: the one such summary
@@ -53,8 +55,14 @@ pub struct EvalSummary {
     pub label: String,
     /// Episodes evaluated.
     pub episodes: usize,
+    /// Episodes that succeeded.
+    #[serde(default)]
+    pub successes: usize,
     /// Fraction of episodes that succeeded.
     pub success_rate: f64,
+    /// Wilson's 95% interval of the success rate.
+    #[serde(default)]
+    pub success_ci: [f64; 2],
     /// Fraction that succeeded within the first half of the step limit.
     pub early_success_rate: f64,
     /// Mean denoising steps per chunk, over all chunks.
@@ -65,6 +73,17 @@ pub struct EvalSummary {
     pub chunk_latency_ms: MeanStd,
     /// Policy time per episode, milliseconds (mean ± std over episodes).
     pub episode_latency_ms: MeanStd,
+    /// Scheduler time on the control thread per chunk, milliseconds (mean ±
+    /// std over chunks): `plan` and the chunk's `observe` calls, where a
+    /// blocking stage oracle classifies.
+    #[serde(default)]
+    pub scheduler_ms: MeanStd,
+    /// Control-thread time per episode (policy + scheduler), milliseconds.
+    #[serde(default)]
+    pub control_ms: MeanStd,
+    /// Chunks per episode (mean).
+    #[serde(default)]
+    pub chunks_per_episode: f64,
     /// Chunks per second of policy time (1 / mean chunk latency).
     pub chunk_hz: f64,
     /// Executed actions per second of policy time.
@@ -73,7 +92,7 @@ pub struct EvalSummary {
     pub mean_steps: f64,
     /// Baseline chunk latency / this chunk latency (the paper's speedup), once compared.
     pub speedup: Option<f64>,
-    /// Baseline episode policy time / this one, once compared.
+    /// Baseline control-thread time per episode / this one, once compared.
     pub episode_speedup: Option<f64>,
 }
 
@@ -87,20 +106,24 @@ impl EvalSummary {
         let chunk_latency_ms = MeanStd::of(&lat);
         let total_ms: f64 = lat.iter().sum();
         let executed: usize = episodes.iter().map(|e| e.steps).sum();
+        let successes = episodes.iter().filter(|e| e.success).count();
+        let per_episode = |f: &dyn Fn(&EpisodeRecord) -> f64| {
+            MeanStd::of(&episodes.iter().map(f).collect::<Vec<_>>())
+        };
         EvalSummary {
             label: label.into(),
             episodes: episodes.len(),
-            success_rate: episodes.iter().filter(|e| e.success).count() as f64 / n,
+            successes,
+            success_rate: successes as f64 / n,
+            success_ci: wilson(successes, episodes.len()),
             early_success_rate: episodes.iter().filter(|e| e.early_success).count() as f64 / n,
             mean_denoise_steps: chunks.iter().map(|c| c.n_denoise_steps as f64).sum::<f64>() / nc,
             mean_action_steps: chunks.iter().map(|c| c.n_action_steps as f64).sum::<f64>() / nc,
             chunk_latency_ms,
-            episode_latency_ms: MeanStd::of(
-                &episodes
-                    .iter()
-                    .map(|e| e.inference_ms())
-                    .collect::<Vec<_>>(),
-            ),
+            episode_latency_ms: per_episode(&|e| e.inference_ms()),
+            scheduler_ms: MeanStd::of(&chunks.iter().map(|c| c.scheduler_ms).collect::<Vec<_>>()),
+            control_ms: per_episode(&|e| e.control_ms()),
+            chunks_per_episode: chunks.len() as f64 / n,
             chunk_hz: if chunk_latency_ms.mean > 0.0 {
                 1e3 / chunk_latency_ms.mean
             } else {
@@ -122,9 +145,8 @@ impl EvalSummary {
         if self.chunk_latency_ms.mean > 0.0 {
             self.speedup = Some(baseline.chunk_latency_ms.mean / self.chunk_latency_ms.mean);
         }
-        if self.episode_latency_ms.mean > 0.0 {
-            self.episode_speedup =
-                Some(baseline.episode_latency_ms.mean / self.episode_latency_ms.mean);
+        if self.control_ms.mean > 0.0 {
+            self.episode_speedup = Some(baseline.control_ms.mean / self.control_ms.mean);
         }
     }
 }
@@ -150,6 +172,7 @@ mod tests {
                     n_action_steps: 8,
                     n_denoise_steps: nd,
                     latency_ms: ms,
+                    scheduler_ms: 1.0,
                     note: None,
                 })
                 .collect(),
@@ -172,7 +195,13 @@ mod tests {
             EvalSummary::from_episodes("hvts", &[ep(true, true, &[(25, 2.5), (40, 4.0)])]);
         fast.compare_to(&base);
         assert!((fast.speedup.unwrap() - 10.0 / 3.25).abs() < 1e-9);
-        assert_eq!(fast.success_rate, 1.0);
+        // Per episode: control-thread time, policy + 1 ms of scheduler per chunk.
+        let base_control = (22.0 + 11.0) / 2.0;
+        assert!((fast.episode_speedup.unwrap() - base_control / 8.5).abs() < 1e-9);
+        assert_eq!((fast.success_rate, fast.successes), (1.0, 1));
+        assert_eq!((base.successes, base.chunks_per_episode), (1, 1.5));
+        assert_eq!(base.success_ci, wilson(1, 2));
+        assert_eq!(base.scheduler_ms.mean, 1.0);
     }
 
     #[test]
