@@ -125,54 +125,47 @@ fn zero_workers_is_a_config_error() {
 }
 
 #[test]
-fn bench_hvts_needs_a_fixed_ddpm_baseline_and_a_fixed_twin_per_hvts_variant() {
+fn bench_hvts_pairs_each_hvts_variant_with_its_twin_from_the_config() {
     let tmp = tempfile::tempdir().unwrap();
     let file = tmp.path().join("run.toml");
-    // The config above has no hvts variant.
-    std::fs::write(&file, CONFIG.replace("WORKERS", "")).unwrap();
-    let comp = vadf::Composition::load(&file).unwrap();
-    let e = vadf::bench::hvts::variant_kinds(&comp)
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("first variant must be the baseline"), "{e}");
-    // Baseline first, an hvts variant with ddim but no fixed ddim.
-    let cfg = CONFIG.replace("WORKERS", "").replace(
-        r#"[[eval.variants]]
-label = "ddim 3""#,
-        r#"[[eval.variants]]
-label = "ddpm fixed"
-scheduler = { kind = "fixed", n_action_steps = 4, n_denoise_steps = 20 }
+    let hvts = r#"scheduler = { kind = "hvts", table = "t.toml", task = "push", n_stages = 2, oracle = { kind = "trajectory" } }"#;
+    let variants = |ddim_spacing: &str| {
+        format!(
+            r#"[[eval.variants]]
+label = "ddpm 50"
+scheduler = {{ kind = "fixed", n_action_steps = 4, n_denoise_steps = 50 }}
 
 [[eval.variants]]
 label = "ddim hvts"
-noise = { kind = "ddim", num_train_timesteps = 20 }
-scheduler = { kind = "hvts", table = "t.toml", task = "push", n_stages = 2, oracle = { kind = "trajectory" } }
+noise = {{ kind = "ddim", num_train_timesteps = 20, timestep_spacing = "trailing" }}
+{hvts}
 
 [[eval.variants]]
-label = "ddim 3""#,
-    );
-    std::fs::write(
-        &file,
-        cfg.replace(
-            r#"label = "ddim 3"
-noise = { kind = "ddim", num_train_timesteps = 20 }"#,
-            r#"label = "ddpm 3"
-noise = { kind = "ddpm", num_train_timesteps = 20 }"#,
-        ),
-    )
-    .unwrap();
+label = "ddim 25"
+noise = {{ kind = "ddim", num_train_timesteps = 20, timestep_spacing = "{ddim_spacing}" }}
+scheduler = {{ kind = "fixed", n_action_steps = 4, n_denoise_steps = 25 }}
+"#
+        )
+    };
+    let config = |v: &str| {
+        let head = &CONFIG[..CONFIG.find("[[eval.variants]]").unwrap()];
+        format!("{}{v}", head.replace("WORKERS", ""))
+    };
+    // The twin candidate differs in timestep spacing: no twin.
+    std::fs::write(&file, config(&variants("leading"))).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
-    let e = vadf::bench::hvts::variant_kinds(&comp)
+    let e = vadf::bench::hvts::variant_roles(&comp)
         .unwrap_err()
         .to_string();
     assert!(
-        e.contains("`ddim hvts`") && e.contains("no fixed variant with noise `ddim`"),
+        e.contains("eval.variants") && e.contains("`ddim hvts` (hvts, ddim) has no twin"),
         "{e}"
     );
-    // With the fixed ddim variant it is accepted.
-    std::fs::write(&file, &cfg).unwrap();
+    // Same noise table: paired; the [noise] defaults inherited by the baseline count too.
+    std::fs::write(&file, config(&variants("trailing"))).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
-    let kinds = vadf::bench::hvts::variant_kinds(&comp).unwrap();
-    assert_eq!(kinds.len(), 4);
-    assert_eq!(kinds[1].2, "hvts");
+    let (vs, roles) = vadf::bench::hvts::variant_roles(&comp).unwrap();
+    use vadf::bench::hvts::Role;
+    assert_eq!(vs.len(), 3);
+    assert_eq!(roles, [Role::Baseline, Role::Hvts { twin: 2 }, Role::Twin]);
 }

@@ -1,41 +1,157 @@
-//! `vadf bench hvts`: fixed vs HVTS schedules with DDPM and DDIM on the same
-//! seeds, against the paper's latency table (benches/README.md, "Reference
-//! figures": DDPM+VADF 1.35×, DDIM+VADF 2.46×, both vs fixed DDPM), at a
-//! success rate no lower than the fixed schedule's with the same noise scheduler.
+//! `vadf bench hvts`: each HVTS variant against its **twin**, the fixed
+//! schedule of the paper's latency table with the same noise scheduler
+//! (same `[noise]` table: kind, timestep spacing, everything), the same
+//! checkpoint, reset seeds and noise: DDPM + HVTS against fixed DDPM-50,
+//! DDIM + HVTS against fixed DDIM-25. Other fixed variants (DDPM-100,
+//! DDIM-10) are extra rows. A variant is met when it is faster than its twin
+//! both per chunk and per episode (control-thread time, its oracle's time
+//! included) and its success is not significantly lower: Newcombe's 95%
+//! interval of (variant − twin) reaches 0 or above.
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use vadf_api::{Result, VadfError};
-
-use crate::report::{self, ReportRow};
+use vadf_runtime::eval::interval::difference;
+use vadf_runtime::eval::ResolvedVariant;
 use vadf_runtime::Composition;
 
-/// The paper's speedup of DDPM + VADF over fixed DDPM (Push-T latency table).
+use crate::report::{self, tables::success_cell, ReportRow};
+
+/// The paper's speedup of DDPM + VADF over fixed DDPM-50 (Push-T latency table).
 pub const PAPER_DDPM_SPEEDUP: f64 = 1.35;
-/// The paper's speedup of DDIM + VADF over fixed DDPM.
+/// The paper's speedup of DDIM + VADF over fixed DDPM-50.
 pub const PAPER_DDIM_SPEEDUP: f64 = 2.46;
+/// This project's target for DDPM + HVTS over its DDPM-50 twin: per chunk, per episode.
+pub const TARGET_DDPM: (f64, f64) = (2.0, 3.0);
 /// The issue's floor on episodes per variant.
 pub const MIN_EPISODES: usize = 50;
 
-/// One HVTS variant judged against its target.
+/// The fixed schedule's denoising steps in the paper's latency table, by
+/// noise scheduler kind: the twin an HVTS variant is held to.
+pub fn twin_steps(noise_kind: &str) -> Option<usize> {
+    match noise_kind {
+        "ddpm" => Some(50),
+        "ddim" => Some(25),
+        _ => None,
+    }
+}
+
+/// What a variant is in the benchmark.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Role {
+    /// The speedup baseline (first row): fixed DDPM-50.
+    Baseline,
+    /// An HVTS variant, with the index of its twin.
+    Hvts {
+        /// Index of the twin among the variants.
+        twin: usize,
+    },
+    /// The twin of one or more HVTS variants.
+    Twin,
+    /// A fixed variant shown for reference only.
+    Extra,
+}
+
+/// One HVTS variant judged against its twin.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Verdict {
     /// The HVTS variant's label.
     pub label: String,
-    /// The fixed variant with the same noise scheduler it is held to.
-    pub fixed_label: String,
+    /// Its twin's label.
+    pub twin: String,
     /// Noise scheduler kind (`ddpm`, `ddim`).
     pub noise: String,
-    /// Chunk-latency speedup over the baseline (first variant, fixed DDPM).
-    pub speedup: f64,
-    /// The paper's figure for this noise scheduler.
+    /// Twin's policy latency per chunk / the variant's.
+    pub chunk_speedup: f64,
+    /// Twin's control-thread time per episode / the variant's.
+    pub episode_speedup: f64,
+    /// Speedup per chunk over the baseline row (fixed DDPM-50), the paper's column.
+    pub baseline_speedup: f64,
+    /// The paper's figure for this noise scheduler, over fixed DDPM-50.
     pub paper_speedup: f64,
-    /// Success rate of the HVTS variant.
-    pub success: f64,
-    /// Success rate of the fixed variant with the same noise scheduler.
-    pub fixed_success: f64,
-    /// Faster than the paper and no less successful than fixed.
+    /// The variant's row (success, interval, latencies).
+    pub row: ReportRow,
+    /// The twin's row.
+    pub twin_row: ReportRow,
+    /// Newcombe's 95% interval of success(variant) − success(twin).
+    pub success_difference: [f64; 2],
+    /// Faster than the twin per chunk and per episode.
+    pub faster: bool,
+    /// Success not significantly lower than the twin's (the interval's upper end ≥ 0).
+    pub as_successful: bool,
+    /// `faster && as_successful`.
     pub met: bool,
+}
+
+impl Verdict {
+    /// Judges `row` against its twin's.
+    pub fn judge(
+        noise: &str,
+        row: &ReportRow,
+        twin_row: &ReportRow,
+        baseline_speedup: f64,
+    ) -> Self {
+        let ratio = |a: f64, b: f64| if b > 0.0 { a / b } else { f64::NAN };
+        let chunk_speedup = ratio(twin_row.chunk_latency_ms.mean, row.chunk_latency_ms.mean);
+        let episode_speedup = ratio(twin_row.control_ms.mean, row.control_ms.mean);
+        let n = |r: &ReportRow| r.episodes * r.checkpoints;
+        let success_difference = difference(row.successes, n(row), twin_row.successes, n(twin_row));
+        let faster = chunk_speedup > 1.0 && episode_speedup > 1.0;
+        let as_successful = success_difference[1] >= 0.0;
+        Verdict {
+            label: row.label.clone(),
+            twin: twin_row.label.clone(),
+            noise: noise.to_string(),
+            chunk_speedup,
+            episode_speedup,
+            baseline_speedup,
+            paper_speedup: if noise == "ddim" {
+                PAPER_DDIM_SPEEDUP
+            } else {
+                PAPER_DDPM_SPEEDUP
+            },
+            row: row.clone(),
+            twin_row: twin_row.clone(),
+            success_difference,
+            faster,
+            as_successful,
+            met: faster && as_successful,
+        }
+    }
+
+    /// One Markdown line: the figures, then **met** / **not met** and why.
+    pub fn markdown(&self) -> String {
+        let [lo, hi] = self.success_difference;
+        let mut why = Vec::new();
+        if !(self.chunk_speedup > 1.0) {
+            why.push("slower per chunk than its twin");
+        }
+        if !(self.episode_speedup > 1.0) {
+            why.push("slower per episode than its twin");
+        }
+        if !self.as_successful {
+            why.push("significantly less successful than its twin");
+        }
+        format!(
+            "- {} vs its twin `{}`: {:.2}× per chunk, {:.2}× per episode; success {} vs {} (difference [{:+.1}, {:+.1}] points); {:.2}× per chunk over fixed DDPM-50 (the paper: {:.2}×) → **{}**{}\n",
+            self.label,
+            self.twin,
+            self.chunk_speedup,
+            self.episode_speedup,
+            success_cell(&self.row),
+            success_cell(&self.twin_row),
+            100.0 * lo,
+            100.0 * hi,
+            self.baseline_speedup,
+            self.paper_speedup,
+            if self.met { "met" } else { "not met" },
+            if why.is_empty() {
+                String::new()
+            } else {
+                format!(" ({})", why.join(", "))
+            }
+        )
+    }
 }
 
 /// The benchmark's result.
@@ -49,119 +165,183 @@ pub struct HvtsBench {
     pub first_seed: u64,
     /// One row per variant (the paper's latency-table columns).
     pub rows: Vec<ReportRow>,
-    /// Each HVTS variant against its target.
+    /// What each row is.
+    pub roles: Vec<Role>,
+    /// Each HVTS variant against its twin.
     pub verdicts: Vec<Verdict>,
 }
 
 impl HvtsBench {
-    /// The result as Markdown: the table, then one line per verdict.
+    /// The result as Markdown: the table, one line per verdict, the target.
     pub fn markdown(&self) -> String {
+        let roles: Vec<String> = self
+            .rows
+            .iter()
+            .zip(&self.roles)
+            .map(|(r, role)| {
+                let what = match role {
+                    Role::Baseline => "baseline (speedup column) and twin".to_string(),
+                    Role::Hvts { twin } => format!("HVTS, twin `{}`", self.rows[*twin].label),
+                    Role::Twin => "twin".into(),
+                    Role::Extra => "extra row (not a twin)".into(),
+                };
+                format!("`{}`: {what}", r.label)
+            })
+            .collect();
         let mut s = format!(
-            "# `vadf bench hvts`\n\nCheckpoint `{}`; {} episodes per variant, reset seeds {}..{}; speedup = fixed DDPM's policy latency per chunk / the variant's.\n\n{}\n",
+            "# `vadf bench hvts`\n\nCheckpoint `{}`; {} episodes per variant, reset seeds {}..{}, the same for every variant. Success: mean with Wilson's 95% interval. Rows: {}.\n\n{}\n## Verdicts (each HVTS variant against its twin)\n\n",
             self.checkpoint.display(),
             self.episodes,
             self.first_seed,
             self.first_seed + self.episodes as u64,
+            roles.join("; "),
             report::rows_markdown(&self.rows)
         );
         for v in &self.verdicts {
+            s.push_str(&v.markdown());
+        }
+        if let Some(v) = self.verdicts.iter().find(|v| v.noise == "ddpm") {
+            let met = v.chunk_speedup >= TARGET_DDPM.0
+                && v.episode_speedup >= TARGET_DDPM.1
+                && v.as_successful;
             s.push_str(&format!(
-                "- {}: {:.2}× vs the paper's {:.2}× ({}), success {:.1}% vs {:.1}% for `{}` → **{}**\n",
-                v.label,
-                v.speedup,
-                v.paper_speedup,
-                v.noise,
-                100.0 * v.success,
-                100.0 * v.fixed_success,
-                v.fixed_label,
-                if v.met { "met" } else { "not met" }
+                "\nTarget (this project): DDPM + HVTS ≥ {:.0}× per chunk and ≥ {:.0}× per episode over its DDPM-50 twin at no lower success: {:.2}× / {:.2}× → **{}**\n",
+                TARGET_DDPM.0,
+                TARGET_DDPM.1,
+                v.chunk_speedup,
+                v.episode_speedup,
+                if met { "met" } else { "not met" }
             ));
         }
         s
     }
 }
 
-fn kind_of(t: &toml::Table) -> String {
-    t.get("kind")
-        .and_then(|k| k.as_str())
-        .unwrap_or("?")
-        .to_string()
+fn kind_of(t: &toml::Table) -> &str {
+    t.get("kind").and_then(|k| k.as_str()).unwrap_or("?")
 }
 
-/// Checks the config's `[[eval.variants]]` form the benchmark: the first is
-/// fixed DDPM, and every HVTS variant has a fixed one with the same noise
-/// scheduler. Returns `(label, noise kind, scheduler kind)` per variant.
-pub fn variant_kinds(comp: &Composition) -> Result<Vec<(String, String, String)>> {
+fn fixed_steps(v: &ResolvedVariant) -> Option<usize> {
+    (kind_of(&v.scheduler) == "fixed")
+        .then(|| v.scheduler.get("n_denoise_steps")?.as_integer())
+        .flatten()
+        .and_then(|n| usize::try_from(n).ok())
+}
+
+/// What each variant is: the first must be fixed DDPM-50 (the paper's
+/// baseline); each HVTS variant needs a twin, a fixed variant with the same
+/// `[noise]` table and the paper's N_d for it ([`twin_steps`]).
+///
+/// # Errors
+/// A message saying which variant lacks what.
+pub fn roles(variants: &[ResolvedVariant]) -> std::result::Result<Vec<Role>, String> {
+    let is_twin_for = |v: &ResolvedVariant, noise: &toml::Table| {
+        v.noise == *noise
+            && fixed_steps(v).is_some()
+            && fixed_steps(v) == twin_steps(kind_of(noise))
+    };
+    match variants.first() {
+        Some(v) if kind_of(&v.noise) == "ddpm" && fixed_steps(v) == Some(50) => {}
+        _ => {
+            return Err("the first variant must be the paper's baseline: noise `ddpm`, scheduler `fixed` with n_denoise_steps = 50 (see examples/configs/demo.toml)".into())
+        }
+    }
+    if !variants.iter().any(|v| kind_of(&v.scheduler) == "hvts") {
+        return Err("no variant with scheduler `hvts` to benchmark".into());
+    }
+    let mut roles = vec![Role::Extra; variants.len()];
+    for (i, v) in variants.iter().enumerate() {
+        if kind_of(&v.scheduler) != "hvts" {
+            continue;
+        }
+        let noise = kind_of(&v.noise);
+        let steps = twin_steps(noise).ok_or_else(|| {
+            format!("variant `{}` uses noise `{noise}`; the benchmark knows the paper's baselines of `ddpm` (50 steps) and `ddim` (25)", v.label)
+        })?;
+        let twin = variants
+            .iter()
+            .position(|t| is_twin_for(t, &v.noise))
+            .ok_or_else(|| {
+                format!(
+                    "variant `{}` (hvts, {noise}) has no twin: add a variant with scheduler `fixed`, n_denoise_steps = {steps} and exactly the same `noise` table (kind, timestep_spacing, ...) so that only the schedule differs",
+                    v.label
+                )
+            })?;
+        roles[i] = Role::Hvts { twin };
+        if roles[twin] == Role::Extra {
+            roles[twin] = Role::Twin;
+        }
+    }
+    roles[0] = Role::Baseline;
+    Ok(roles)
+}
+
+/// [`roles`] of a composed config's `[[eval.variants]]`.
+pub fn variant_roles(comp: &Composition) -> Result<(Vec<ResolvedVariant>, Vec<Role>)> {
     let opts = vadf_runtime::eval::eval_options(comp)?;
-    let kinds: Vec<(String, String, String)> = if opts.variants.is_empty() {
+    let variants = if opts.variants.is_empty() {
         Vec::new()
     } else {
         vadf_runtime::eval::resolve(comp, &opts)?
-            .into_iter()
-            .map(|v| (v.label, kind_of(&v.noise), kind_of(&v.scheduler)))
-            .collect()
     };
-    let bad = |message: String| VadfError::Config {
+    let roles = roles(&variants).map_err(|message| VadfError::Config {
         file: comp.file.clone(),
         key: "eval.variants".into(),
         message,
-    };
-    match kinds.first() {
-        Some((_, n, s)) if n == "ddpm" && s == "fixed" => {}
-        _ => {
-            return Err(bad(
-                "the first variant must be the baseline: noise `ddpm`, scheduler `fixed` (see examples/configs/demo.toml)".into(),
-            ))
-        }
-    }
-    if !kinds.iter().any(|(_, _, s)| s == "hvts") {
-        return Err(bad("no variant with scheduler `hvts` to benchmark".into()));
-    }
-    for (label, n, s) in &kinds {
-        if s == "hvts" && !kinds.iter().any(|(_, m, f)| m == n && f == "fixed") {
-            return Err(bad(format!(
-                "variant `{label}` (hvts, {n}) has no fixed variant with noise `{n}` to compare success with"
-            )));
-        }
-    }
-    Ok(kinds)
+    })?;
+    Ok((variants, roles))
 }
 
-/// Judges each HVTS row against the paper and its fixed counterpart.
-pub fn verdicts(kinds: &[(String, String, String)], rows: &[ReportRow]) -> Vec<Verdict> {
-    let mut out = Vec::new();
-    for (i, (label, noise, sched)) in kinds.iter().enumerate() {
-        if sched != "hvts" {
-            continue;
-        }
-        let Some(j) = kinds
-            .iter()
-            .position(|(_, n, s)| n == noise && s == "fixed")
-        else {
-            continue;
-        };
-        let paper = if noise == "ddim" {
-            PAPER_DDIM_SPEEDUP
-        } else {
-            PAPER_DDPM_SPEEDUP
-        };
-        let (speedup, success, fixed_success) = (
-            rows[i].speedup.mean,
-            rows[i].success.mean,
-            rows[j].success.mean,
-        );
-        out.push(Verdict {
-            label: label.clone(),
-            fixed_label: kinds[j].0.clone(),
-            noise: noise.clone(),
-            speedup,
-            paper_speedup: paper,
-            success,
-            fixed_success,
-            met: speedup > paper && success >= fixed_success,
-        });
+/// Each HVTS row judged against its twin's.
+pub fn verdicts(variants: &[ResolvedVariant], roles: &[Role], rows: &[ReportRow]) -> Vec<Verdict> {
+    roles
+        .iter()
+        .enumerate()
+        .filter_map(|(i, role)| match role {
+            Role::Hvts { twin } => Some(Verdict::judge(
+                kind_of(&variants[i].noise),
+                &rows[i],
+                &rows[*twin],
+                rows[i].speedup.mean,
+            )),
+            _ => None,
+        })
+        .collect()
+}
+
+/// The config at `config` with `[eval] episodes` set and `edit` applied,
+/// written to `out/config.toml` and composed as if it were the original file
+/// (relative paths resolve as they do for `vadf eval`), its plugin libraries
+/// loaded if `allow` allows them, validated.
+pub fn compose(
+    config: &Path,
+    episodes: usize,
+    out: &Path,
+    allow: &vadf_runtime::AllowList,
+    edit: impl FnOnce(&mut toml::Table) -> Result<()>,
+) -> Result<Composition> {
+    if episodes < MIN_EPISODES {
+        return Err(VadfError::invalid(
+            "--episodes",
+            format!("{episodes} is too few for the benchmark; use {MIN_EPISODES} or more"),
+        ));
     }
-    out
+    std::fs::create_dir_all(out).map_err(|e| VadfError::io(out, e))?;
+    let text = std::fs::read_to_string(config).map_err(|e| VadfError::io(config, e))?;
+    let mut t: toml::Table = toml::from_str(&text)
+        .map_err(|e| VadfError::invalid(config.display().to_string(), e.to_string()))?;
+    t.entry("eval")
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+        .as_table_mut()
+        .ok_or_else(|| VadfError::invalid("[eval]", "must be a table"))?
+        .insert("episodes".into(), toml::Value::Integer(episodes as i64));
+    edit(&mut t)?;
+    let text = toml::to_string(&t).map_err(|e| VadfError::invalid("config", e.to_string()))?;
+    report::write_text(&out.join("config.toml"), &text)?;
+    let mut comp = Composition::from_str(config, &text)?;
+    comp.load_plugins(allow)?;
+    comp.validate()?;
+    Ok(comp)
 }
 
 /// Runs the benchmark: every variant of the config on `episodes` seeds
@@ -175,36 +355,16 @@ pub fn bench_hvts(
     out: &Path,
     allow: &vadf_runtime::AllowList,
 ) -> Result<HvtsBench> {
-    if episodes < MIN_EPISODES {
-        return Err(VadfError::invalid(
-            "--episodes",
-            format!("{episodes} is too few for the benchmark; use {MIN_EPISODES} or more"),
-        ));
-    }
-    std::fs::create_dir_all(out).map_err(|e| VadfError::io(out, e))?;
-    // The config with the episode count overridden, kept next to the results.
-    let text = std::fs::read_to_string(config).map_err(|e| VadfError::io(config, e))?;
-    let mut t: toml::Table = toml::from_str(&text)
-        .map_err(|e| VadfError::invalid(config.display().to_string(), e.to_string()))?;
-    t.entry("eval")
-        .or_insert_with(|| toml::Value::Table(toml::Table::new()))
-        .as_table_mut()
-        .ok_or_else(|| VadfError::invalid("[eval]", "must be a table"))?
-        .insert("episodes".into(), toml::Value::Integer(episodes as i64));
-    let text = toml::to_string(&t).map_err(|e| VadfError::invalid("config", e.to_string()))?;
-    // Parsed as if it were the original file, so relative paths (schedule
-    // tables) resolve as they do for `vadf eval`.
-    let mut comp = Composition::from_str(config, &text)?;
-    comp.load_plugins(allow)?;
-    comp.validate()?;
-    let kinds = variant_kinds(&comp)?;
+    let comp = compose(config, episodes, out, allow, |_| Ok(()))?;
+    let (variants, roles) = variant_roles(&comp)?;
     let eval = report::evaluate_checkpoints(&comp, &[checkpoint.to_path_buf()], out)?;
     let opts = vadf_runtime::eval::eval_options(&comp)?;
     let bench = HvtsBench {
         checkpoint: checkpoint.to_path_buf(),
         episodes,
         first_seed: opts.first_seed,
-        verdicts: verdicts(&kinds, &eval.rows),
+        verdicts: verdicts(&variants, &roles, &eval.rows),
+        roles,
         rows: eval.rows,
     };
     crate::report::write_text(&out.join("bench-hvts.md"), &bench.markdown())?;
@@ -215,68 +375,149 @@ pub fn bench_hvts(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use vadf_runtime::eval::interval::wilson;
     use vadf_runtime::eval::MeanStd;
 
-    fn row(label: &str, success: f64, speedup: f64) -> ReportRow {
+    /// A row of `successes` / 50 with `chunk_ms` per chunk and `episode_ms` per episode.
+    fn row(label: &str, successes: usize, chunk_ms: f64, episode_ms: f64) -> ReportRow {
         let m = |x: f64| MeanStd::of(&[x]);
         ReportRow {
             label: label.into(),
             checkpoints: 1,
             episodes: 50,
-            success: m(success),
-            early_success: m(success),
+            success: m(successes as f64 / 50.0),
+            successes,
+            success_ci: wilson(successes, 50),
+            early_success: m(0.5),
             mean_denoise_steps: m(10.0),
             mean_action_steps: m(8.0),
-            chunk_latency_ms: m(1.0),
-            episode_latency_ms: m(10.0),
-            chunk_hz: m(1.0),
-            speedup: m(speedup),
-            episode_speedup: m(speedup),
+            chunk_latency_ms: m(chunk_ms),
+            episode_latency_ms: m(episode_ms),
+            scheduler_ms: m(0.0),
+            control_ms: m(episode_ms),
+            chunks_per_episode: m(20.0),
+            chunk_hz: m(1e3 / chunk_ms),
+            speedup: m(1.0),
+            episode_speedup: m(1.0),
         }
     }
 
-    fn k(l: &str, n: &str, s: &str) -> (String, String, String) {
-        (l.into(), n.into(), s.into())
+    fn variant(label: &str, noise: &str, spacing: &str, scheduler: &str) -> ResolvedVariant {
+        ResolvedVariant {
+            label: label.into(),
+            key: String::new(),
+            noise: toml::from_str(&format!(
+                "kind = \"{noise}\"\ntimestep_spacing = \"{spacing}\""
+            ))
+            .unwrap(),
+            scheduler: toml::from_str(scheduler).unwrap(),
+        }
+    }
+
+    const FIXED_50: &str = "kind = \"fixed\"\nn_action_steps = 8\nn_denoise_steps = 50";
+    const FIXED_25: &str = "kind = \"fixed\"\nn_action_steps = 8\nn_denoise_steps = 25";
+    const FIXED_100: &str = "kind = \"fixed\"\nn_action_steps = 8\nn_denoise_steps = 100";
+    const HVTS: &str = "kind = \"hvts\"";
+
+    #[test]
+    fn a_variant_slower_than_its_twin_is_not_met_whatever_its_success() {
+        let twin = row("DDIM-25", 40, 12.4, 400.0);
+        // Faster per episode, but slower per chunk (the issue's 15.2 vs 12.4 ms).
+        let v = Verdict::judge("ddim", &row("DDIM + HVTS", 45, 15.2, 300.0), &twin, 9.0);
+        assert!(!v.met && !v.faster && v.as_successful);
+        assert!(
+            v.markdown()
+                .contains("**not met** (slower per chunk than its twin)"),
+            "{}",
+            v.markdown()
+        );
+        // Faster per chunk, slower per episode (an oracle that stalls the loop).
+        let v = Verdict::judge("ddim", &row("DDIM + HVTS", 45, 6.0, 500.0), &twin, 9.0);
+        assert!(!v.met && v.markdown().contains("slower per episode"));
     }
 
     #[test]
-    fn each_hvts_variant_is_held_to_its_own_fixed_variant_and_the_paper() {
-        let kinds = [
-            k("ddpm fixed", "ddpm", "fixed"),
-            k("ddpm hvts", "ddpm", "hvts"),
-            k("ddim fixed", "ddim", "fixed"),
-            k("ddim hvts", "ddim", "hvts"),
-        ];
-        let rows = [
-            row("ddpm fixed", 0.8, 1.0),
-            row("ddpm hvts", 0.82, 2.0),
-            row("ddim fixed", 0.9, 9.0),
-            row("ddim hvts", 0.88, 20.0),
-        ];
-        let v = verdicts(&kinds, &rows);
-        assert_eq!(v.len(), 2);
-        assert_eq!(v[0].fixed_label, "ddpm fixed");
-        assert_eq!(v[0].paper_speedup, PAPER_DDPM_SPEEDUP);
-        assert!(v[0].met, "faster than 1.35x and no less successful");
-        assert_eq!(v[1].fixed_label, "ddim fixed");
-        assert_eq!(v[1].paper_speedup, PAPER_DDIM_SPEEDUP);
-        assert!(!v[1].met, "fast, but 88% < the fixed DDIM's 90%");
-        let slow = [row("ddpm fixed", 0.8, 1.0), row("ddpm hvts", 0.9, 1.2)];
+    fn a_variant_significantly_less_successful_is_not_met_a_noisy_dip_is() {
+        let twin = row("DDPM-50", 48, 60.0, 1200.0);
+        // 36/50 vs 48/50: Newcombe's interval lies below 0.
+        let v = Verdict::judge("ddpm", &row("DDPM + HVTS", 36, 30.0, 400.0), &twin, 2.0);
+        assert!(v.faster && !v.as_successful && !v.met);
+        assert!(v.success_difference[1] < 0.0);
+        assert!(v.markdown().contains("significantly less successful"));
+        // 46/50 vs 48/50: within the interval, met.
+        let v = Verdict::judge("ddpm", &row("DDPM + HVTS", 46, 30.0, 400.0), &twin, 2.0);
+        assert!(v.met, "{}", v.markdown());
+        assert!((v.chunk_speedup - 2.0).abs() < 1e-12 && (v.episode_speedup - 3.0).abs() < 1e-12);
         assert!(
-            !verdicts(&kinds[..2], &slow)[0].met,
-            "1.2x is below the paper's 1.35x"
+            v.markdown().contains("92.0% [81.2, 96.8]"),
+            "{}",
+            v.markdown()
         );
-        let md = HvtsBench {
+    }
+
+    #[test]
+    fn twins_share_the_noise_table_and_take_the_papers_step_counts() {
+        let vs = [
+            variant("DDPM-50", "ddpm", "trailing", FIXED_50),
+            variant("DDPM + HVTS", "ddpm", "trailing", HVTS),
+            variant("DDIM-25", "ddim", "trailing", FIXED_25),
+            variant("DDIM + HVTS", "ddim", "trailing", HVTS),
+            variant("DDPM-100", "ddpm", "trailing", FIXED_100),
+        ];
+        let r = roles(&vs).unwrap();
+        assert_eq!(
+            r,
+            [
+                Role::Baseline,
+                Role::Hvts { twin: 0 },
+                Role::Twin,
+                Role::Hvts { twin: 2 },
+                Role::Extra
+            ]
+        );
+        // A twin with another timestep spacing is no twin.
+        let mut other = vs.clone();
+        other[2] = variant("DDIM-25", "ddim", "leading", FIXED_25);
+        let e = roles(&other).unwrap_err();
+        assert!(
+            e.contains("`DDIM + HVTS` (hvts, ddim) has no twin")
+                && e.contains("n_denoise_steps = 25"),
+            "{e}"
+        );
+        // The baseline must be fixed DDPM-50.
+        let e = roles(&vs[4..]).unwrap_err();
+        assert!(
+            e.contains("first variant must be the paper's baseline"),
+            "{e}"
+        );
+        let e = roles(&vs[..1]).unwrap_err();
+        assert!(e.contains("no variant with scheduler `hvts`"), "{e}");
+    }
+
+    #[test]
+    fn the_report_shows_every_verdict_and_the_target() {
+        let vs = [
+            variant("DDPM-50", "ddpm", "trailing", FIXED_50),
+            variant("DDPM + HVTS", "ddpm", "trailing", HVTS),
+        ];
+        let roles = roles(&vs).unwrap();
+        let rows = [
+            row("DDPM-50", 48, 60.0, 1200.0),
+            row("DDPM + HVTS", 48, 40.0, 800.0),
+        ];
+        let b = HvtsBench {
             checkpoint: "ck".into(),
             episodes: 50,
             first_seed: 7,
+            verdicts: verdicts(&vs, &roles, &rows),
+            roles,
             rows: rows.to_vec(),
-            verdicts: v,
-        }
-        .markdown();
+        };
+        let md = b.markdown();
+        assert!(md.contains("7..57") && md.contains("**met**"), "{md}");
         assert!(
-            md.contains("**met**") && md.contains("**not met**") && md.contains("7..57"),
-            "{md}"
+            md.contains("1.50× / 1.50× → **not met**"),
+            "the 2×/3× target: {md}"
         );
     }
 }

@@ -4,3 +4,4 @@ pub mod aln;
 pub mod denoiser;
 pub mod hvts;
 pub mod stats;
+pub mod sweep;

@@ -64,8 +64,10 @@ pub enum Command {
         #[command(flatten)]
         plugins: super::AllowPlugins,
     },
-    /// Fixed vs HVTS with DDPM and DDIM on the same seeds: success, mean N_d,
-    /// latency, speedup vs fixed DDPM, against the paper's 1.35× / 2.46×.
+    /// Each HVTS variant against its twin (fixed DDPM-50 / DDIM-25, same noise
+    /// table) on the same seeds: success with Wilson intervals, latency of the
+    /// policy and the scheduler, speedups per chunk and per episode; the
+    /// paper's 1.35× / 2.46× beside. `--sweep`: the sensitivity tables.
     Hvts {
         /// The TOML config with the variants (default: runs/demo/config.toml, what `vadf demo` ran).
         config: Option<PathBuf>,
@@ -78,6 +80,10 @@ pub enum Command {
         /// Output folder.
         #[arg(long, default_value = "runs/bench-hvts")]
         out: PathBuf,
+        /// The sensitivity tables instead: N_a × N_d ranges and K, each
+        /// against the DDPM-50 twin (written under OUT/sweep).
+        #[arg(long)]
+        sweep: bool,
         /// `--allow-plugin PATH`: the plugin libraries it may load.
         #[command(flatten)]
         plugins: super::AllowPlugins,
@@ -148,10 +154,24 @@ pub fn run(c: Command) -> Result<()> {
             checkpoint,
             episodes,
             out,
+            sweep,
             plugins,
         } => {
             let config = config.unwrap_or_else(|| PathBuf::from("runs/demo/config.toml"));
             let checkpoint = hvts_checkpoint(checkpoint)?;
+            if sweep {
+                let out = out.join("sweep");
+                let s = bench::sweep::bench_sweep(
+                    &config,
+                    &checkpoint,
+                    episodes,
+                    &out,
+                    &plugins.list()?,
+                )?;
+                print!("{}", s.markdown());
+                println!("written: {}", out.join("sweep.md").display());
+                return Ok(());
+            }
             let b =
                 bench::hvts::bench_hvts(&config, &checkpoint, episodes, &out, &plugins.list()?)?;
             print!("{}", b.markdown());

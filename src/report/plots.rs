@@ -433,3 +433,72 @@ mod tests {
         );
     }
 }
+
+/// A table as a heat map: `values[r][c]` = (the value colouring the cell,
+/// its label); colours span the values' range.
+pub fn heat_table(
+    path: &Path,
+    title: &str,
+    rows: &[String],
+    cols: &[String],
+    values: &[Vec<(f64, String)>],
+) -> Result<()> {
+    let e = perr(path);
+    let finite = || {
+        values
+            .iter()
+            .flatten()
+            .map(|v| v.0)
+            .filter(|v| v.is_finite())
+    };
+    let (lo, hi) = (
+        finite().fold(f64::INFINITY, f64::min),
+        finite().fold(f64::NEG_INFINITY, f64::max),
+    );
+    let span = if hi > lo { hi - lo } else { 1.0 };
+    let root = SVGBackend::new(path, (900, 120 + 110 * rows.len() as u32)).into_drawing_area();
+    root.fill(&WHITE).map_err(&e)?;
+    let (nr, nc) = (rows.len().max(1) as f64, cols.len().max(1) as f64);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(90)
+        .build_cartesian_2d(0f64..nc, 0f64..nr)
+        .map_err(&e)?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_labels(cols.len())
+        .y_labels(rows.len())
+        .x_label_formatter(&|x| cols.get(*x as usize).cloned().unwrap_or_default())
+        .y_label_formatter(&|y| rows.get(*y as usize).cloned().unwrap_or_default())
+        .draw()
+        .map_err(&e)?;
+    let cells = values.iter().enumerate().flat_map(|(r, row)| {
+        row.iter().enumerate().map(move |(c, (v, _))| {
+            let colour = if v.is_finite() {
+                heat((v - lo) / span)
+            } else {
+                RGBColor(200, 200, 200)
+            };
+            Rectangle::new(
+                [(c as f64, r as f64), (c as f64 + 1.0, r as f64 + 1.0)],
+                colour.filled(),
+            )
+        })
+    });
+    chart.draw_series(cells).map_err(&e)?;
+    let labels = values.iter().enumerate().flat_map(|(r, row)| {
+        row.iter().enumerate().map(move |(c, (_, text))| {
+            Text::new(
+                text.clone(),
+                (c as f64 + 0.1, r as f64 + 0.55),
+                ("sans-serif", 18).into_font().color(&BLACK),
+            )
+        })
+    });
+    chart.draw_series(labels).map_err(&e)?;
+    root.present().map_err(&e)?;
+    Ok(())
+}

@@ -60,7 +60,7 @@ pub async fn check(
             .call_async(&what, oracle.classify(&stages, &query, TOP_K))
             .await
         {
-            ranked(&mut r, &stages, &belief.ranked, &what);
+            ranked(&mut r, &stages, &belief.ranked, &what, TOP_K);
         }
     }
     r.rejects_async(
@@ -74,6 +74,39 @@ pub async fn check(
 /// [`check`], panicking with the failures.
 pub async fn assert_conforms(oracle: &dyn StageOracle, task: &TaskContext, ranges: &BudgetRanges) {
     or_panic(check(oracle, task, ranges).await)
+}
+
+/// The suite's checks of one `decompose` result for `n_stages` (for callers
+/// that drive the oracle themselves, e.g. a fuzz target).
+pub fn check_stages(
+    stages: &[StageTemplate],
+    n_stages: usize,
+) -> std::result::Result<(), ConformanceFailure> {
+    let mut r = Report::new("stage oracle");
+    templates(&mut r, stages, n_stages);
+    r.finish()
+}
+
+/// The suite's checks of one `assign` result.
+pub fn check_budgets(
+    stages: &[StageTemplate],
+    budgets: &[crate::StageBudget],
+    ranges: &BudgetRanges,
+) -> std::result::Result<(), ConformanceFailure> {
+    let mut r = Report::new("stage oracle");
+    self::budgets(&mut r, stages, budgets, ranges);
+    r.finish()
+}
+
+/// The suite's checks of one `classify` result for `top_k`.
+pub fn check_belief(
+    stages: &[StageTemplate],
+    belief: &crate::StageBelief,
+    top_k: usize,
+) -> std::result::Result<(), ConformanceFailure> {
+    let mut r = Report::new("stage oracle");
+    ranked(&mut r, stages, &belief.ranked, "classify", top_k);
+    r.finish()
 }
 
 fn templates(r: &mut Report, stages: &[StageTemplate], k: usize) -> bool {
@@ -132,10 +165,16 @@ fn budgets(
     });
 }
 
-fn ranked(r: &mut Report, stages: &[StageTemplate], ranked: &[(String, f32)], what: &str) {
-    r.expect((1..=TOP_K).contains(&ranked.len()), || {
+fn ranked(
+    r: &mut Report,
+    stages: &[StageTemplate],
+    ranked: &[(String, f32)],
+    what: &str,
+    top_k: usize,
+) {
+    r.expect((1..=top_k).contains(&ranked.len()), || {
         format!(
-            "{what} ranked {} stages for top_k = {TOP_K}; between 1 and top_k are needed",
+            "{what} ranked {} stages for top_k = {top_k}; between 1 and top_k are needed",
             ranked.len()
         )
     });
