@@ -143,21 +143,9 @@ pub fn plans(base: ([usize; 2], [usize; 2], usize), max_na: usize, ddim: bool) -
     out
 }
 
-/// The config's eval variants replaced by the twin and one HVTS variant per
-/// cell, each planning into `tables/` under `out`; returns the cells.
-fn sweep_variants(t: &mut toml::Table, out: &Path) -> Result<Vec<Plan>> {
-    let bad = |key: &str, m: &str| VadfError::invalid(key, m.to_string());
-    let sched = t
-        .get("scheduler")
-        .and_then(|s| s.as_table())
-        .filter(|s| s.get("kind").and_then(|k| k.as_str()) == Some("hvts"))
-        .cloned()
-        .ok_or_else(|| {
-            bad(
-                "[scheduler]",
-                "the sweep varies the top-level scheduler, which must be `kind = \"hvts\"`",
-            )
-        })?;
+/// The config's HVTS ranges and K (`sched`, the top-level scheduler), and
+/// the longest executable chunk, horizon − n_obs_steps + 1.
+fn base_of(t: &toml::Table, sched: &toml::Table) -> (([usize; 2], [usize; 2], usize), usize) {
     let int = |v: Option<&toml::Value>| {
         v.and_then(|x| x.as_integer())
             .and_then(|x| usize::try_from(x).ok())
@@ -186,6 +174,25 @@ fn sweep_variants(t: &mut toml::Table, out: &Path) -> Result<Vec<Plan>> {
         range("n_denoise_steps", [20, 40]),
         int(sched.get("n_stages")).unwrap_or(5),
     );
+    (base, max_na)
+}
+
+/// The config's eval variants replaced by the twin and one HVTS variant per
+/// cell, each planning into `tables/` under `out`; returns the cells.
+fn sweep_variants(t: &mut toml::Table, out: &Path) -> Result<Vec<Plan>> {
+    let bad = |key: &str, m: &str| VadfError::invalid(key, m.to_string());
+    let sched = t
+        .get("scheduler")
+        .and_then(|s| s.as_table())
+        .filter(|s| s.get("kind").and_then(|k| k.as_str()) == Some("hvts"))
+        .cloned()
+        .ok_or_else(|| {
+            bad(
+                "[scheduler]",
+                "the sweep varies the top-level scheduler, which must be `kind = \"hvts\"`",
+            )
+        })?;
+    let (base, max_na) = base_of(t, &sched);
     let configured: Vec<toml::Table> = t
         .get("eval")
         .and_then(|e| e.get("variants"))
@@ -198,6 +205,10 @@ fn sweep_variants(t: &mut toml::Table, out: &Path) -> Result<Vec<Plan>> {
             "the first variant (the twin, fixed DDPM-50) is missing",
         )
     })?;
+    let int = |v: Option<&toml::Value>| {
+        v.and_then(|x| x.as_integer())
+            .and_then(|x| usize::try_from(x).ok())
+    };
     // The DDIM twin: the config's fixed DDIM-25 variant, if it has one.
     let ddim_twin = configured.iter().find(|v| {
         let sched = v.get("scheduler").and_then(|s| s.as_table());
@@ -221,46 +232,13 @@ fn sweep_variants(t: &mut toml::Table, out: &Path) -> Result<Vec<Plan>> {
         if !seen.insert(p.label()) {
             continue; // a K-axis cell that is also a grid cell runs once
         }
-        let mut s = toml::Table::new();
-        let file = out.join("tables").join(format!(
-            "{}_na{}-{}_nd{}-{}_k{}.toml",
-            p.noise(),
-            p.na[0],
-            p.na[1],
-            p.nd[0],
-            p.nd[1],
-            p.k
-        ));
-        s.insert(
-            "table".into(),
-            toml::Value::String(file.display().to_string()),
-        );
-        s.insert("n_stages".into(), toml::Value::Integer(p.k as i64));
-        let mut ranges = toml::Table::new();
-        ranges.insert("n_action_steps".into(), range_value(p.na));
-        ranges.insert("n_denoise_steps".into(), range_value(p.nd));
-        s.insert("ranges".into(), toml::Value::Table(ranges));
-        if names.is_some_and(|n| n != p.k) {
-            // The oracle's stage names are for the config's K; other K get numbered ones.
-            let mut o = toml::Table::new();
-            let numbered = (1..=p.k)
-                .map(|i| toml::Value::String(format!("stage_{i}")))
-                .collect();
-            o.insert("stage_names".into(), toml::Value::Array(numbered));
-            s.insert("oracle".into(), toml::Value::Table(o));
-        }
-        let mut v = toml::Table::new();
-        v.insert("label".into(), toml::Value::String(p.label()));
         let noise = if p.axis == Axis::DdimSteps {
             ddim_twin
         } else {
             Some(&twin)
         };
-        if let Some(n) = noise.and_then(|v| v.get("noise")) {
-            v.insert("noise".into(), n.clone());
-        }
-        v.insert("scheduler".into(), toml::Value::Table(s));
-        list.push(toml::Value::Table(v));
+        let noise = noise.and_then(|v| v.get("noise"));
+        list.push(toml::Value::Table(cell_variant(p, out, names, noise)));
     }
     t.get_mut("eval")
         .and_then(|e| e.as_table_mut())
@@ -269,8 +247,54 @@ fn sweep_variants(t: &mut toml::Table, out: &Path) -> Result<Vec<Plan>> {
     Ok(plans)
 }
 
+/// The eval variant of cell `p`: the config's scheduler with the cell's
+/// ranges and K, planning into `out/tables/`, with the twin's `noise`.
+/// `names`: how many stage names the config's oracle has (other K get
+/// numbered ones).
+fn cell_variant(
+    p: &Plan,
+    out: &Path,
+    names: Option<usize>,
+    noise: Option<&toml::Value>,
+) -> toml::Table {
+    let mut s = toml::Table::new();
+    let file = out.join("tables").join(format!(
+        "{}_na{}-{}_nd{}-{}_k{}.toml",
+        p.noise(),
+        p.na[0],
+        p.na[1],
+        p.nd[0],
+        p.nd[1],
+        p.k
+    ));
+    s.insert(
+        "table".into(),
+        toml::Value::String(file.display().to_string()),
+    );
+    s.insert("n_stages".into(), toml::Value::Integer(p.k as i64));
+    let mut ranges = toml::Table::new();
+    ranges.insert("n_action_steps".into(), range_value(p.na));
+    ranges.insert("n_denoise_steps".into(), range_value(p.nd));
+    s.insert("ranges".into(), toml::Value::Table(ranges));
+    if names.is_some_and(|n| n != p.k) {
+        let mut o = toml::Table::new();
+        let numbered = (1..=p.k)
+            .map(|i| toml::Value::String(format!("stage_{i}")))
+            .collect();
+        o.insert("stage_names".into(), toml::Value::Array(numbered));
+        s.insert("oracle".into(), toml::Value::Table(o));
+    }
+    let mut v = toml::Table::new();
+    v.insert("label".into(), toml::Value::String(p.label()));
+    if let Some(n) = noise {
+        v.insert("noise".into(), n.clone());
+    }
+    v.insert("scheduler".into(), toml::Value::Table(s));
+    v
+}
+
 impl Sweep {
-    /// The two tables as Markdown.
+    /// The tables as Markdown.
     pub fn markdown(&self) -> String {
         let cell = |c: &Cell| {
             format!(
@@ -413,6 +437,12 @@ pub fn bench_sweep(
     );
     report::write_text(&out.join("sweep.md"), &md)?;
     report::write_json(&out.join("sweep.json"), &sweep)?;
+    write_heatmap(&out.join("sweep-heatmap.svg"), &sweep)?;
+    Ok(sweep)
+}
+
+/// The N_a × N_d grid as a heat map of the speedup per episode.
+fn write_heatmap(path: &Path, sweep: &Sweep) -> Result<()> {
     let rows: Vec<String> = ACTION_RANGES
         .iter()
         .zip(sweep.grid.chunks(DENOISE_RANGES.len()))
@@ -443,13 +473,12 @@ pub fn bench_sweep(
         })
         .collect();
     report::plots::heat_table(
-        &out.join("sweep-heatmap.svg"),
+        path,
         "DDPM + HVTS: success and speedup per episode over the DDPM-50 twin (✗ not met)",
         &rows,
         &cols,
         &values,
-    )?;
-    Ok(sweep)
+    )
 }
 
 #[cfg(test)]
