@@ -398,8 +398,31 @@ fn projection(
         })
 }
 
-/// Reads the frame rows of one parquet file: `episode_index` per row and the columns.
+/// Reads the frame rows of one parquet file: `episode_index` per row and the
+/// columns. The `parquet` crate's decoders can panic on a corrupt file (a
+/// dictionary-encoded page without its dictionary: found by the `lerobot`
+/// fuzz target); such a panic is this file's error, not the process's end.
 fn read_file(
+    file: &Path,
+    columns: &mut [Column],
+    episode_index: &mut Vec<i64>,
+    budget: &Budget,
+) -> Result<(), DataError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        read_rows(file, columns, episode_index, budget)
+    }))
+    .unwrap_or_else(|p| {
+        Err(DataError::Parquet {
+            path: file.to_path_buf(),
+            message: format!(
+                "corrupt: the parquet reader failed on it ({})",
+                vadf_api::error::panic_message(&*p)
+            ),
+        })
+    })
+}
+
+fn read_rows(
     file: &Path,
     columns: &mut [Column],
     episode_index: &mut Vec<i64>,

@@ -378,29 +378,56 @@ fn lerobot_symlinks_out_of_the_root_are_refused() {
     assert_eq!(b.len(), 13);
 }
 
-/// The inputs the fuzz targets found (tests/fixtures/fuzz/<target>/, each a
-/// store or file as the reader sees it) end in an error, in bounded time.
-#[test]
-fn what_the_fuzzers_found_ends_in_an_error_in_bounded_time() {
-    let dir = fixtures().join("../fuzz/zarr_zip");
+/// Runs `read` on `case` on a thread of its own: its result, or a panic if
+/// it is still reading after 20 s.
+fn bounded<T: Send + 'static>(
+    case: &Path,
+    read: impl FnOnce(PathBuf) -> Result<T, DataError> + Send + 'static,
+) -> Result<T, DataError> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    let p = case.to_path_buf();
+    std::thread::spawn(move || {
+        let _ = tx.send(read(p));
+    });
+    rx.recv_timeout(std::time::Duration::from_secs(20))
+        .unwrap_or_else(|_| panic!("{} still reading after 20 s", case.display()))
+}
+
+/// The cases a fuzz target found (tests/fixtures/fuzz/<target>/, each a
+/// store, file or dataset as the reader sees it).
+fn fuzz_cases(target: &str) -> Vec<PathBuf> {
+    let dir = fixtures().join("../fuzz").join(target);
     let cases: Vec<PathBuf> = std::fs::read_dir(&dir)
         .unwrap()
         .map(|e| e.unwrap().path())
         .collect();
     assert!(!cases.is_empty(), "no cases under {}", dir.display());
-    for case in cases {
-        let (tx, rx) = std::sync::mpsc::channel();
-        let p = case.clone();
-        std::thread::spawn(move || {
-            let _ =
-                tx.send(read_replay_zarr(&p, &ZarrKeys::default(), DEFAULT_MAX_BYTES).map(|_| ()));
-        });
-        let r = rx
-            .recv_timeout(std::time::Duration::from_secs(20))
-            .unwrap_or_else(|_| panic!("{} still reading after 20 s", case.display()));
-        let e = r.expect_err("a fuzz-found input must be refused");
+    cases
+}
+
+/// What the fuzzers found ends in an error naming the file, in bounded time,
+/// without a panic reaching the caller.
+#[test]
+fn what_the_fuzzers_found_ends_in_an_error_in_bounded_time() {
+    for case in fuzz_cases("zarr_zip") {
+        let e = bounded(&case, |p| {
+            read_replay_zarr(&p, &ZarrKeys::default(), DEFAULT_MAX_BYTES)
+        })
+        .expect_err("a fuzz-found input must be refused");
         assert!(
             chain(&e).contains("not a readable zip store"),
+            "{}: {}",
+            case.display(),
+            chain(&e)
+        );
+    }
+    for case in fuzz_cases("lerobot") {
+        let e = bounded(&case, |p| {
+            read_lerobot(&p, &lerobot_keys(), DEFAULT_MAX_BYTES)
+        })
+        .expect_err("a fuzz-found input must be refused");
+        assert!(
+            matches!(e, DataError::Parquet { .. }) && chain(&e).contains("file-000.parquet"),
             "{}: {}",
             case.display(),
             chain(&e)
