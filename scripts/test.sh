@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The test command: set-up (idempotent, cached), then every test of the workspace,
-# the conformance suites and the example plugin's tests, and the qwen-local
-# engine tests (scripts/qwen-engine.sh).
+# the conformance suites and the example plugin's tests, the qwen-local
+# engine tests (scripts/qwen-engine.sh), and a 30 s smoke of every fuzz
+# target where the fuzz build is cached (scripts/fuzz.sh).
 # Extra arguments go to `cargo test` (e.g. `scripts/test.sh -p vadf-api`).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -19,6 +20,14 @@ if [ $# -eq 0 ]; then
   # The qwen-local engine (mistral.rs, patched) in a target dir of its own:
   # the tiny-model tests, `vadf plugins` and `vadf hvts plan` with it.
   bash scripts/qwen-engine.sh || status=$?
+  # The fuzz targets, 30 s each, where their nightly build is cached: built
+  # from nothing it takes about 20 minutes on 2 cores, more than a bare CI
+  # machine can add (fuzz/README.md). Said, never skipped silently.
+  if [ -x "$HOME/.cache/vadf-rs/fuzz-target/x86_64-unknown-linux-gnu/release/composition" ]; then
+    bash scripts/fuzz.sh --smoke 30 || status=$?
+  else
+    echo "test: fuzz smoke NOT run: no cached fuzz build on this machine (scripts/fuzz.sh --smoke 30 builds it, ~20 min, then runs each target 30 s)" >&2
+  fi
   exit "$status"
 else
   cargo test "$@"
