@@ -132,13 +132,9 @@ fn bench_and_sweep_judge_every_hvts_variant_against_its_twin() {
         (9, 4, 3, 7)
     );
     assert!(s.ddim.iter().all(|c| c.verdict.twin == "DDIM-25"));
+    assert_eq!(s.grid[8].plan.na, [7, 7], "[12, 16] clamped to the chunk");
     assert_eq!(
-        s.grid[8].n_action_steps,
-        [7, 7],
-        "[12, 16] clamped to the chunk"
-    );
-    assert_eq!(
-        s.stages.iter().map(|c| c.n_stages).collect::<Vec<_>>(),
+        s.stages.iter().map(|c| c.plan.k).collect::<Vec<_>>(),
         [2, 3, 5, 7]
     );
     assert!(s

@@ -35,7 +35,7 @@ pub enum Axis {
 }
 
 /// One cell to run: its ranges, K and table.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Plan {
     /// N_a range (clamped).
     pub na: [usize; 2],
@@ -69,15 +69,11 @@ impl Plan {
     }
 }
 
-/// One cell of a sensitivity table.
+/// One cell of a sensitivity table: what ran, and its verdict.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Cell {
-    /// N_a range (clamped).
-    pub n_action_steps: [usize; 2],
-    /// N_d range.
-    pub n_denoise_steps: [usize; 2],
-    /// Stages K.
-    pub n_stages: usize,
+    /// Its ranges, K and table.
+    pub plan: Plan,
     /// The cell's variant against the twin.
     pub verdict: Verdict,
 }
@@ -321,7 +317,7 @@ impl Sweep {
             "---:|".repeat(DENOISE_RANGES.len())
         ));
         for row in self.grid.chunks(DENOISE_RANGES.len()) {
-            let na = row[0].n_action_steps;
+            let na = row[0].plan.na;
             s.push_str(&format!("| [{}, {}] |", na[0], na[1]));
             for c in row {
                 s.push_str(&format!(" {} |", cell(c)));
@@ -349,27 +345,22 @@ impl Sweep {
         if let Some(c) = self.stages.first() {
             let title = format!(
                 "Stages K (DDPM, N_a [{}, {}], N_d [{}, {}])",
-                c.n_action_steps[0],
-                c.n_action_steps[1],
-                c.n_denoise_steps[0],
-                c.n_denoise_steps[1]
+                c.plan.na[0], c.plan.na[1], c.plan.nd[0], c.plan.nd[1]
             );
-            axis(&mut s, title, "K", &self.stages, &|c| {
-                c.n_stages.to_string()
-            });
+            axis(&mut s, title, "K", &self.stages, &|c| c.plan.k.to_string());
         }
         match (&self.ddim_twin, self.ddim.first()) {
             (Some(twin), Some(c)) => {
                 let title = format!(
                     "DDIM N_d (N_a [{}, {}], K {}) against `{}` (success {})",
-                    c.n_action_steps[0],
-                    c.n_action_steps[1],
-                    c.n_stages,
+                    c.plan.na[0],
+                    c.plan.na[1],
+                    c.plan.k,
                     twin.label,
                     success_cell(twin)
                 );
                 axis(&mut s, title, "N_d", &self.ddim, &|c| {
-                    format!("[{}, {}]", c.n_denoise_steps[0], c.n_denoise_steps[1])
+                    format!("[{}, {}]", c.plan.nd[0], c.plan.nd[1])
                 });
             }
             _ => s.push_str(
@@ -418,12 +409,7 @@ pub fn bench_sweep(
             .find(|v| v.label == name)
             .cloned()
             .ok_or_else(|| VadfError::invalid("sweep", format!("no result for `{name}`")))?;
-        let c = Cell {
-            n_action_steps: p.na,
-            n_denoise_steps: p.nd,
-            n_stages: p.k,
-            verdict,
-        };
+        let c = Cell { plan: *p, verdict };
         match p.axis {
             Axis::Grid => sweep.grid.push(c),
             Axis::Stages => sweep.stages.push(c),
@@ -446,7 +432,7 @@ fn write_heatmap(path: &Path, sweep: &Sweep) -> Result<()> {
     let rows: Vec<String> = ACTION_RANGES
         .iter()
         .zip(sweep.grid.chunks(DENOISE_RANGES.len()))
-        .map(|(_, r)| format!("N_a {}-{}", r[0].n_action_steps[0], r[0].n_action_steps[1]))
+        .map(|(_, r)| format!("N_a {}-{}", r[0].plan.na[0], r[0].plan.na[1]))
         .collect();
     let cols: Vec<String> = DENOISE_RANGES
         .iter()
