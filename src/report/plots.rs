@@ -261,18 +261,18 @@ fn bar_plot(
     Ok(())
 }
 
-/// Success rate against policy time per episode, one point per variant.
+/// Success rate against control-thread time per episode (policy +
+/// scheduler, what the per-episode speedup compares), one point per variant.
 pub(crate) fn success_vs_latency(path: &Path, rows: &[ReportRow]) -> Result<()> {
     let e = perr(path);
     let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
     root.fill(&WHITE).map_err(&e)?;
-    let xmax = rows
-        .iter()
-        .map(|r| r.episode_latency_ms.mean)
-        .fold(1.0, f64::max)
-        * 1.15;
+    let xmax = rows.iter().map(|r| r.control_ms.mean).fold(1.0, f64::max) * 1.15;
     let mut chart = ChartBuilder::on(&root)
-        .caption("success vs policy time per episode", ("sans-serif", 20))
+        .caption(
+            "success vs control-thread time per episode",
+            ("sans-serif", 20),
+        )
         .margin(15)
         .x_label_area_size(40)
         .y_label_area_size(50)
@@ -280,13 +280,13 @@ pub(crate) fn success_vs_latency(path: &Path, rows: &[ReportRow]) -> Result<()> 
         .map_err(&e)?;
     chart
         .configure_mesh()
-        .x_desc("policy time per episode (ms)")
+        .x_desc("control-thread time per episode (ms): policy + scheduler")
         .y_desc("success (%)")
         .draw()
         .map_err(&e)?;
     for (i, r) in rows.iter().enumerate() {
         let c = Palette99::pick(i).to_rgba();
-        let pt = (r.episode_latency_ms.mean, 100.0 * r.success.mean);
+        let pt = (r.control_ms.mean, 100.0 * r.success.mean);
         chart
             .draw_series(std::iter::once(Circle::new(pt, 6, c.filled())))
             .map_err(&e)?
