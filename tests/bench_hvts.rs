@@ -93,7 +93,7 @@ fn bench_and_sweep_judge_every_hvts_variant_against_its_twin() {
     let allow = vadf_runtime::AllowList::none();
 
     let out = tmp.path().join("bench");
-    let b = hvts::bench_hvts(&file, &ck, 50, &out, &allow).unwrap();
+    let b = hvts::bench_hvts(&file, std::slice::from_ref(&ck), 50, &out, &allow).unwrap();
     use hvts::Role::*;
     assert_eq!(
         b.roles,
@@ -116,12 +116,12 @@ fn bench_and_sweep_judge_every_hvts_variant_against_its_twin() {
         "{md}"
     );
     assert!(
-        hvts::bench_hvts(&file, &ck, 49, &out, &allow).is_err(),
+        hvts::bench_hvts(&file, std::slice::from_ref(&ck), 49, &out, &allow).is_err(),
         "fewer than 50 episodes"
     );
 
     let out = tmp.path().join("sweep");
-    let s = sweep::bench_sweep(&file, &ck, 50, &out, &allow).unwrap();
+    let s = sweep::bench_sweep(&file, std::slice::from_ref(&ck), 50, &out, &allow).unwrap();
     assert_eq!(
         (
             s.grid.len(),

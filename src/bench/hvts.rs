@@ -5,17 +5,19 @@
 //! DDIM + HVTS against fixed DDIM-25. Other fixed variants (DDPM-100,
 //! DDIM-10) are extra rows. A variant is met when it is faster than its twin
 //! both per chunk and per episode (control-thread time, its oracle's time
-//! included) and its success is not significantly lower: Newcombe's 95%
-//! interval of (variant − twin) reaches 0 or above.
+//! included) — the lower end of the paired bootstrap 95% interval of each
+//! speedup above 1 — and its success is not significantly lower: Newcombe's
+//! 95% interval of (variant − twin) reaches 0 or above.
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use vadf_api::{Result, VadfError};
-use vadf_runtime::eval::interval::difference;
+use vadf_runtime::eval::interval::{difference, paired_bootstrap, BOOTSTRAP_RESAMPLES};
 use vadf_runtime::eval::ResolvedVariant;
+use vadf_runtime::rollout::EpisodeRecord;
 use vadf_runtime::Composition;
 
-use crate::report::{self, tables::success_cell, ReportRow};
+use crate::report::{self, tables::success_cell, EvalReport, ReportRow};
 
 /// The paper's speedup of DDPM + VADF over fixed DDPM-50 (Push-T latency table).
 pub const PAPER_DDPM_SPEEDUP: f64 = 1.35;
@@ -52,6 +54,64 @@ pub enum Role {
     Extra,
 }
 
+/// A variant's speedups over its twin from episodes paired by reset seed
+/// (and checkpoint), each with its paired percentile-bootstrap 95% interval
+/// over episodes. The interval holds episode-to-episode variation; drift of
+/// the machine's load between the two arms' runs is not in it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Speedup {
+    /// Twin's mean policy latency per chunk / the variant's.
+    pub chunk: f64,
+    /// 95% interval of [`Speedup::chunk`].
+    pub chunk_ci: [f64; 2],
+    /// Twin's control-thread time per episode / the variant's.
+    pub episode: f64,
+    /// 95% interval of [`Speedup::episode`].
+    pub episode_ci: [f64; 2],
+}
+
+impl Speedup {
+    /// From the two arms' episodes, in the same order of (checkpoint, seed).
+    ///
+    /// # Errors
+    /// The arms are not paired: other lengths or another seed at some position.
+    pub fn paired(
+        twin: &[EpisodeRecord],
+        variant: &[EpisodeRecord],
+    ) -> std::result::Result<Self, String> {
+        if twin.len() != variant.len() {
+            return Err(format!(
+                "{} episodes against the twin's {}: the arms must run the same seeds",
+                variant.len(),
+                twin.len()
+            ));
+        }
+        if let Some((t, v)) = twin.iter().zip(variant).find(|(t, v)| t.seed != v.seed) {
+            return Err(format!(
+                "seed {} paired with the twin's seed {}: the arms must run the same seeds in the same order",
+                v.seed, t.seed
+            ));
+        }
+        let sum = |eps: &[EpisodeRecord], idx: &[usize], f: &dyn Fn(&EpisodeRecord) -> f64| {
+            idx.iter().map(|&i| f(&eps[i])).sum::<f64>()
+        };
+        let per_chunk = |eps: &[EpisodeRecord], idx: &[usize]| {
+            sum(eps, idx, &|e| e.inference_ms()) / sum(eps, idx, &|e| e.chunks.len() as f64)
+        };
+        let chunk = |idx: &[usize]| per_chunk(twin, idx) / per_chunk(variant, idx);
+        let episode = |idx: &[usize]| {
+            sum(twin, idx, &|e| e.control_ms()) / sum(variant, idx, &|e| e.control_ms())
+        };
+        let all: Vec<usize> = (0..twin.len()).collect();
+        Ok(Speedup {
+            chunk: chunk(&all),
+            chunk_ci: paired_bootstrap(all.len(), BOOTSTRAP_RESAMPLES, 0, chunk),
+            episode: episode(&all),
+            episode_ci: paired_bootstrap(all.len(), BOOTSTRAP_RESAMPLES, 1, episode),
+        })
+    }
+}
+
 /// One HVTS variant judged against its twin.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Verdict {
@@ -65,6 +125,8 @@ pub struct Verdict {
     pub chunk_speedup: f64,
     /// Twin's control-thread time per episode / the variant's.
     pub episode_speedup: f64,
+    /// The speedups with their intervals.
+    pub speedup: Speedup,
     /// Speedup per chunk over the baseline row (fixed DDPM-50), the paper's column.
     pub baseline_speedup: f64,
     /// The paper's figure for this noise scheduler, over fixed DDPM-50.
@@ -75,7 +137,7 @@ pub struct Verdict {
     pub twin_row: ReportRow,
     /// Newcombe's 95% interval of success(variant) − success(twin).
     pub success_difference: [f64; 2],
-    /// Faster than the twin per chunk and per episode.
+    /// Faster than the twin per chunk and per episode: both intervals above 1.
     pub faster: bool,
     /// Success not significantly lower than the twin's (the interval's upper end ≥ 0).
     pub as_successful: bool,
@@ -89,21 +151,21 @@ impl Verdict {
         noise: &str,
         row: &ReportRow,
         twin_row: &ReportRow,
+        speedup: Speedup,
         baseline_speedup: f64,
     ) -> Self {
-        let ratio = |a: f64, b: f64| if b > 0.0 { a / b } else { f64::NAN };
-        let chunk_speedup = ratio(twin_row.chunk_latency_ms.mean, row.chunk_latency_ms.mean);
-        let episode_speedup = ratio(twin_row.control_ms.mean, row.control_ms.mean);
         let n = |r: &ReportRow| r.episodes * r.checkpoints;
         let success_difference = difference(row.successes, n(row), twin_row.successes, n(twin_row));
-        let faster = chunk_speedup > 1.0 && episode_speedup > 1.0;
+        // NaN (no chunks) compares false: not faster.
+        let faster = speedup.chunk_ci[0] > 1.0 && speedup.episode_ci[0] > 1.0;
         let as_successful = success_difference[1] >= 0.0;
         Verdict {
             label: row.label.clone(),
             twin: twin_row.label.clone(),
             noise: noise.to_string(),
-            chunk_speedup,
-            episode_speedup,
+            chunk_speedup: speedup.chunk,
+            episode_speedup: speedup.episode,
+            speedup,
             baseline_speedup,
             paper_speedup: if noise == "ddim" {
                 PAPER_DDIM_SPEEDUP
@@ -122,22 +184,29 @@ impl Verdict {
     /// One Markdown line: the figures, then **met** / **not met** and why.
     pub fn markdown(&self) -> String {
         let [lo, hi] = self.success_difference;
+        let s = &self.speedup;
         let mut why = Vec::new();
-        if !(self.chunk_speedup > 1.0) {
-            why.push("slower per chunk than its twin");
-        }
-        if !(self.episode_speedup > 1.0) {
-            why.push("slower per episode than its twin");
+        for (what, ci) in [("chunk", s.chunk_ci), ("episode", s.episode_ci)] {
+            if !(ci[0] > 1.0) {
+                why.push(if ci[1] < 1.0 {
+                    format!("slower per {what} than its twin")
+                } else {
+                    format!("not faster per {what} than its twin beyond the interval")
+                });
+            }
         }
         if !self.as_successful {
-            why.push("significantly less successful than its twin");
+            why.push("significantly less successful than its twin".into());
         }
+        let ci = |c: [f64; 2]| format!("[{:.2}, {:.2}]", c[0], c[1]);
         format!(
-            "- {} vs its twin `{}`: {:.2}× per chunk, {:.2}× per episode; success {} vs {} (difference [{:+.1}, {:+.1}] points); {:.2}× per chunk over fixed DDPM-50 (the paper: {:.2}×) → **{}**{}\n",
+            "- {} vs its twin `{}`: {:.2}× {} per chunk, {:.2}× {} per episode; success {} vs {} (difference [{:+.1}, {:+.1}] points); {:.2}× per chunk over fixed DDPM-50 (the paper: {:.2}×) → **{}**{}\n",
             self.label,
             self.twin,
-            self.chunk_speedup,
-            self.episode_speedup,
+            s.chunk,
+            ci(s.chunk_ci),
+            s.episode,
+            ci(s.episode_ci),
             success_cell(&self.row),
             success_cell(&self.twin_row),
             100.0 * lo,
@@ -157,8 +226,8 @@ impl Verdict {
 /// The benchmark's result.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct HvtsBench {
-    /// Checkpoint evaluated.
-    pub checkpoint: PathBuf,
+    /// Checkpoints evaluated (training seeds; rows are mean ± std over them).
+    pub checkpoints: Vec<PathBuf>,
     /// Episodes per variant (same reset seeds for all).
     pub episodes: usize,
     /// First reset seed.
@@ -189,8 +258,8 @@ impl HvtsBench {
             })
             .collect();
         let mut s = format!(
-            "# `vadf bench hvts`\n\nCheckpoint `{}`; {} episodes per variant, reset seeds {}..{}, the same for every variant. Success: mean with Wilson's 95% interval. Rows: {}.\n\n{}\n## Verdicts (each HVTS variant against its twin)\n\n",
-            self.checkpoint.display(),
+            "# `vadf bench hvts`\n\n{}; {} episodes per variant and checkpoint, reset seeds {}..{}, the same for every variant. Success: mean with Wilson's 95% interval (all episodes pooled); with several checkpoints the other columns are mean ± std over them. Speedups: paired bootstrap 95% intervals over episodes (same checkpoint and seed in both arms). Rows: {}.\n\n{}\n## Verdicts (each HVTS variant against its twin)\n\n",
+            checkpoint_list(&self.checkpoints),
             self.episodes,
             self.first_seed,
             self.first_seed + self.episodes as u64,
@@ -292,21 +361,75 @@ pub fn variant_roles(comp: &Composition) -> Result<(Vec<ResolvedVariant>, Vec<Ro
     Ok((variants, roles))
 }
 
-/// Each HVTS row judged against its twin's.
-pub fn verdicts(variants: &[ResolvedVariant], roles: &[Role], rows: &[ReportRow]) -> Vec<Verdict> {
+/// Every variant's episodes over all checkpoints, checkpoint by checkpoint,
+/// each checkpoint's in seed order (so that two variants' lists pair up).
+pub fn episodes_by_variant(eval: &EvalReport) -> Vec<Vec<EpisodeRecord>> {
+    let n = eval.per_checkpoint.first().map_or(0, |(_, r)| r.len());
+    (0..n)
+        .map(|v| {
+            eval.per_checkpoint
+                .iter()
+                .flat_map(|(_, results)| {
+                    let mut eps = results[v].episodes.clone();
+                    eps.sort_by_key(|e| e.seed);
+                    eps
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// Each HVTS row judged against its twin's; `episodes` per variant as
+/// [`episodes_by_variant`] gives them.
+///
+/// # Errors
+/// A variant's episodes do not pair with its twin's.
+pub fn verdicts(
+    variants: &[ResolvedVariant],
+    roles: &[Role],
+    rows: &[ReportRow],
+    episodes: &[Vec<EpisodeRecord>],
+) -> Result<Vec<Verdict>> {
     roles
         .iter()
         .enumerate()
         .filter_map(|(i, role)| match role {
-            Role::Hvts { twin } => Some(Verdict::judge(
-                kind_of(&variants[i].noise),
-                &rows[i],
-                &rows[*twin],
-                rows[i].speedup.mean,
-            )),
+            Role::Hvts { twin } => Some((i, *twin)),
             _ => None,
         })
+        .map(|(i, twin)| {
+            let speedup = Speedup::paired(&episodes[twin], &episodes[i]).map_err(|m| {
+                VadfError::invalid(format!("variant `{}`", variants[i].label), m)
+            })?;
+            Ok(Verdict::judge(
+                kind_of(&variants[i].noise),
+                &rows[i],
+                &rows[twin],
+                speedup,
+                rows[i].speedup.mean,
+            ))
+        })
         .collect()
+}
+
+/// `Checkpoint `a``, or `3 checkpoints: `a`, `b`, `c``.
+pub fn checkpoint_list(checkpoints: &[PathBuf]) -> String {
+    let names: Vec<String> = checkpoints.iter().map(|c| format!("`{}`", c.display())).collect();
+    match names.len() {
+        1 => format!("Checkpoint {}", names[0]),
+        n => format!("{n} checkpoints (training seeds): {}", names.join(", ")),
+    }
+}
+
+/// Refuses fewer episodes than [`MIN_EPISODES`].
+pub fn check_episodes(episodes: usize) -> Result<()> {
+    if episodes < MIN_EPISODES {
+        return Err(VadfError::invalid(
+            "--episodes",
+            format!("{episodes} is too few for the benchmark; use {MIN_EPISODES} or more"),
+        ));
+    }
+    Ok(())
 }
 
 /// The config at `config` with `[eval] episodes` set and `edit` applied,
@@ -320,12 +443,6 @@ pub fn compose(
     allow: &vadf_runtime::AllowList,
     edit: impl FnOnce(&mut toml::Table) -> Result<()>,
 ) -> Result<Composition> {
-    if episodes < MIN_EPISODES {
-        return Err(VadfError::invalid(
-            "--episodes",
-            format!("{episodes} is too few for the benchmark; use {MIN_EPISODES} or more"),
-        ));
-    }
     std::fs::create_dir_all(out).map_err(|e| VadfError::io(out, e))?;
     let text = std::fs::read_to_string(config).map_err(|e| VadfError::io(config, e))?;
     let mut t: toml::Table = toml::from_str(&text)
@@ -350,20 +467,21 @@ pub fn compose(
 /// load if `allow` allows them.
 pub fn bench_hvts(
     config: &Path,
-    checkpoint: &Path,
+    checkpoints: &[PathBuf],
     episodes: usize,
     out: &Path,
     allow: &vadf_runtime::AllowList,
 ) -> Result<HvtsBench> {
+    check_episodes(episodes)?;
     let comp = compose(config, episodes, out, allow, |_| Ok(()))?;
     let (variants, roles) = variant_roles(&comp)?;
-    let eval = report::evaluate_checkpoints(&comp, &[checkpoint.to_path_buf()], out)?;
+    let eval = report::evaluate_checkpoints(&comp, checkpoints, out)?;
     let opts = vadf_runtime::eval::eval_options(&comp)?;
     let bench = HvtsBench {
-        checkpoint: checkpoint.to_path_buf(),
+        checkpoints: checkpoints.to_vec(),
         episodes,
         first_seed: opts.first_seed,
-        verdicts: verdicts(&variants, &roles, &eval.rows),
+        verdicts: verdicts(&variants, &roles, &eval.rows, &episodes_by_variant(&eval))?,
         roles,
         rows: eval.rows,
     };
@@ -414,6 +532,41 @@ mod tests {
         }
     }
 
+    /// 50 episodes (seeds 0..50) of 20 chunks at about `chunk_ms` (±10%
+    /// from episode to episode, in a pattern that `mix` changes) plus
+    /// `scheduler_ms` per chunk.
+    fn episodes(chunk_ms: f64, scheduler_ms: f64, mix: u64) -> Vec<EpisodeRecord> {
+        (0..50u64)
+            .map(|seed| {
+                let jitter = 1.0 + 0.1 * ((seed * mix % 21) as f64 / 10.0 - 1.0);
+                EpisodeRecord {
+                    seed,
+                    success: true,
+                    early_success: true,
+                    steps: 160,
+                    max_reward: 1.0,
+                    chunks: (0..20)
+                        .map(|c| vadf_runtime::rollout::ChunkRecord {
+                            step: 8 * c,
+                            stage: None,
+                            true_stage: None,
+                            n_action_steps: 8,
+                            n_denoise_steps: 10,
+                            latency_ms: chunk_ms * jitter,
+                            scheduler_ms,
+                            note: None,
+                        })
+                        .collect(),
+                }
+            })
+            .collect()
+    }
+
+    /// Twin and variant with independent episode-to-episode noise.
+    fn speedup(twin: (f64, f64), variant: (f64, f64)) -> Speedup {
+        Speedup::paired(&episodes(twin.0, twin.1, 2), &episodes(variant.0, variant.1, 5)).unwrap()
+    }
+
     const FIXED_50: &str = "kind = \"fixed\"\nn_action_steps = 8\nn_denoise_steps = 50";
     const FIXED_25: &str = "kind = \"fixed\"\nn_action_steps = 8\nn_denoise_steps = 25";
     const FIXED_100: &str = "kind = \"fixed\"\nn_action_steps = 8\nn_denoise_steps = 100";
@@ -421,33 +574,45 @@ mod tests {
 
     #[test]
     fn a_variant_slower_than_its_twin_is_not_met_whatever_its_success() {
-        let twin = row("DDIM-25", 40, 12.4, 400.0);
-        // Faster per episode, but slower per chunk (the 15.2 vs 12.4 ms).
-        let v = Verdict::judge("ddim", &row("DDIM + HVTS", 45, 15.2, 300.0), &twin, 9.0);
+        let twin = row("DDIM-25", 40, 12.4, 248.0);
+        // Slower per chunk (the 15.2 vs 12.4 ms), so slower per episode too.
+        let s = speedup((12.4, 0.0), (15.2, 0.0));
+        assert!(s.chunk_ci[1] < 1.0, "{s:?}");
+        let v = Verdict::judge("ddim", &row("DDIM + HVTS", 45, 15.2, 304.0), &twin, s, 9.0);
         assert!(!v.met && !v.faster && v.as_successful);
         assert!(
             v.markdown()
-                .contains("**not met** (slower per chunk than its twin)"),
+                .contains("**not met** (slower per chunk than its twin, slower per episode than its twin)"),
             "{}",
             v.markdown()
         );
         // Faster per chunk, slower per episode (an oracle that stalls the loop).
-        let v = Verdict::judge("ddim", &row("DDIM + HVTS", 45, 6.0, 500.0), &twin, 9.0);
-        assert!(!v.met && v.markdown().contains("slower per episode"));
+        let s = speedup((12.4, 0.0), (6.0, 10.0));
+        let v = Verdict::judge("ddim", &row("DDIM + HVTS", 45, 6.0, 320.0), &twin, s, 9.0);
+        assert!(!v.met && v.markdown().contains("slower per episode"), "{}", v.markdown());
+        // 2% faster on average is within the episodes' noise: not claimed.
+        let s = speedup((12.4, 0.0), (12.4 / 1.01, 0.0));
+        assert!(s.chunk > 1.0 && s.chunk_ci[0] < 1.0, "{s:?}");
+        let v = Verdict::judge("ddim", &row("DDIM + HVTS", 45, 12.2, 244.0), &twin, s, 9.0);
+        assert!(!v.faster && v.markdown().contains("not faster per chunk than its twin beyond the interval"), "{}", v.markdown());
     }
 
     #[test]
     fn a_variant_significantly_less_successful_is_not_met_a_noisy_dip_is() {
         let twin = row("DDPM-50", 48, 60.0, 1200.0);
         // 36/50 vs 48/50: Newcombe's interval lies below 0.
-        let v = Verdict::judge("ddpm", &row("DDPM + HVTS", 36, 30.0, 400.0), &twin, 2.0);
+        let s = speedup((60.0, 0.0), (30.0, 0.0));
+        let v = Verdict::judge("ddpm", &row("DDPM + HVTS", 36, 30.0, 400.0), &twin, s, 2.0);
         assert!(v.faster && !v.as_successful && !v.met);
         assert!(v.success_difference[1] < 0.0);
         assert!(v.markdown().contains("significantly less successful"));
         // 46/50 vs 48/50: within the interval, met.
-        let v = Verdict::judge("ddpm", &row("DDPM + HVTS", 46, 30.0, 400.0), &twin, 2.0);
+        // The same noise in both arms: the ratio is exact, its interval a point.
+        let s = Speedup::paired(&episodes(60.0, 0.0, 2), &episodes(20.0, 0.0, 2)).unwrap();
+        let v = Verdict::judge("ddpm", &row("DDPM + HVTS", 46, 20.0, 400.0), &twin, s, 2.0);
         assert!(v.met, "{}", v.markdown());
-        assert!((v.chunk_speedup - 2.0).abs() < 1e-12 && (v.episode_speedup - 3.0).abs() < 1e-12);
+        assert!((v.chunk_speedup - 3.0).abs() < 1e-9 && (v.episode_speedup - 3.0).abs() < 1e-9);
+        assert!(v.markdown().contains("3.00× [3.00, 3.00] per chunk"), "{}", v.markdown());
         assert!(
             v.markdown().contains("92.0% [81.2, 96.8]"),
             "{}",
@@ -505,19 +670,27 @@ mod tests {
             row("DDPM-50", 48, 60.0, 1200.0),
             row("DDPM + HVTS", 48, 40.0, 800.0),
         ];
+        let eps = [episodes(60.0, 0.0, 2), episodes(40.0, 0.0, 5)];
         let b = HvtsBench {
-            checkpoint: "ck".into(),
+            checkpoints: vec!["ck".into()],
             episodes: 50,
             first_seed: 7,
-            verdicts: verdicts(&vs, &roles, &rows),
+            verdicts: verdicts(&vs, &roles, &rows, &eps).unwrap(),
             roles,
             rows: rows.to_vec(),
         };
         let md = b.markdown();
         assert!(md.contains("7..57") && md.contains("**met**"), "{md}");
         assert!(
-            md.contains("1.50× / 1.50× → **not met**"),
+            md.lines()
+                .any(|l| l.starts_with("Target") && l.contains(": 1.") && l.ends_with("**not met**")),
             "the 2×/3× target: {md}"
         );
+        // Arms that ran other seeds are refused, not compared.
+        let mut other = eps[1].clone();
+        other[3].seed = 99;
+        let e = Speedup::paired(&eps[0], &other).unwrap_err();
+        assert!(e.contains("seed 99 paired with the twin's seed 3"), "{e}");
+        assert!(Speedup::paired(&eps[0], &eps[1][1..]).is_err());
     }
 }

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use vadf_api::{Result, VadfError};
 
-use super::hvts::{self, Role, Verdict};
+use super::hvts::{self, checkpoint_list, Role, Verdict};
 use crate::report::{self, tables::success_cell, ReportRow};
 
 /// The paper's N_a ranges (an upper end past the policy's longest executable
@@ -81,8 +81,8 @@ pub struct Cell {
 /// The sweep's result.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Sweep {
-    /// Checkpoint evaluated.
-    pub checkpoint: PathBuf,
+    /// Checkpoints evaluated (training seeds; rows are mean ± std over them).
+    pub checkpoints: Vec<PathBuf>,
     /// Episodes per cell (the same reset seeds for every cell and the twin).
     pub episodes: usize,
     /// The twin every cell is judged against.
@@ -302,8 +302,8 @@ impl Sweep {
             )
         };
         let mut s = format!(
-            "# `vadf bench hvts --sweep`\n\nCheckpoint `{}`; {} episodes per cell, the same reset seeds for every cell. Each cell: success [95% CI] · speedup per chunk / per episode over the twin `{}` (success {}); \"not met\" as in `vadf bench hvts` (slower than the twin, or significantly less successful). N_a ranges are clamped to the longest executable chunk, {}.\n\n## N_a × N_d\n\n| N_a \\ N_d |",
-            self.checkpoint.display(),
+            "# `vadf bench hvts --sweep`\n\n{}; {} episodes per cell and checkpoint, the same reset seeds for every cell. Each cell: success [95% CI] · speedup per chunk / per episode over the twin `{}` (success {}); \"not met\" as in `vadf bench hvts` (slower than the twin, or significantly less successful). N_a ranges are clamped to the longest executable chunk, {}.\n\n## N_a × N_d\n\n| N_a \\ N_d |",
+            checkpoint_list(&self.checkpoints),
             self.episodes,
             self.twin.label,
             success_cell(&self.twin),
@@ -375,11 +375,12 @@ impl Sweep {
 /// `sweep.md`, `sweep.json` and `sweep-heatmap.svg` into `out`.
 pub fn bench_sweep(
     config: &Path,
-    checkpoint: &Path,
+    checkpoints: &[PathBuf],
     episodes: usize,
     out: &Path,
     allow: &vadf_runtime::AllowList,
 ) -> Result<Sweep> {
+    hvts::check_episodes(episodes)?;
     let out = std::path::absolute(out).map_err(|e| VadfError::io(out, e))?;
     let mut planned = Vec::new();
     let comp = hvts::compose(config, episodes, &out, allow, |t| {
@@ -389,11 +390,11 @@ pub fn bench_sweep(
     let (variants, roles) = hvts::variant_roles(&comp)?;
     let started = std::time::Instant::now();
     crate::cli::hvts::plan_all(&comp, 10, true)?;
-    let eval = report::evaluate_checkpoints(&comp, &[checkpoint.to_path_buf()], &out)?;
-    let verdicts = hvts::verdicts(&variants, &roles, &eval.rows);
+    let eval = report::evaluate_checkpoints(&comp, checkpoints, &out)?;
+    let verdicts = hvts::verdicts(&variants, &roles, &eval.rows, &hvts::episodes_by_variant(&eval))?;
     let ddim_twin = (roles.get(1) == Some(&Role::Twin)).then(|| eval.rows[1].clone());
     let mut sweep = Sweep {
-        checkpoint: checkpoint.to_path_buf(),
+        checkpoints: checkpoints.to_vec(),
         episodes,
         twin: eval.rows[0].clone(),
         max_action_steps: planned.iter().map(|p| p.na[1]).max().unwrap_or(0),

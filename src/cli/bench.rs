@@ -71,10 +71,12 @@ pub enum Command {
     Hvts {
         /// The TOML config with the variants (default: runs/demo/config.toml, what `vadf demo` ran).
         config: Option<PathBuf>,
-        /// Checkpoint directory (default: runs/demo/train/checkpoints/last, what `vadf demo` trains).
+        /// Checkpoint directory (default: runs/demo/train/checkpoints/last,
+        /// what `vadf demo` trains); repeat it for several training seeds
+        /// (rows: mean ± std over them, success pooled).
         #[arg(long)]
-        checkpoint: Option<PathBuf>,
-        /// Episodes per variant (50 or more).
+        checkpoint: Vec<PathBuf>,
+        /// Episodes per variant and checkpoint (50 or more).
         #[arg(long, default_value_t = bench::hvts::MIN_EPISODES)]
         episodes: usize,
         /// Output folder.
@@ -158,12 +160,12 @@ pub fn run(c: Command) -> Result<()> {
             plugins,
         } => {
             let config = config.unwrap_or_else(|| PathBuf::from("runs/demo/config.toml"));
-            let checkpoint = hvts_checkpoint(checkpoint)?;
+            let checkpoints = hvts_checkpoints(checkpoint)?;
             if sweep {
                 let out = out.join("sweep");
                 let s = bench::sweep::bench_sweep(
                     &config,
-                    &checkpoint,
+                    &checkpoints,
                     episodes,
                     &out,
                     &plugins.list()?,
@@ -173,7 +175,7 @@ pub fn run(c: Command) -> Result<()> {
                 return Ok(());
             }
             let b =
-                bench::hvts::bench_hvts(&config, &checkpoint, episodes, &out, &plugins.list()?)?;
+                bench::hvts::bench_hvts(&config, &checkpoints, episodes, &out, &plugins.list()?)?;
             print!("{}", b.markdown());
             println!("written: {}", out.join("bench-hvts.md").display());
         }
@@ -224,18 +226,23 @@ fn print_denoiser(
     }
 }
 
-/// The HVTS bench's checkpoint (default: what `vadf demo` trains), which must be a directory.
-fn hvts_checkpoint(checkpoint: Option<PathBuf>) -> Result<PathBuf> {
-    let checkpoint =
-        checkpoint.unwrap_or_else(|| PathBuf::from("runs/demo/train/checkpoints/last"));
-    if !checkpoint.is_dir() {
-        return Err(VadfError::invalid(
-            "--checkpoint",
-            format!(
-                "{} is not a checkpoint directory; run `vadf demo` first or pass --checkpoint",
-                checkpoint.display()
-            ),
-        ));
+/// The HVTS bench's checkpoints (default: what `vadf demo` trains), each a directory.
+fn hvts_checkpoints(checkpoints: Vec<PathBuf>) -> Result<Vec<PathBuf>> {
+    let checkpoints = if checkpoints.is_empty() {
+        vec![PathBuf::from("runs/demo/train/checkpoints/last")]
+    } else {
+        checkpoints
+    };
+    for c in &checkpoints {
+        if !c.is_dir() {
+            return Err(VadfError::invalid(
+                "--checkpoint",
+                format!(
+                    "{} is not a checkpoint directory; run `vadf demo` first or pass --checkpoint",
+                    c.display()
+                ),
+            ));
+        }
     }
-    Ok(checkpoint)
+    Ok(checkpoints)
 }

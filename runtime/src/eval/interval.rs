@@ -2,7 +2,10 @@
 //! one rate (sound at 0% and 100% and for small counts, unlike the normal
 //! approximation), and Newcombe's hybrid score interval for the difference
 //! of two independent rates (Newcombe 1998, method 10), which the
-//! benchmarks use to say whether one variant is less successful than another.
+//! benchmarks use to say whether one variant is less successful than another;
+//! and a paired percentile bootstrap for statistics of paired episodes (the
+//! speedup of a variant over its twin on the same reset seeds).
+use rand::{Rng, SeedableRng};
 
 /// The two-sided 95% normal quantile.
 pub const Z95: f64 = 1.959_963_984_540_054;
@@ -45,6 +48,39 @@ pub fn difference(s1: usize, n1: usize, s2: usize, n2: usize) -> [f64; 2] {
     ]
 }
 
+/// Resamples of [`paired_bootstrap`] in the benchmarks.
+pub const BOOTSTRAP_RESAMPLES: usize = 2000;
+
+/// Paired percentile-bootstrap 95% interval of `stat` over `n` paired units
+/// (episodes on the same reset seed in both arms): `stat` gets the unit
+/// indices of one resample (drawn with replacement, `n` of them). Fixed
+/// `seed`, so a report is reproducible; `[NaN, NaN]` for `n = 0`.
+pub fn paired_bootstrap(
+    n: usize,
+    resamples: usize,
+    seed: u64,
+    stat: impl Fn(&[usize]) -> f64,
+) -> [f64; 2] {
+    if n == 0 || resamples == 0 {
+        return [f64::NAN; 2];
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut idx = vec![0usize; n];
+    let mut stats: Vec<f64> = (0..resamples)
+        .map(|_| {
+            idx.iter_mut().for_each(|i| *i = rng.random_range(0..n));
+            stat(&idx)
+        })
+        .filter(|s| s.is_finite())
+        .collect();
+    if stats.is_empty() {
+        return [f64::NAN; 2];
+    }
+    stats.sort_by(f64::total_cmp);
+    let at = |q: f64| stats[((q * (stats.len() - 1) as f64).round() as usize).min(stats.len() - 1)];
+    [at(0.025), at(0.975)]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -80,5 +116,30 @@ mod tests {
         // Equal rates: the interval holds 0 on both sides.
         let [lo, hi] = difference(45, 50, 45, 50);
         assert!(lo < 0.0 && hi > 0.0);
+    }
+
+    #[test]
+    fn the_paired_bootstrap_covers_a_known_ratio_and_narrows_with_more_units() {
+        // Twin times 2.0 ± noise, variant 1.0 ± noise, paired: ratio of sums ≈ 2.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let make = |n: usize, rng: &mut rand_chacha::ChaCha8Rng| -> Vec<(f64, f64)> {
+            (0..n)
+                .map(|_| (2.0 + rng.random_range(-0.5..0.5), 1.0 + rng.random_range(-0.5..0.5)))
+                .collect()
+        };
+        let ratio = |pairs: &[(f64, f64)], idx: &[usize]| {
+            idx.iter().map(|&i| pairs[i].0).sum::<f64>() / idx.iter().map(|&i| pairs[i].1).sum::<f64>()
+        };
+        let small = make(10, &mut rng);
+        let big = make(1000, &mut rng);
+        let [lo, hi] = paired_bootstrap(small.len(), BOOTSTRAP_RESAMPLES, 0, |i| ratio(&small, i));
+        let [blo, bhi] = paired_bootstrap(big.len(), BOOTSTRAP_RESAMPLES, 0, |i| ratio(&big, i));
+        assert!(lo < 2.0 && 2.0 < hi, "[{lo}, {hi}]");
+        assert!(blo < 2.0 && 2.0 < bhi && bhi - blo < (hi - lo) / 3.0, "[{blo}, {bhi}]");
+        // Equal arms: the interval holds 1, so "faster" cannot be claimed.
+        let same: Vec<(f64, f64)> = big.iter().map(|p| (p.1, p.1 + rng.random_range(-0.3..0.3))).collect();
+        let [slo, shi] = paired_bootstrap(same.len(), BOOTSTRAP_RESAMPLES, 0, |i| ratio(&same, i));
+        assert!(slo < 1.0 && shi > 1.0, "[{slo}, {shi}]");
+        assert!(paired_bootstrap(0, 10, 0, |_| 1.0)[0].is_nan());
     }
 }
