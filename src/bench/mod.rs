@@ -3,5 +3,6 @@
 pub mod aln;
 pub mod denoiser;
 pub mod hvts;
+pub mod hvts_vlm;
 pub mod stats;
 pub mod sweep;

@@ -34,6 +34,17 @@ pub fn evaluate_checkpoints(
     checkpoints: &[PathBuf],
     dir: &Path,
 ) -> Result<EvalReport> {
+    evaluate_checkpoints_with(comp, checkpoints, dir, &|robot| Ok(robot))
+}
+
+/// [`evaluate_checkpoints`] with each robot passed through `wrap`
+/// ([`vadf_runtime::eval::evaluate_with`]).
+pub fn evaluate_checkpoints_with(
+    comp: &Composition,
+    checkpoints: &[PathBuf],
+    dir: &Path,
+    wrap: &dyn Fn(Box<dyn vadf_api::RobotIo>) -> vadf_runtime::Result<Box<dyn vadf_api::RobotIo>>,
+) -> Result<EvalReport> {
     std::fs::create_dir_all(dir).map_err(|e| VadfError::io(dir, e))?;
     let opts = eval::eval_options(comp)?;
     let n_variants = opts.variants.len().max(1);
@@ -48,7 +59,7 @@ pub fn evaluate_checkpoints(
     for ckpt in checkpoints {
         let mut ok = 0usize;
         let mut n = 0usize;
-        let results = eval::evaluate(comp, ckpt, |label, rec| {
+        let results = eval::evaluate_with(comp, ckpt, wrap, |label, rec| {
             n += 1;
             ok += rec.success as usize;
             bar.set_message(format!("{label}: {ok}/{n} success"));

@@ -327,6 +327,17 @@ pub fn evaluate(
     checkpoint: &Path,
     on_episode: impl FnMut(&str, &EpisodeRecord) + Send,
 ) -> Result<Vec<VariantResult>> {
+    evaluate_with(comp, checkpoint, &|robot| Ok(robot), on_episode)
+}
+
+/// [`evaluate`] with each worker's robot passed through `wrap` after it is
+/// built from `[robot]` (a benchmark observing what the robot reports).
+pub fn evaluate_with(
+    comp: &Composition,
+    checkpoint: &Path,
+    wrap: &dyn Fn(Box<dyn vadf_api::RobotIo>) -> Result<Box<dyn vadf_api::RobotIo>>,
+    on_episode: impl FnMut(&str, &EpisodeRecord) + Send,
+) -> Result<Vec<VariantResult>> {
     let opts = eval_options(comp)?;
     let variants = resolve(comp, &opts)?;
     let ckpt_text = checkpoint::read_config(checkpoint)?;
@@ -335,7 +346,7 @@ pub fn evaluate(
     ckpt_comp.load_plugins(&comp.allowed)?;
     let workers = opts.workers.min(opts.episodes);
     let build = || -> Result<Box<dyn vadf_api::RobotIo>> {
-        Ok(comp.registry.build_robot(
+        wrap(comp.registry.build_robot(
             &comp.context("robot")?,
             comp.require("robot", "evaluation")?,
         )?)

@@ -60,12 +60,21 @@ impl Scripted {
     }
 }
 
+/// Answers a request body (see [`VlmTestDouble::respond_with`]).
+pub type Responder = Arc<dyn Fn(&Value) -> Scripted + Send + Sync>;
+
+/// Request bodies and headers kept for inspection (the oldest are dropped
+/// beyond this, so a long benchmark's images do not pile up).
+pub const KEPT_REQUESTS: usize = 256;
+
 #[derive(Default)]
 struct Shared {
     script: VecDeque<Scripted>,
+    responder: Option<Responder>,
     fallback: Option<Scripted>,
-    requests: Vec<Value>,
-    headers: Vec<Vec<(String, String)>>,
+    requests: VecDeque<Value>,
+    headers: VecDeque<Vec<(String, String)>>,
+    received: usize,
 }
 
 #[derive(Clone)]
@@ -149,6 +158,25 @@ impl VlmTestDouble {
             .extend(replies);
     }
 
+    /// Answers every request the queue does not with `f(request body)`,
+    /// before any fallback. `f` runs on a blocking thread of the server, so
+    /// it may take its time (a benchmark holding a reply back); requests are
+    /// answered concurrently.
+    pub fn respond_with(&self, f: impl Fn(&Value) -> Scripted + Send + Sync + 'static) {
+        self.shared
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .responder = Some(Arc::new(f));
+    }
+
+    /// Requests received so far (all of them, also those no longer kept).
+    pub fn received(&self) -> usize {
+        self.shared
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .received
+    }
+
     /// The reply used once the queue is empty (without one: HTTP 500 "script exhausted").
     pub fn set_fallback(&self, reply: Scripted) {
         self.shared
@@ -157,22 +185,16 @@ impl VlmTestDouble {
             .fallback = Some(reply);
     }
 
-    /// Every request body received so far, in order.
+    /// The request bodies received so far, in order (the last [`KEPT_REQUESTS`]).
     pub fn requests(&self) -> Vec<Value> {
-        self.shared
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .requests
-            .clone()
+        let s = self.shared.lock().unwrap_or_else(|p| p.into_inner());
+        s.requests.iter().cloned().collect()
     }
 
-    /// The headers of every request received so far (lower-case names).
+    /// The headers of the requests received so far (lower-case names; the last [`KEPT_REQUESTS`]).
     pub fn headers(&self) -> Vec<Vec<(String, String)>> {
-        self.shared
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .headers
-            .clone()
+        let s = self.shared.lock().unwrap_or_else(|p| p.into_inner());
+        s.headers.iter().cloned().collect()
     }
 }
 
@@ -193,10 +215,11 @@ async fn handle(
     body: String,
 ) -> Response {
     let parsed: Value = serde_json::from_str(&body).unwrap_or(Value::String(body));
-    let reply = {
+    let (scripted, responder) = {
         let mut s = state.shared.lock().unwrap_or_else(|p| p.into_inner());
-        s.requests.push(parsed);
-        s.headers.push(
+        s.received += 1;
+        s.requests.push_back(parsed.clone());
+        s.headers.push_back(
             headers
                 .iter()
                 .map(|(k, v)| {
@@ -207,8 +230,21 @@ async fn handle(
                 })
                 .collect(),
         );
-        s.script.pop_front().or_else(|| s.fallback.clone())
+        while s.requests.len() > KEPT_REQUESTS {
+            s.requests.pop_front();
+            s.headers.pop_front();
+        }
+        (s.script.pop_front(), s.responder.clone())
     };
+    let reply = match (scripted, responder) {
+        (Some(r), _) => Some(r),
+        (None, Some(f)) => tokio::task::spawn_blocking(move || f(&parsed)).await.ok(),
+        (None, None) => None,
+    }
+    .or_else(|| {
+        let s = state.shared.lock().unwrap_or_else(|p| p.into_inner());
+        s.fallback.clone()
+    });
     let mut reply = match reply {
         Some(r) => r,
         None => return (StatusCode::INTERNAL_SERVER_ERROR, "script exhausted").into_response(),
@@ -258,13 +294,20 @@ fn envelope(wire: Wire, text: &str, prompt: u64, completion: u64) -> Response {
 /// Decodes a base64 PNG (with or without a `data:image/png;base64,` prefix)
 /// and returns its `(width, height)`; errors say what was wrong.
 pub fn png_size(b64: &str) -> Result<(u32, u32), String> {
+    decode_png(b64).map(|(w, h, _)| (w, h))
+}
+
+/// Decodes a base64 PNG (with or without a `data:image/png;base64,` prefix)
+/// into `(width, height, RGB bytes row by row)`; errors say what was wrong.
+pub fn decode_png(b64: &str) -> Result<(u32, u32, Vec<u8>), String> {
     let raw = b64.strip_prefix("data:image/png;base64,").unwrap_or(b64);
     let bytes = base64::engine::general_purpose::STANDARD
         .decode(raw)
         .map_err(|e| format!("not base64: {e}"))?;
     let img = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
-        .map_err(|e| format!("not a PNG: {e}"))?;
-    Ok((img.width(), img.height()))
+        .map_err(|e| format!("not a PNG: {e}"))?
+        .into_rgb8();
+    Ok((img.width(), img.height(), img.into_raw()))
 }
 
 /// The images of an OpenAI-format request body (data URLs, in message order).
