@@ -55,7 +55,14 @@ fn main() {
     };
     let double = Double(VlmTestDouble::start(Wire::OpenAi));
     let allow = vadf_runtime::AllowList::none();
-    match hvts_vlm::bench_vlm(&args.config, &args.checkpoint, &opts, &args.out, &allow, &double) {
+    match hvts_vlm::bench_vlm(
+        &args.config,
+        &args.checkpoint,
+        &opts,
+        &args.out,
+        &allow,
+        &double,
+    ) {
         Ok(b) => println!("{}", b.markdown()),
         Err(e) => {
             eprintln!("error: {}", vadf_runtime::error_chain(&e));

@@ -89,7 +89,11 @@ fn the_vlm_oracle_in_closed_loop_is_scored_against_the_sims_stages() {
         .last_checkpoint
         .unwrap();
     let double = endpoint::Double(VlmTestDouble::start(Wire::OpenAi));
-    let s = |delay_s, accuracy, blocking| Setting { delay_s, accuracy, blocking };
+    let s = |delay_s, accuracy, blocking| Setting {
+        delay_s,
+        accuracy,
+        blocking,
+    };
     let opts = VlmBenchOptions {
         episodes: 3,
         blocking_episodes: 2,
@@ -112,7 +116,11 @@ fn the_vlm_oracle_in_closed_loop_is_scored_against_the_sims_stages() {
     );
     assert_eq!((exact.row.episodes, blocking.row.episodes), (3, 2));
     // Classified every 2 steps, each stalling 50 ms: well over 40 ms per chunk.
-    assert!(blocking.row.scheduler_ms.mean > 40.0 && !blocking.stall_free, "{:?}", blocking.row);
+    assert!(
+        blocking.row.scheduler_ms.mean > 40.0 && !blocking.stall_free,
+        "{:?}",
+        blocking.row
+    );
     assert!(
         exact.row.scheduler_ms.mean * 10.0 < blocking.row.scheduler_ms.mean,
         "non-blocking {} ms vs blocking {} ms per chunk",
@@ -120,5 +128,8 @@ fn the_vlm_oracle_in_closed_loop_is_scored_against_the_sims_stages() {
         blocking.row.scheduler_ms.mean
     );
     let md = std::fs::read_to_string(out.join("bench-hvts-vlm.md")).unwrap();
-    assert!(md.contains("| VLM 0.05 s, p = 1, blocking | 2 |") && md.contains("**no**"), "{md}");
+    assert!(
+        md.contains("| VLM 0.05 s, p = 1, blocking | 2 |") && md.contains("**no**"),
+        "{md}"
+    );
 }

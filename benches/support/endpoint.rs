@@ -21,7 +21,8 @@ impl Endpoint for Double {
                 .last()
                 .ok_or_else(|| "the request has no image".to_string())
                 .and_then(|url| decode_png(url));
-            let reply = frame.and_then(|(w, h, rgb)| responder.answer(&openai_text(body), (w, h, &rgb)));
+            let reply =
+                frame.and_then(|(w, h, rgb)| responder.answer(&openai_text(body), (w, h, &rgb)));
             match reply {
                 Ok(text) => Scripted::text(text),
                 Err(message) => Scripted::Status(400, message),
@@ -29,4 +30,3 @@ impl Endpoint for Double {
         });
     }
 }
-

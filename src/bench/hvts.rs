@@ -398,9 +398,8 @@ pub fn verdicts(
             _ => None,
         })
         .map(|(i, twin)| {
-            let speedup = Speedup::paired(&episodes[twin], &episodes[i]).map_err(|m| {
-                VadfError::invalid(format!("variant `{}`", variants[i].label), m)
-            })?;
+            let speedup = Speedup::paired(&episodes[twin], &episodes[i])
+                .map_err(|m| VadfError::invalid(format!("variant `{}`", variants[i].label), m))?;
             Ok(Verdict::judge(
                 kind_of(&variants[i].noise),
                 &rows[i],
@@ -414,7 +413,10 @@ pub fn verdicts(
 
 /// `Checkpoint `a``, or `3 checkpoints: `a`, `b`, `c``.
 pub fn checkpoint_list(checkpoints: &[PathBuf]) -> String {
-    let names: Vec<String> = checkpoints.iter().map(|c| format!("`{}`", c.display())).collect();
+    let names: Vec<String> = checkpoints
+        .iter()
+        .map(|c| format!("`{}`", c.display()))
+        .collect();
     match names.len() {
         1 => format!("Checkpoint {}", names[0]),
         n => format!("{n} checkpoints (training seeds): {}", names.join(", ")),
@@ -564,7 +566,11 @@ mod tests {
 
     /// Twin and variant with independent episode-to-episode noise.
     fn speedup(twin: (f64, f64), variant: (f64, f64)) -> Speedup {
-        Speedup::paired(&episodes(twin.0, twin.1, 2), &episodes(variant.0, variant.1, 5)).unwrap()
+        Speedup::paired(
+            &episodes(twin.0, twin.1, 2),
+            &episodes(variant.0, variant.1, 5),
+        )
+        .unwrap()
     }
 
     const FIXED_50: &str = "kind = \"fixed\"\nn_action_steps = 8\nn_denoise_steps = 50";
@@ -581,20 +587,31 @@ mod tests {
         let v = Verdict::judge("ddim", &row("DDIM + HVTS", 45, 15.2, 304.0), &twin, s, 9.0);
         assert!(!v.met && !v.faster && v.as_successful);
         assert!(
-            v.markdown()
-                .contains("**not met** (slower per chunk than its twin, slower per episode than its twin)"),
+            v.markdown().contains(
+                "**not met** (slower per chunk than its twin, slower per episode than its twin)"
+            ),
             "{}",
             v.markdown()
         );
         // Faster per chunk, slower per episode (an oracle that stalls the loop).
         let s = speedup((12.4, 0.0), (6.0, 10.0));
         let v = Verdict::judge("ddim", &row("DDIM + HVTS", 45, 6.0, 320.0), &twin, s, 9.0);
-        assert!(!v.met && v.markdown().contains("slower per episode"), "{}", v.markdown());
+        assert!(
+            !v.met && v.markdown().contains("slower per episode"),
+            "{}",
+            v.markdown()
+        );
         // 2% faster on average is within the episodes' noise: not claimed.
         let s = speedup((12.4, 0.0), (12.4 / 1.01, 0.0));
         assert!(s.chunk > 1.0 && s.chunk_ci[0] < 1.0, "{s:?}");
         let v = Verdict::judge("ddim", &row("DDIM + HVTS", 45, 12.2, 244.0), &twin, s, 9.0);
-        assert!(!v.faster && v.markdown().contains("not faster per chunk than its twin beyond the interval"), "{}", v.markdown());
+        assert!(
+            !v.faster
+                && v.markdown()
+                    .contains("not faster per chunk than its twin beyond the interval"),
+            "{}",
+            v.markdown()
+        );
     }
 
     #[test]
@@ -612,7 +629,11 @@ mod tests {
         let v = Verdict::judge("ddpm", &row("DDPM + HVTS", 46, 20.0, 400.0), &twin, s, 2.0);
         assert!(v.met, "{}", v.markdown());
         assert!((v.chunk_speedup - 3.0).abs() < 1e-9 && (v.episode_speedup - 3.0).abs() < 1e-9);
-        assert!(v.markdown().contains("3.00× [3.00, 3.00] per chunk"), "{}", v.markdown());
+        assert!(
+            v.markdown().contains("3.00× [3.00, 3.00] per chunk"),
+            "{}",
+            v.markdown()
+        );
         assert!(
             v.markdown().contains("92.0% [81.2, 96.8]"),
             "{}",
@@ -682,8 +703,9 @@ mod tests {
         let md = b.markdown();
         assert!(md.contains("7..57") && md.contains("**met**"), "{md}");
         assert!(
-            md.lines()
-                .any(|l| l.starts_with("Target") && l.contains(": 1.") && l.ends_with("**not met**")),
+            md.lines().any(|l| l.starts_with("Target")
+                && l.contains(": 1.")
+                && l.ends_with("**not met**")),
             "the 2×/3× target: {md}"
         );
         // Arms that ran other seeds are refused, not compared.

@@ -76,7 +76,11 @@ impl Setting {
             "VLM {} s, p = {}, {}",
             self.delay_s,
             self.accuracy,
-            if self.blocking { "blocking" } else { "non-blocking" }
+            if self.blocking {
+                "blocking"
+            } else {
+                "non-blocking"
+            }
         )
     }
 
@@ -127,7 +131,13 @@ impl Truth {
         self.board.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn record(&self, seed: u64, step: usize, obs: &Observation, stage: Option<usize>) -> Result<()> {
+    fn record(
+        &self,
+        seed: u64,
+        step: usize,
+        obs: &Observation,
+        stage: Option<usize>,
+    ) -> Result<()> {
         let f = obs.image.as_ref().ok_or_else(|| {
             VadfError::invalid(
                 "[robot]",
@@ -242,7 +252,11 @@ impl Responder {
     /// The reply to a request whose text is `prompt` and whose last image is
     /// `(width, height, rgb)`, after the setting's delay. `Err` says why the
     /// request cannot be answered (the server sends it as an HTTP error).
-    pub fn answer(&self, prompt: &str, last: (u32, u32, &[u8])) -> std::result::Result<String, String> {
+    pub fn answer(
+        &self,
+        prompt: &str,
+        last: (u32, u32, &[u8]),
+    ) -> std::result::Result<String, String> {
         if !prompt.contains(CLASSIFY_MARK) {
             return Err("this double answers online classifications only: plan the table before the benchmark".into());
         }
@@ -306,7 +320,13 @@ pub struct VlmRow {
 
 impl VlmRow {
     /// Judges one setting's episodes against the trajectory-oracle reference.
-    pub fn judge(setting: Setting, row: ReportRow, episodes: &[EpisodeRecord], stages: &[String], reference: &ReportRow) -> Self {
+    pub fn judge(
+        setting: Setting,
+        row: ReportRow,
+        episodes: &[EpisodeRecord],
+        stages: &[String],
+        reference: &ReportRow,
+    ) -> Self {
         let known: Vec<_> = episodes
             .iter()
             .flat_map(|e| &e.chunks)
@@ -323,7 +343,12 @@ impl VlmRow {
             setting,
             stage_accuracy: right as f64 / known.len().max(1) as f64,
             late,
-            success_difference: difference(row.successes, n(&row), reference.successes, n(reference)),
+            success_difference: difference(
+                row.successes,
+                n(&row),
+                reference.successes,
+                n(reference),
+            ),
             stall_free: row.scheduler_ms.mean <= STALL_SHARE * row.chunk_latency_ms.mean,
             row,
         }
@@ -429,7 +454,10 @@ fn vlm_scheduler(s: &Setting, base_url: &str) -> toml::Table {
 
 /// The config's baseline (fixed DDPM-50) and its DDPM HVTS variant, as
 /// `[[eval.variants]]` tables; the HVTS one inherits the benchmark's table.
-fn reference_variants(comp: &vadf_runtime::Composition, t: &toml::Table) -> Result<Vec<toml::Table>> {
+fn reference_variants(
+    comp: &vadf_runtime::Composition,
+    t: &toml::Table,
+) -> Result<Vec<toml::Table>> {
     let (_, roles) = hvts::variant_roles(comp)?;
     let i = roles
         .iter()
@@ -445,7 +473,12 @@ fn reference_variants(comp: &vadf_runtime::Composition, t: &toml::Table) -> Resu
         .and_then(|e| e.get("variants"))
         .and_then(|v| v.as_array())
         .ok_or_else(|| VadfError::invalid("eval.variants", "the benchmark needs them"))?;
-    let table = |j: usize| all.get(j).and_then(|v| v.as_table()).cloned().unwrap_or_default();
+    let table = |j: usize| {
+        all.get(j)
+            .and_then(|v| v.as_table())
+            .cloned()
+            .unwrap_or_default()
+    };
     let mut hvts_v = table(i);
     if let Some(s) = hvts_v.get_mut("scheduler").and_then(|s| s.as_table_mut()) {
         s.remove("table");
@@ -487,7 +520,10 @@ pub fn bench_vlm(
     crate::cli::hvts::plan_all(&comp, 10, true)?;
     let control_hz = comp
         .registry
-        .build_robot(&comp.context("robot")?, comp.require("robot", "the benchmark")?)?
+        .build_robot(
+            &comp.context("robot")?,
+            comp.require("robot", "the benchmark")?,
+        )?
         .spec()
         .control_hz;
     let reference =
@@ -514,6 +550,11 @@ pub fn bench_vlm(
                     .unwrap_or(&toml::Table::new()),
                 &vlm_scheduler(setting, &endpoint.base_url()),
             );
+            let mut sched = sched;
+            // A blocking VLM stalls the loop for longer than a control
+            // period: the stall is what this setting measures, so the
+            // config's `control_hz` check (which refuses it) is lifted.
+            sched.remove("control_hz");
             v.insert("label".into(), setting.label().into());
             v.insert("scheduler".into(), sched.into());
             keep_variants(t, vec![v])
@@ -565,8 +606,17 @@ mod tests {
     }
 
     fn responder(truth: &Arc<Truth>, delay_s: f64, accuracy: f64, blocking: bool) -> Responder {
-        let setting = Setting { delay_s, accuracy, blocking };
-        Responder::new(truth.clone(), STAGES.map(String::from).to_vec(), setting, 10.0)
+        let setting = Setting {
+            delay_s,
+            accuracy,
+            blocking,
+        };
+        Responder::new(
+            truth.clone(),
+            STAGES.map(String::from).to_vec(),
+            setting,
+            10.0,
+        )
     }
 
     const PROMPT: &str = "... Which stage is the robot in at the last image? ...";
@@ -576,23 +626,42 @@ mod tests {
         let truth = Arc::new(Truth::default());
         // Steps 0..100 of episode 7, each its own frame, stage = step % 3.
         for step in 0..100usize {
-            truth.record(7, step, &obs(step as u8), Some(step % 3)).unwrap();
+            truth
+                .record(7, step, &obs(step as u8), Some(step % 3))
+                .unwrap();
         }
         let ask = |r: &Responder, step: usize| {
             let (w, h, rgb) = (2, 2, vec![step as u8; 12]);
             r.answer(PROMPT, (w, h, &rgb)).unwrap()
         };
-        let first = |reply: String| reply.lines().next().unwrap().split(':').next().unwrap().to_string();
+        let first = |reply: String| {
+            reply
+                .lines()
+                .next()
+                .unwrap()
+                .split(':')
+                .next()
+                .unwrap()
+                .to_string()
+        };
         let exact = responder(&truth, 0.0, 1.0, false);
         assert!((0..100).all(|s| first(ask(&exact, s)) == STAGES[s % 3]));
-        assert!(ask(&exact, 4).contains("push: 0.9\nretract: 0.1"), "{}", ask(&exact, 4));
+        assert!(
+            ask(&exact, 4).contains("push: 0.9\nretract: 0.1"),
+            "{}",
+            ask(&exact, 4)
+        );
         let never = responder(&truth, 0.0, 0.0, false);
         assert!((0..100).all(|s| first(ask(&never, s)) != STAGES[s % 3]));
         let mostly = responder(&truth, 0.0, 0.7, false);
-        let right = (0..100).filter(|&s| first(ask(&mostly, s)) == STAGES[s % 3]).count();
+        let right = (0..100)
+            .filter(|&s| first(ask(&mostly, s)) == STAGES[s % 3])
+            .count();
         assert!((55..=85).contains(&right), "{right} of 100 at p = 0.7");
         // What it cannot answer, it says.
-        let e = exact.answer("Decompose the task", (2, 2, &[1; 12])).unwrap_err();
+        let e = exact
+            .answer("Decompose the task", (2, 2, &[1; 12]))
+            .unwrap_err();
         assert!(e.contains("online classifications only"), "{e}");
         let e = exact.answer(PROMPT, (2, 2, &[250; 12])).unwrap_err();
         assert!(e.contains("no frame the robot showed"), "{e}");
@@ -615,7 +684,10 @@ mod tests {
         let reply = r.answer(PROMPT, (2, 2, &[0; 12])).unwrap();
         let waited = t0.elapsed();
         robot.join().unwrap();
-        assert!(reply.starts_with("approach: 0.9"), "a reset counts as the first stage: {reply}");
+        assert!(
+            reply.starts_with("approach: 0.9"),
+            "a reset counts as the first stage: {reply}"
+        );
         assert!(waited >= Duration::from_millis(290), "{waited:?}");
         // A new episode releases a reply held for the old one.
         let t = truth.clone();
@@ -659,16 +731,17 @@ mod tests {
     #[test]
     fn a_stalling_oracle_is_not_stall_free_and_beliefs_are_scored_against_the_truth() {
         let stages: Vec<String> = STAGES.map(String::from).to_vec();
-        let chunk = |stage: &str, truth: usize, note: Option<&str>| vadf_runtime::rollout::ChunkRecord {
-            step: 0,
-            stage: Some(stage.into()),
-            true_stage: Some(truth),
-            n_action_steps: 8,
-            n_denoise_steps: 30,
-            latency_ms: 10.0,
-            scheduler_ms: 0.0,
-            note: note.map(String::from),
-        };
+        let chunk =
+            |stage: &str, truth: usize, note: Option<&str>| vadf_runtime::rollout::ChunkRecord {
+                step: 0,
+                stage: Some(stage.into()),
+                true_stage: Some(truth),
+                n_action_steps: 8,
+                n_denoise_steps: 30,
+                latency_ms: 10.0,
+                scheduler_ms: 0.0,
+                note: note.map(String::from),
+            };
         let ep = EpisodeRecord {
             seed: 0,
             success: true,
@@ -677,19 +750,53 @@ mod tests {
             max_reward: 1.0,
             chunks: vec![
                 chunk("approach", 0, None),
-                chunk("approach", 1, Some("stage oracle x missed the 10000 ms deadline")),
+                chunk(
+                    "approach",
+                    1,
+                    Some("stage oracle x missed the 10000 ms deadline"),
+                ),
                 chunk("push", 1, None),
                 chunk("push", 2, None),
             ],
         };
         let reference = row(10.0, 0.1);
         // A blocking 1 s VLM every chunk: 1000 ms of oracle per 10 ms of policy.
-        let v = VlmRow::judge(Setting { delay_s: 1.0, accuracy: 1.0, blocking: true }, row(10.0, 1000.0), &[ep.clone()], &stages, &reference);
+        let v = VlmRow::judge(
+            Setting {
+                delay_s: 1.0,
+                accuracy: 1.0,
+                blocking: true,
+            },
+            row(10.0, 1000.0),
+            &[ep.clone()],
+            &stages,
+            &reference,
+        );
         assert!(!v.stall_free);
         assert_eq!((v.stage_accuracy, v.late), (0.5, 1));
-        let v = VlmRow::judge(Setting { delay_s: 1.0, accuracy: 1.0, blocking: false }, row(10.0, 0.2), &[ep], &stages, &reference);
+        let v = VlmRow::judge(
+            Setting {
+                delay_s: 1.0,
+                accuracy: 1.0,
+                blocking: false,
+            },
+            row(10.0, 0.2),
+            &[ep],
+            &stages,
+            &reference,
+        );
         assert!(v.stall_free && v.success_difference[0] < 0.0 && v.success_difference[1] > 0.0);
-        let md = VlmBench { checkpoint: "ck".into(), control_hz: 10.0, reference: vec![reference.clone(), reference], rows: vec![v], seconds: 60.0 }.markdown();
-        assert!(md.contains("| VLM 1 s, p = 1, non-blocking | 50 |") && md.contains("| 50% | 1 |"), "{md}");
+        let md = VlmBench {
+            checkpoint: "ck".into(),
+            control_hz: 10.0,
+            reference: vec![reference.clone(), reference],
+            rows: vec![v],
+            seconds: 60.0,
+        }
+        .markdown();
+        assert!(
+            md.contains("| VLM 1 s, p = 1, non-blocking | 50 |") && md.contains("| 50% | 1 |"),
+            "{md}"
+        );
     }
 }

@@ -391,7 +391,12 @@ pub fn bench_sweep(
     let started = std::time::Instant::now();
     crate::cli::hvts::plan_all(&comp, 10, true)?;
     let eval = report::evaluate_checkpoints(&comp, checkpoints, &out)?;
-    let verdicts = hvts::verdicts(&variants, &roles, &eval.rows, &hvts::episodes_by_variant(&eval))?;
+    let verdicts = hvts::verdicts(
+        &variants,
+        &roles,
+        &eval.rows,
+        &hvts::episodes_by_variant(&eval),
+    )?;
     let ddim_twin = (roles.get(1) == Some(&Role::Twin)).then(|| eval.rows[1].clone());
     let mut sweep = Sweep {
         checkpoints: checkpoints.to_vec(),

@@ -124,20 +124,32 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let make = |n: usize, rng: &mut rand_chacha::ChaCha8Rng| -> Vec<(f64, f64)> {
             (0..n)
-                .map(|_| (2.0 + rng.random_range(-0.5..0.5), 1.0 + rng.random_range(-0.5..0.5)))
+                .map(|_| {
+                    (
+                        2.0 + rng.random_range(-0.5..0.5),
+                        1.0 + rng.random_range(-0.5..0.5),
+                    )
+                })
                 .collect()
         };
         let ratio = |pairs: &[(f64, f64)], idx: &[usize]| {
-            idx.iter().map(|&i| pairs[i].0).sum::<f64>() / idx.iter().map(|&i| pairs[i].1).sum::<f64>()
+            idx.iter().map(|&i| pairs[i].0).sum::<f64>()
+                / idx.iter().map(|&i| pairs[i].1).sum::<f64>()
         };
         let small = make(10, &mut rng);
         let big = make(1000, &mut rng);
         let [lo, hi] = paired_bootstrap(small.len(), BOOTSTRAP_RESAMPLES, 0, |i| ratio(&small, i));
         let [blo, bhi] = paired_bootstrap(big.len(), BOOTSTRAP_RESAMPLES, 0, |i| ratio(&big, i));
         assert!(lo < 2.0 && 2.0 < hi, "[{lo}, {hi}]");
-        assert!(blo < 2.0 && 2.0 < bhi && bhi - blo < (hi - lo) / 3.0, "[{blo}, {bhi}]");
+        assert!(
+            blo < 2.0 && 2.0 < bhi && bhi - blo < (hi - lo) / 3.0,
+            "[{blo}, {bhi}]"
+        );
         // Equal arms: the interval holds 1, so "faster" cannot be claimed.
-        let same: Vec<(f64, f64)> = big.iter().map(|p| (p.1, p.1 + rng.random_range(-0.3..0.3))).collect();
+        let same: Vec<(f64, f64)> = big
+            .iter()
+            .map(|p| (p.1, p.1 + rng.random_range(-0.3..0.3)))
+            .collect();
         let [slo, shi] = paired_bootstrap(same.len(), BOOTSTRAP_RESAMPLES, 0, |i| ratio(&same, i));
         assert!(slo < 1.0 && shi > 1.0, "[{slo}, {shi}]");
         assert!(paired_bootstrap(0, 10, 0, |_| 1.0)[0].is_nan());
