@@ -3,7 +3,7 @@ use rand::Rng as _;
 use serde::{Deserialize, Serialize};
 use vadf_api::{rng::Rng, ComponentState, EpisodeSampler, Result, TrainProgress};
 
-use crate::{check_losses, cumulative, draw_weighted, normalised_reward, AlnError};
+use crate::{check_losses, cumulative, draw_weighted, zscore, AlnError};
 
 fn check_episodes(eps: &[usize], n: usize) -> Result<(), AlnError> {
     if let Some(e) = eps.iter().find(|&&e| e >= n) {
@@ -97,6 +97,24 @@ fn check_state_n(json: &serde_json::Value, kind: &str, n: usize) -> Result<(), A
     Ok(())
 }
 
+/// What the reward of an episode's sample is computed from. Neither compares
+/// a loss with its timestep's: `EpisodeSampler::update` gets no timesteps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeReward {
+    /// r = (ℓ − μ)/(σ + 1e-8) over the batch (default). The timestep a sample
+    /// drew is independent of its episode, so E[r | episode] ranks episodes,
+    /// but by their loss at the high-loss timesteps, which dominate σ and
+    /// the noise of r.
+    #[default]
+    Zscore,
+    /// The z-score of ln(ℓ + 1e-8): if the loss factors as f(k)·g(episode),
+    /// the timestep becomes an additive, episode-independent offset, so every
+    /// timestep has the same say in the episode's weight; its variance still
+    /// adds noise (only the timesteps themselves could remove it).
+    LogZscore,
+}
+
 /// Parameters of `aln-reweight`.
 #[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
@@ -114,6 +132,9 @@ pub struct AlnReweightParams {
     /// that equal weights reproduce the uniform window sampling (default true).
     #[serde(default = "default_true")]
     pub by_windows: bool,
+    /// The reward: `zscore` of the loss (default) or `log_zscore`.
+    #[serde(default)]
+    pub reward: EpisodeReward,
 }
 
 fn default_alpha_max() -> f64 {
@@ -136,18 +157,20 @@ impl Default for AlnReweightParams {
             alpha_min: default_alpha_min(),
             floor: default_floor(),
             by_windows: true,
+            reward: EpisodeReward::default(),
         }
     }
 }
 
 /// ALN's hard-sample re-weighting: one weight w_i per training trajectory.
 /// After each batch the reward r = (ℓ − μ)/(σ + 1e-8) is normalised over the
-/// batch, averaged per episode when an episode occurs several times, and each
-/// episode in the batch gets w_i ← (1−α) w_i + α (r_i + 1); then
-/// w ← max(w, floor) and w is normalised to mean 1 (so that the target r + 1,
-/// whose batch mean is 1, is on the same scale). α follows a cosine from
-/// `alpha_max` to `alpha_min` over the planned steps. Batches are drawn with
-/// replacement with probability ∝ w_i (× windows_i with `by_windows`).
+/// batch (of ln(ℓ + 1e-8) with `reward = "log_zscore"`), averaged per episode
+/// when an episode occurs several times, and each episode in the batch gets
+/// w_i ← (1−α) w_i + α (r_i + 1); then w ← max(w, floor) and w is normalised
+/// to mean 1 (so that the target r + 1, whose batch mean is 1, is on the same
+/// scale). α follows a cosine from `alpha_max` to `alpha_min` over the
+/// planned steps. Batches are drawn with replacement with probability ∝ w_i
+/// (× windows_i with `by_windows`).
 #[derive(Debug, Clone)]
 pub struct AlnReweight {
     params: AlnReweightParams,
@@ -229,7 +252,15 @@ impl EpisodeSampler for AlnReweight {
     fn update(&mut self, eps: &[usize], losses: &[f32], progress: TrainProgress) -> Result<()> {
         check_episodes(eps, self.w.len())?;
         check_losses(losses, eps.len(), "aln-reweight")?;
-        let r = normalised_reward(losses);
+        let r = zscore(
+            &losses
+                .iter()
+                .map(|&l| match self.params.reward {
+                    EpisodeReward::Zscore => l as f64,
+                    EpisodeReward::LogZscore => (l as f64 + 1e-8).ln(),
+                })
+                .collect::<Vec<_>>(),
+        );
         let mut sum = std::collections::BTreeMap::<usize, (f64, usize)>::new();
         for (&e, &ri) in eps.iter().zip(&r) {
             let s = sum.entry(e).or_insert((0.0, 0));

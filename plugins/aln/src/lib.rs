@@ -3,9 +3,11 @@
 //! ALN (Adaptive Loss Navigation), the training-time half of VADF:
 //!
 //! - [`TimestepSampler`](vadf_api::TimestepSampler) plugins `uniform`,
-//!   `importance` (the static q*(k) ∝ β_k² / (2 α_k (1 − ᾱ_k))) and `aln`
+//!   `importance` (the static q*(k) ∝ β_k² / (2 α_k (1 − ᾱ_k))), `aln`
 //!   (a learned π_φ(k): sinusoidal embedding → 3-layer MLP → softmax over K,
-//!   trained by REINFORCE on the batch-normalised per-sample loss).
+//!   trained by REINFORCE on the batch-normalised per-sample loss) and the
+//!   literature baselines `min-snr` (uniform k, Min-SNR-γ loss weights) and
+//!   `kim` (π over bands of k rewarded by the rate of loss decrease).
 //! - [`EpisodeSampler`](vadf_api::EpisodeSampler) plugins `uniform` (∝ windows per
 //!   episode, Diffusion Policy's uniform window sampling) and `aln-reweight`
 //!   (one weight per trajectory, EMA update with cosine-annealed α).
@@ -16,13 +18,22 @@
 #![warn(missing_docs)]
 
 pub mod episode;
+pub mod kim;
+pub mod min_snr;
+mod policy;
 pub mod schedule;
+mod stats;
 pub mod timestep;
 
-pub use episode::{AlnReweight, AlnReweightParams, UniformEpisodeParams, UniformEpisodes};
+pub use episode::{
+    AlnReweight, AlnReweightParams, EpisodeReward, UniformEpisodeParams, UniformEpisodes,
+};
+pub use kim::{KimParams, KimSampler};
+pub use min_snr::{MinSnrParams, MinSnrSampler};
+pub use policy::Reduction;
 pub use timestep::{
-    AlnParams, AlnSampler, ImportanceParams, ImportanceSampler, RewardSign, UniformParams,
-    UniformTimesteps,
+    AlnParams, AlnSampler, ImportanceParams, ImportanceSampler, RewardSign, TimestepReward,
+    UniformParams, UniformTimesteps,
 };
 
 /// Errors of this crate.
@@ -54,21 +65,19 @@ impl From<AlnError> for vadf_api::VadfError {
 /// Batch-normalised reward `(ℓ − μ)/(σ + 1e-8)`, σ the unbiased standard
 /// deviation (torch's `std()` default); a batch of one gets reward 0.
 pub fn normalised_reward(losses: &[f32]) -> Vec<f64> {
-    let n = losses.len();
+    zscore(&losses.iter().map(|&l| l as f64).collect::<Vec<_>>())
+}
+
+/// `(x − μ)/(σ + 1e-8)` over `xs`, σ unbiased; fewer than two values give 0.
+pub(crate) fn zscore(xs: &[f64]) -> Vec<f64> {
+    let n = xs.len();
     if n < 2 {
         return vec![0.0; n];
     }
-    let mean = losses.iter().map(|&l| l as f64).sum::<f64>() / n as f64;
-    let var = losses
-        .iter()
-        .map(|&l| (l as f64 - mean).powi(2))
-        .sum::<f64>()
-        / (n - 1) as f64;
+    let mean = xs.iter().sum::<f64>() / n as f64;
+    let var = xs.iter().map(|&x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
     let sd = var.sqrt();
-    losses
-        .iter()
-        .map(|&l| (l as f64 - mean) / (sd + 1e-8))
-        .collect()
+    xs.iter().map(|&x| (x - mean) / (sd + 1e-8)).collect()
 }
 
 pub(crate) fn check_losses(losses: &[f32], n: usize, what: &str) -> Result<(), AlnError> {
@@ -109,6 +118,7 @@ mod register {
     };
 
     use crate::episode::UniformEpisodeParams;
+    use crate::schedule::ScheduleParams;
     use crate::*;
 
     fn check_k(ctx: &BuildContext, k: usize) -> Result<()> {
@@ -125,8 +135,8 @@ mod register {
         Ok(Box::new(UniformTimesteps::new(p.num_train_timesteps)))
     }
 
-    fn importance_params(ctx: &BuildContext, t: &toml::Table) -> Result<ImportanceParams> {
-        let p: ImportanceParams = ctx.parse(t)?;
+    /// Checks a noise schedule description (`importance`, `min-snr`).
+    fn check_schedule(ctx: &BuildContext, p: &ScheduleParams) -> Result<()> {
         check_k(ctx, p.num_train_timesteps)?;
         if let Some(b) = &p.betas {
             if b.len() != p.num_train_timesteps {
@@ -146,6 +156,12 @@ mod register {
             ctx.check_range("beta_start", p.beta_start, 1e-12, 0.999)?;
             ctx.check_range("beta_end", p.beta_end, 1e-12, 0.999)?;
         }
+        Ok(())
+    }
+
+    fn importance_params(ctx: &BuildContext, t: &toml::Table) -> Result<ImportanceParams> {
+        let p: ImportanceParams = ctx.parse(t)?;
+        check_schedule(ctx, &p.schedule)?;
         Ok(p)
     }
     fn validate_importance(ctx: &BuildContext, t: &toml::Table) -> Result<()> {
@@ -154,9 +170,37 @@ mod register {
     fn build_importance(ctx: &BuildContext, t: &toml::Table) -> Result<Box<dyn TimestepSampler>> {
         let p = importance_params(ctx, t)?;
         Ok(Box::new(ImportanceSampler::from_betas(
-            &p.resolve_betas(),
+            &p.schedule.resolve_betas(),
             p.debias,
         )?))
+    }
+
+    fn min_snr_params(ctx: &BuildContext, t: &toml::Table) -> Result<MinSnrParams> {
+        let p: MinSnrParams = ctx.parse(t)?;
+        check_schedule(ctx, &p.schedule)?;
+        ctx.check_range("gamma", p.gamma, 1e-6, 1e6)?;
+        Ok(p)
+    }
+    fn validate_min_snr(ctx: &BuildContext, t: &toml::Table) -> Result<()> {
+        min_snr_params(ctx, t).map(|_| ())
+    }
+    fn build_min_snr(ctx: &BuildContext, t: &toml::Table) -> Result<Box<dyn TimestepSampler>> {
+        Ok(Box::new(MinSnrSampler::from_params(&min_snr_params(
+            ctx, t,
+        )?)?))
+    }
+
+    fn check_lr(ctx: &BuildContext, lr: f64) -> Result<()> {
+        if !(lr > 0.0 && lr <= 1.0) {
+            return Err(ctx.config_error("lr", format!("{lr} is out of range; valid: (0, 1]")));
+        }
+        Ok(())
+    }
+    fn check_momentum(ctx: &BuildContext, key: &str, m: f64) -> Result<()> {
+        match crate::stats::momentum_error(m) {
+            Some(e) => Err(ctx.config_error(key, e)),
+            None => Ok(()),
+        }
     }
 
     fn aln_params(ctx: &BuildContext, t: &toml::Table) -> Result<AlnParams> {
@@ -165,9 +209,8 @@ mod register {
         ctx.check_range("embed_dim", p.embed_dim, 4, 4096)?;
         ctx.check_range("hidden", p.hidden, 1, 65536)?;
         ctx.check_range("entropy_coef", p.entropy_coef, 0.0, 1e6)?;
-        if !(p.lr > 0.0 && p.lr <= 1.0) {
-            return Err(ctx.config_error("lr", format!("{} is out of range; valid: (0, 1]", p.lr)));
-        }
+        check_momentum(ctx, "reward_momentum", p.reward_momentum)?;
+        check_lr(ctx, p.lr)?;
         Ok(p)
     }
     fn validate_aln(ctx: &BuildContext, t: &toml::Table) -> Result<()> {
@@ -176,6 +219,22 @@ mod register {
     fn build_aln(ctx: &BuildContext, t: &toml::Table) -> Result<Box<dyn TimestepSampler>> {
         let p = aln_params(ctx, t)?;
         Ok(Box::new(AlnSampler::new(p, ctx.seed)?))
+    }
+
+    fn kim_params(ctx: &BuildContext, t: &toml::Table) -> Result<KimParams> {
+        let p: KimParams = ctx.parse(t)?;
+        check_k(ctx, p.num_train_timesteps)?;
+        ctx.check_range("bins", p.bins, 1, p.num_train_timesteps)?;
+        ctx.check_range("entropy_coef", p.entropy_coef, 0.0, 1e6)?;
+        check_momentum(ctx, "momentum", p.momentum)?;
+        check_lr(ctx, p.lr)?;
+        Ok(p)
+    }
+    fn validate_kim(ctx: &BuildContext, t: &toml::Table) -> Result<()> {
+        kim_params(ctx, t).map(|_| ())
+    }
+    fn build_kim(ctx: &BuildContext, t: &toml::Table) -> Result<Box<dyn TimestepSampler>> {
+        Ok(Box::new(KimSampler::new(kim_params(ctx, t)?)?))
     }
 
     fn validate_uniform_ep(ctx: &BuildContext, t: &toml::Table) -> Result<()> {
@@ -217,6 +276,18 @@ mod register {
         description: "ALN learned timestep sampler (MLP π(k), REINFORCE, entropy bonus)",
         validate: validate_aln,
         build: Constructor::TimestepSampler(build_aln),
+    } }
+    vadf_api::inventory::submit! { PluginEntry {
+        name: "min-snr",
+        description: "uniform k with Min-SNR-γ loss weights (Hang et al. 2023)",
+        validate: validate_min_snr,
+        build: Constructor::TimestepSampler(build_min_snr),
+    } }
+    vadf_api::inventory::submit! { PluginEntry {
+        name: "kim",
+        description: "π over bands of k by policy gradient on the loss-decrease rate (Kim et al. 2025)",
+        validate: validate_kim,
+        build: Constructor::TimestepSampler(build_kim),
     } }
     vadf_api::inventory::submit! { PluginEntry {
         name: "uniform",

@@ -1,5 +1,7 @@
-//! β schedules as diffusers computes them, for the static importance sampler.
+//! β schedules as diffusers computes them, and the static distributions and
+//! loss weights (`importance`, `min-snr`) derived from them.
 use serde::{Deserialize, Serialize};
+use vadf_api::PredictionType;
 
 /// Which β schedule (diffusers' `beta_schedule`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -13,6 +15,67 @@ pub enum BetaSchedule {
     #[default]
     #[serde(rename = "squaredcos_cap_v2")]
     SquaredcosCapV2,
+}
+
+/// The noise schedule a static sampler derives its q(k) or weights from; it
+/// must be the noise scheduler's: give the same `num_train_timesteps`,
+/// `beta_schedule`, `beta_start`, `beta_end` as `[noise]` (defaults are
+/// Diffusion Policy's), or explicit `betas`. Flattened into the samplers'
+/// parameters, so these are top-level keys of their tables.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+pub struct ScheduleParams {
+    /// Training timesteps K.
+    #[serde(default = "default_k")]
+    pub num_train_timesteps: usize,
+    /// β schedule: `linear`, `scaled_linear` or `squaredcos_cap_v2` (default).
+    #[serde(default)]
+    pub beta_schedule: BetaSchedule,
+    /// First β of linear schedules.
+    #[serde(default = "default_beta_start")]
+    pub beta_start: f64,
+    /// Last β of linear schedules.
+    #[serde(default = "default_beta_end")]
+    pub beta_end: f64,
+    /// Explicit β per timestep; overrides the schedule keys (length must be K).
+    #[serde(default)]
+    pub betas: Option<Vec<f64>>,
+}
+
+/// Diffusion Policy's K.
+pub(crate) fn default_k() -> usize {
+    100
+}
+fn default_beta_start() -> f64 {
+    1e-4
+}
+fn default_beta_end() -> f64 {
+    0.02
+}
+
+impl Default for ScheduleParams {
+    fn default() -> Self {
+        ScheduleParams {
+            num_train_timesteps: default_k(),
+            beta_schedule: BetaSchedule::default(),
+            beta_start: default_beta_start(),
+            beta_end: default_beta_end(),
+            betas: None,
+        }
+    }
+}
+
+impl ScheduleParams {
+    /// The β sequence these parameters describe.
+    pub fn resolve_betas(&self) -> Vec<f64> {
+        self.betas.clone().unwrap_or_else(|| {
+            betas(
+                self.beta_schedule,
+                self.num_train_timesteps,
+                self.beta_start,
+                self.beta_end,
+            )
+        })
+    }
 }
 
 /// β per timestep for `k` training steps.
@@ -48,19 +111,43 @@ pub fn betas(schedule: BetaSchedule, k: usize, beta_start: f64, beta_end: f64) -
     }
 }
 
-/// The static importance distribution q*(k) ∝ β_k² / (2 α_k (1 − ᾱ_k)), normalised.
-pub fn importance_distribution(betas: &[f64]) -> Vec<f64> {
+/// ᾱ_k = Π_{j ≤ k} (1 − β_j).
+pub fn alphas_cumprod(betas: &[f64]) -> Vec<f64> {
     let mut acp = 1.0;
-    let raw: Vec<f64> = betas
+    betas
         .iter()
         .map(|&b| {
-            let a = 1.0 - b;
-            acp *= a;
-            b * b / (2.0 * a * (1.0 - acp))
+            acp *= 1.0 - b;
+            acp
         })
+        .collect()
+}
+
+/// The static importance distribution q*(k) ∝ β_k² / (2 α_k (1 − ᾱ_k)), normalised.
+pub fn importance_distribution(betas: &[f64]) -> Vec<f64> {
+    let raw: Vec<f64> = betas
+        .iter()
+        .zip(alphas_cumprod(betas))
+        .map(|(&b, acp)| b * b / (2.0 * (1.0 - b) * (1.0 - acp)))
         .collect();
     let s: f64 = raw.iter().sum();
     raw.into_iter().map(|x| x / s).collect()
+}
+
+/// Min-SNR-γ loss weights (Hang et al., 2023) from ᾱ: with SNR_k = ᾱ_k/(1 − ᾱ_k),
+/// w_k = min(SNR_k, γ)/SNR_k for ε-prediction and min(SNR_k, γ) for
+/// sample (x₀) prediction, so that both weight the x₀ error by min(SNR_k, γ).
+pub fn min_snr_weights(alphas_cumprod: &[f64], gamma: f64, prediction: PredictionType) -> Vec<f64> {
+    alphas_cumprod
+        .iter()
+        .map(|&acp| {
+            let snr = acp / (1.0 - acp);
+            match prediction {
+                PredictionType::Epsilon => snr.min(gamma) / snr,
+                PredictionType::Sample => snr.min(gamma),
+            }
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -1,14 +1,16 @@
-//! Timestep samplers: `uniform`, `importance` (static q*) and `aln` (learned π_φ).
+//! Timestep samplers: `uniform`, `importance` (static q*) and `aln` (learned
+//! π_φ); `min-snr` and `kim` have modules of their own.
 use rand::Rng as _;
 use serde::{Deserialize, Serialize};
-use tch::{nn, nn::Module, Device, Kind, Tensor};
+use tch::{nn, Device, Tensor};
 use vadf_api::{rng::Rng, ComponentState, Result, TimestepSampler, TrainProgress};
-use vadf_nn::optim::{Adam, AdamConfig};
 
-use crate::schedule::{betas, importance_distribution, BetaSchedule};
+use crate::policy::{coefficients, Reduction, SoftmaxPolicy};
+use crate::schedule::{default_k, importance_distribution, ScheduleParams};
+use crate::stats::{momentum_error, RunningStats};
 use crate::{check_losses, cumulative, draw_weighted, normalised_reward, AlnError};
 
-fn check_timesteps(ts: &[i64], k: usize) -> Result<(), AlnError> {
+pub(crate) fn check_timesteps(ts: &[i64], k: usize) -> Result<(), AlnError> {
     if let Some(t) = ts.iter().find(|&&t| t < 0 || t as usize >= k) {
         return Err(AlnError::BadInput(format!(
             "timestep {t} is outside 0..{k}; the sampler and the noise scheduler disagree on K"
@@ -38,10 +40,6 @@ pub struct UniformParams {
     /// Training timesteps K (the noise scheduler's `num_train_timesteps`).
     #[serde(default = "default_k")]
     pub num_train_timesteps: usize,
-}
-
-fn default_k() -> usize {
-    100
 }
 
 /// k ~ U{0, …, K−1}: Diffusion Policy's training.
@@ -83,7 +81,11 @@ impl TimestepSampler for UniformTimesteps {
     }
 }
 
-fn check_state_k(json: &serde_json::Value, kind: &str, k: usize) -> Result<(), AlnError> {
+pub(crate) fn check_state_k(
+    json: &serde_json::Value,
+    kind: &str,
+    k: usize,
+) -> Result<(), AlnError> {
     let found_kind = json.get("kind").and_then(|v| v.as_str()).unwrap_or("?");
     if found_kind != kind {
         return Err(AlnError::State(format!(
@@ -101,51 +103,16 @@ fn check_state_k(json: &serde_json::Value, kind: &str, k: usize) -> Result<(), A
 
 // ---------------------------------------------------------------- importance
 
-/// Parameters of `importance`. The β schedule must be the noise scheduler's:
-/// give the same `num_train_timesteps`, `beta_schedule`, `beta_start`,
-/// `beta_end` (defaults are Diffusion Policy's), or explicit `betas`.
-#[derive(Debug, Clone, Deserialize, Serialize)]
+/// Parameters of `importance`: the noise schedule (top-level keys) and `debias`.
+#[derive(Debug, Clone, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ImportanceParams {
-    /// Training timesteps K.
-    #[serde(default = "default_k")]
-    pub num_train_timesteps: usize,
-    /// β schedule: `linear`, `scaled_linear` or `squaredcos_cap_v2` (default).
-    #[serde(default)]
-    pub beta_schedule: BetaSchedule,
-    /// First β of linear schedules.
-    #[serde(default = "default_beta_start")]
-    pub beta_start: f64,
-    /// Last β of linear schedules.
-    #[serde(default = "default_beta_end")]
-    pub beta_end: f64,
-    /// Explicit β per timestep; overrides the schedule keys (length must be K).
-    #[serde(default)]
-    pub betas: Option<Vec<f64>>,
+    /// The noise scheduler's β schedule.
+    #[serde(flatten)]
+    pub schedule: ScheduleParams,
     /// Weight each sample's loss by 1/(K·q(k)) so the expected loss is the uniform one.
     #[serde(default)]
     pub debias: bool,
-}
-
-fn default_beta_start() -> f64 {
-    1e-4
-}
-fn default_beta_end() -> f64 {
-    0.02
-}
-
-impl ImportanceParams {
-    /// The β sequence these parameters describe.
-    pub fn resolve_betas(&self) -> Vec<f64> {
-        self.betas.clone().unwrap_or_else(|| {
-            betas(
-                self.beta_schedule,
-                self.num_train_timesteps,
-                self.beta_start,
-                self.beta_end,
-            )
-        })
-    }
 }
 
 /// k ~ q*(k) ∝ β_k² / (2 α_k (1 − ᾱ_k)), fixed for the whole run.
@@ -231,12 +198,35 @@ impl TimestepSampler for ImportanceSampler {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
 pub enum RewardSign {
-    /// r = +(ℓ − μ)/σ: mass moves to high-loss timesteps (the paper's prose; default).
+    /// s = +1: mass moves to high-reward (high-loss) timesteps (the paper's prose; default).
     #[default]
     HighLoss,
-    /// r = −(ℓ − μ)/σ: mass moves to low-loss timesteps (the paper's algorithm box).
+    /// s = −1: mass moves to low-loss timesteps (the paper's algorithm box).
     LowLoss,
 }
+
+/// What the reward of a sample compares its loss with. Either way the
+/// objective's fixed point is π ∝ exp(r̄(k)/λ) (λ/B with `reduction = "sum"`),
+/// r̄(k) the expected reward at k.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum TimestepReward {
+    /// r = s·(ℓ − μ)/(σ + 1e-8) over the batch (default): r̄(k) is how much
+    /// k's loss exceeds the other timesteps', so π tilts toward the high-loss
+    /// timesteps (s = +1).
+    #[default]
+    Zscore,
+    /// r = s·(ℓ − m_k)/(σ_k + 1e-8), m_k and σ_k the running mean and sd of
+    /// the losses seen at k before this batch (momentum `reward_momentum` per
+    /// loss; r = 0 until k has been seen 8 times): "hard for that k". While
+    /// k's loss is stationary r̄(k) ≈ 0, so the fixed point is uniform; π
+    /// tilts only toward timesteps whose loss rises above its running mean
+    /// (s = +1) or falls below it (s = −1).
+    PerTimestep,
+}
+
+/// Observations of a timestep before `per_timestep` rewards it (σ_k from fewer is unreliable).
+const PER_TIMESTEP_MIN_COUNT: f64 = 8.0;
 
 /// Parameters of `aln`.
 #[derive(Debug, Clone, Deserialize, Serialize)]
@@ -251,9 +241,18 @@ pub struct AlnParams {
     /// Hidden width of the 3-layer MLP (paper: 256).
     #[serde(default = "default_hidden")]
     pub hidden: usize,
-    /// Entropy bonus λ (paper: 10).
+    /// Entropy bonus λ (paper: 10); the fixed point is π ∝ exp(r̄(k)/λ).
     #[serde(default = "default_lambda")]
     pub entropy_coef: f64,
+    /// Batch reduction of the REINFORCE term: `mean` (default, the paper) or `sum` (λ acts as λ/B).
+    #[serde(default)]
+    pub reduction: Reduction,
+    /// The reward: `zscore` over the batch (default) or `per_timestep`.
+    #[serde(default)]
+    pub reward: TimestepReward,
+    /// Momentum of the per-timestep running mean and variance (`per_timestep`), per loss seen at k.
+    #[serde(default = "default_reward_momentum")]
+    pub reward_momentum: f64,
     /// Uniform warm-up W in optimiser steps (paper: 500).
     #[serde(default = "default_warmup")]
     pub warmup_steps: usize,
@@ -283,6 +282,9 @@ fn default_hidden() -> usize {
 fn default_lambda() -> f64 {
     10.0
 }
+pub(crate) fn default_reward_momentum() -> f64 {
+    0.99
+}
 fn default_warmup() -> usize {
     500
 }
@@ -300,6 +302,9 @@ impl Default for AlnParams {
             embed_dim: default_embed(),
             hidden: default_hidden(),
             entropy_coef: default_lambda(),
+            reduction: Reduction::default(),
+            reward: TimestepReward::default(),
+            reward_momentum: default_reward_momentum(),
             warmup_steps: default_warmup(),
             reward_sign: RewardSign::default(),
             debias: false,
@@ -330,20 +335,14 @@ pub fn sinusoidal_embedding(k: usize, dim: usize) -> Tensor {
 
 /// The learned sampler π_φ(k): sinusoidal embedding of k → Linear → SiLU →
 /// Linear → SiLU → Linear(·, 1), one logit per k, softmax over K; trained by
-/// REINFORCE with loss `mean_b(−r_b·log π(k_b)) − λ·H(π)`. Lives on the CPU in
-/// its own VarStore with its own Adam; the backbone is never touched.
+/// REINFORCE with loss `mean_b(−r_b·log π(k_b)) − λ·H(π)` (`Σ_b` with
+/// `reduction = "sum"`). Lives on the CPU in its own VarStore with its own
+/// Adam; the backbone is never touched.
 pub struct AlnSampler {
     params: AlnParams,
-    vs: nn::VarStore,
-    net: nn::Sequential,
-    emb: Tensor,
-    opt: Adam,
-    probs: Vec<f64>,
-    cum: Vec<f64>,
-    /// log π with its autograd graph, from the forward that computed `probs`
-    /// (the current weights): the next update back-propagates through it
-    /// instead of running the same forward again.
-    lp_graph: Option<Tensor>,
+    policy: SoftmaxPolicy<nn::Sequential>,
+    /// Per-timestep loss statistics, for `reward = "per_timestep"` only.
+    stats: Option<RunningStats>,
     /// Updates received (≈ optimiser steps of the backbone).
     step: usize,
     /// Whether the last `sample` call drew from π (false in warm-up).
@@ -369,6 +368,9 @@ impl AlnSampler {
                 params.num_train_timesteps, params.embed_dim, params.hidden
             ))
             .into());
+        }
+        if let Some(e) = momentum_error(params.reward_momentum) {
+            return Err(AlnError::BadInput(format!("aln: reward_momentum {e}")).into());
         }
         let vs = nn::VarStore::new(Device::Cpu);
         let root = vs.root();
@@ -397,28 +399,17 @@ impl AlnSampler {
                 t.copy_(&Tensor::from_slice(&vals).view(t.size().as_slice()));
             }
         });
-        let opt = Adam::new(
-            &vs,
-            AdamConfig {
-                lr: params.lr,
-                ..Default::default()
-            },
-        );
         let emb = sinusoidal_embedding(params.num_train_timesteps, params.embed_dim);
-        let mut s = AlnSampler {
+        let policy = SoftmaxPolicy::new(vs, net, emb, params.lr);
+        let stats = (params.reward == TimestepReward::PerTimestep)
+            .then(|| RunningStats::new(params.num_train_timesteps, params.reward_momentum));
+        Ok(AlnSampler {
             params,
-            vs,
-            net,
-            emb,
-            opt,
-            probs: vec![],
-            cum: vec![],
-            lp_graph: None,
+            policy,
+            stats,
             step: 0,
             last_from_pi: false,
-        };
-        s.refresh();
-        Ok(s)
+        })
     }
 
     /// The parameters in use.
@@ -428,31 +419,35 @@ impl AlnSampler {
 
     /// The current π as `f64`.
     pub fn probs(&self) -> &[f64] {
-        &self.probs
-    }
-
-    fn log_probs(&self) -> Tensor {
-        self.net
-            .forward(&self.emb)
-            .view([-1])
-            .log_softmax(0, Kind::Float)
-    }
-
-    /// Recomputes π from the current weights; the forward keeps its graph
-    /// for the next [`TimestepSampler::update`], so a training step costs one
-    /// forward, one backward and one Adam step of π_φ (not two forwards).
-    fn refresh(&mut self) {
-        let lp = self.log_probs();
-        let p = tch::no_grad(|| lp.detach().exp().to_kind(Kind::Double));
-        let p: Vec<f64> = Vec::<f64>::try_from(&p).unwrap_or_default();
-        self.cum = cumulative(&p);
-        self.probs = p;
-        self.lp_graph = Some(lp);
+        self.policy.probs()
     }
 
     fn in_warmup(&self) -> bool {
         self.step < self.params.warmup_steps
     }
+
+    /// The unsigned reward of each sample; `per_timestep` then records the losses.
+    fn rewards(&mut self, ts: &[i64], losses: &[f32]) -> Vec<f64> {
+        match &mut self.stats {
+            None => normalised_reward(losses),
+            Some(stats) => {
+                let samples: Vec<(usize, f64)> = ts
+                    .iter()
+                    .zip(losses)
+                    .map(|(&t, &l)| (t as usize, l as f64))
+                    .collect();
+                stats.standardise_then_observe(&samples, PER_TIMESTEP_MIN_COUNT)
+            }
+        }
+    }
+}
+
+/// The serde name of a unit enum variant (`"per_timestep"`), for states and messages.
+fn variant_name<T: Serialize>(v: &T) -> String {
+    serde_json::to_value(v)
+        .ok()
+        .and_then(|j| j.as_str().map(str::to_owned))
+        .unwrap_or_default()
 }
 
 impl TimestepSampler for AlnSampler {
@@ -462,7 +457,7 @@ impl TimestepSampler for AlnSampler {
         Ok((0..batch_size)
             .map(|_| {
                 if self.last_from_pi {
-                    draw_weighted(&self.cum, rng.random::<f64>()) as i64
+                    self.policy.draw(rng.random::<f64>())
                 } else {
                     rng.random_range(0..k) as i64
                 }
@@ -475,7 +470,7 @@ impl TimestepSampler for AlnSampler {
         ts.iter()
             .map(|&t| {
                 if self.params.debias && self.last_from_pi {
-                    (1.0 / (k * self.probs[t as usize].max(1e-12))) as f32
+                    (1.0 / (k * self.probs()[t as usize].max(1e-12))) as f32
                 } else {
                     1.0
                 }
@@ -488,6 +483,8 @@ impl TimestepSampler for AlnSampler {
         check_losses(losses, ts.len(), "aln timestep sampler")?;
         let learn = !self.in_warmup() || self.params.learn_during_warmup;
         self.step = progress.step + 1;
+        // (per_timestep's statistics also learn while π does not)
+        let rewards = self.rewards(ts, losses);
         if !learn || ts.is_empty() {
             return Ok(());
         }
@@ -495,92 +492,65 @@ impl TimestepSampler for AlnSampler {
             RewardSign::HighLoss => 1.0,
             RewardSign::LowLoss => -1.0,
         };
-        // mean_b(−r_b log π(k_b)) = −Σ_k c_k log π(k), c_k = Σ_{b: k_b = k} r_b / B:
-        // (a dense dot product; the same value as gathering log π at the drawn k)
-        let b = ts.len() as f64;
-        let mut c = vec![0f32; self.params.num_train_timesteps];
-        for (&t, r) in ts.iter().zip(normalised_reward(losses)) {
-            c[t as usize] += (sign * r / b) as f32;
-        }
-        let c = Tensor::from_slice(&c);
-        self.opt.zero_grad();
-        // the graph of the forward that gave the π these timesteps were drawn
-        // from (the weights have not changed since)
-        let lp = match self.lp_graph.take() {
-            // (a refresh under a caller's no_grad has no graph to reuse)
-            Some(lp) if lp.requires_grad() => lp,
-            _ => self.log_probs(),
-        };
-        let h = -(lp.exp() * &lp).sum(Kind::Float);
-        let loss = -(c * &lp).sum(Kind::Float) - h * self.params.entropy_coef;
-        loss.f_backward().map_err(AlnError::from)?;
-        self.opt.step();
-        self.refresh();
+        let signed: Vec<f64> = rewards.iter().map(|r| sign * r).collect();
+        let c = coefficients(
+            ts,
+            &signed,
+            self.params.num_train_timesteps,
+            self.params.reduction,
+        );
+        self.policy.step(&c, self.params.entropy_coef)?;
         Ok(())
     }
 
     fn distribution(&self) -> Vec<f32> {
-        self.probs.iter().map(|&x| x as f32).collect()
+        self.probs().iter().map(|&x| x as f32).collect()
     }
 
     fn save_state(&self) -> Result<ComponentState> {
-        let mut tensors: Vec<(String, Tensor)> = self
-            .vs
-            .variables()
-            .into_iter()
-            .map(|(n, t)| (format!("net.{n}"), t.detach().copy()))
-            .collect();
-        tensors.sort_by(|a, b| a.0.cmp(&b.0));
-        tensors.extend(
-            self.opt
-                .state_tensors("adam.")
-                .into_iter()
-                .map(|(n, t)| (n, t.copy())),
-        );
-        Ok(ComponentState {
-            json: serde_json::json!({
-                "kind": "aln",
-                "num_train_timesteps": self.params.num_train_timesteps,
-                "embed_dim": self.params.embed_dim,
-                "hidden": self.params.hidden,
-                "step": self.step,
-                "adam_step": self.opt.step_count(),
-                "last_from_pi": self.last_from_pi,
-            }),
-            tensors,
-        })
+        let json = serde_json::json!({
+            "kind": "aln",
+            "num_train_timesteps": self.params.num_train_timesteps,
+            "embed_dim": self.params.embed_dim,
+            "hidden": self.params.hidden,
+            "reward": variant_name(&self.params.reward),
+            "step": self.step,
+            "last_from_pi": self.last_from_pi,
+        });
+        let stats = self
+            .stats
+            .as_ref()
+            .map(|s| s.state_tensors("stats"))
+            .unwrap_or_default();
+        Ok(self.policy.save(json, stats))
     }
 
     fn load_state(&mut self, state: &ComponentState) -> Result<()> {
         check_state_k(&state.json, "aln", self.params.num_train_timesteps)?;
-        for key in ["embed_dim", "hidden"] {
-            let want = if key == "hidden" {
-                self.params.hidden
-            } else {
-                self.params.embed_dim
+        let reward = variant_name(&self.params.reward);
+        for (key, want) in [
+            ("embed_dim", self.params.embed_dim.to_string()),
+            ("hidden", self.params.hidden.to_string()),
+            ("reward", reward),
+        ] {
+            // (a checkpoint from before `reward` existed used zscore)
+            let found = match state.json.get(key) {
+                Some(serde_json::Value::String(s)) => s.clone(),
+                Some(v) => v.to_string(),
+                None if key == "reward" => "zscore".into(),
+                None => "nothing".into(),
             };
-            let found = state.json.get(key).and_then(|v| v.as_u64());
-            if found != Some(want as u64) {
+            if found != want {
                 return Err(AlnError::State(format!(
-                    "aln `{key}`: this run has {want}, the checkpoint {found:?}"
+                    "aln `{key}`: this run has {want}, the checkpoint {found}"
                 ))
                 .into());
             }
         }
-        vadf_nn::load_strict(
-            &self.vs,
-            &vadf_nn::strip_prefix(&state.tensors, "net"),
-            |_| false,
-        )
-        .map_err(|e| AlnError::from(e.map_names(|n| format!("net.{n}"))))?;
-        let adam_step = state
-            .json
-            .get("adam_step")
-            .and_then(|v| v.as_u64())
-            .ok_or_else(|| AlnError::State("`adam_step` is missing".into()))?;
-        self.opt
-            .load_state(adam_step, &state.tensors, "adam.")
-            .map_err(AlnError::from)?;
+        if let Some(stats) = &mut self.stats {
+            stats.load("stats", &state.tensors)?;
+        }
+        self.policy.load(state)?;
         self.step = state
             .json
             .get("step")
@@ -592,7 +562,6 @@ impl TimestepSampler for AlnSampler {
             .get("last_from_pi")
             .and_then(|v| v.as_bool())
             .unwrap_or(false);
-        self.refresh();
         Ok(())
     }
 }
@@ -626,8 +595,8 @@ mod tests {
             let tb = b.sample(16, &mut rb).unwrap();
             assert_eq!(ta, tb);
             let losses: Vec<f32> = ta.iter().map(|&t| (t as f32 - 4.0).abs()).collect();
-            assert!(a.lp_graph.is_some());
-            b.lp_graph = None; // forces the second forward the sampler used to run
+            assert!(a.policy.lp_graph.is_some());
+            b.policy.lp_graph = None; // forces the second forward the sampler used to run
             a.update(&ta, &losses, pr).unwrap();
             b.update(&tb, &losses, pr).unwrap();
             assert_eq!(a.probs(), b.probs(), "step {step}");

@@ -45,6 +45,33 @@ fn aln_conforms() {
 }
 
 #[test]
+fn aln_options_conform() {
+    // per_timestep keeps running statistics that the round trip must restore
+    timestep_conforms(
+        20,
+        "kind = \"aln\"\nnum_train_timesteps = 20\nembed_dim = 8\nhidden = 16\nwarmup_steps = 2\nreduction = \"sum\"\nreward = \"per_timestep\"\nreward_momentum = 0.5",
+    );
+}
+
+#[test]
+fn min_snr_conforms() {
+    timestep_conforms(100, "kind = \"min-snr\"");
+    timestep_conforms(
+        16,
+        "kind = \"min-snr\"\nnum_train_timesteps = 16\nbeta_schedule = \"linear\"\ngamma = 1.0\nprediction_type = \"sample\"",
+    );
+}
+
+#[test]
+fn kim_conforms() {
+    timestep_conforms(100, "kind = \"kim\"");
+    timestep_conforms(
+        7,
+        "kind = \"kim\"\nnum_train_timesteps = 7\nbins = 3\nmomentum = 0.5",
+    );
+}
+
+#[test]
 fn uniform_episodes_conform() {
     episode_conforms("kind = \"uniform\"");
 }
@@ -53,4 +80,5 @@ fn uniform_episodes_conform() {
 fn aln_reweight_conforms() {
     episode_conforms("kind = \"aln-reweight\"");
     episode_conforms("kind = \"aln-reweight\"\nby_windows = false\nalpha_max = 0.5");
+    episode_conforms("kind = \"aln-reweight\"\nreward = \"log_zscore\"");
 }

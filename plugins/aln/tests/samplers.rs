@@ -36,12 +36,16 @@ fn band_mass(p: &[f32]) -> f32 {
     p[BAND].iter().sum()
 }
 
-fn train_aln(params: AlnParams, steps: usize) -> AlnSampler {
-    let mut s = AlnSampler::new(params, 3).unwrap();
+/// `steps` batches of 64 with the loss `loss(t, step, rng)`.
+fn train<S: TimestepSampler>(
+    mut s: S,
+    steps: usize,
+    loss: impl Fn(i64, usize, &mut vadf_api::rng::Rng) -> f32,
+) -> S {
     let mut rng = seeded(11);
     for step in 0..steps {
         let ts = s.sample(64, &mut rng).unwrap();
-        let losses: Vec<f32> = ts.iter().map(|&t| landscape(t, &mut rng)).collect();
+        let losses: Vec<f32> = ts.iter().map(|&t| loss(t, step, &mut rng)).collect();
         s.update(
             &ts,
             &losses,
@@ -53,6 +57,12 @@ fn train_aln(params: AlnParams, steps: usize) -> AlnSampler {
         .unwrap();
     }
     s
+}
+
+fn train_aln(params: AlnParams, steps: usize) -> AlnSampler {
+    train(AlnSampler::new(params, 3).unwrap(), steps, |t, _, rng| {
+        landscape(t, rng)
+    })
 }
 
 fn params(lambda: f64, sign: RewardSign) -> AlnParams {
@@ -85,6 +95,215 @@ fn aln_moves_mass_to_the_high_loss_band_and_away_with_the_sign_flipped() {
     assert!(m < 0.08, "λ=1 low-loss band mass {m}");
     let p = lo.distribution();
     assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+}
+
+/// The band mass at the fixed point π ∝ exp(r̄(k)/λ) of [`landscape`]: with
+/// band mass m the batch z-score of a band sample exceeds an outside one's
+/// by 4/σ, σ² = 16·m(1 − m) + 0.3², so π_band/π_out = exp(4/(σλ)) per timestep.
+fn fixed_point_band_mass(lambda: f64) -> f64 {
+    let (n_in, n_out) = (BAND.len() as f64, (K - BAND.len()) as f64);
+    let mut m = n_in / K as f64;
+    for _ in 0..100 {
+        let sd = (16.0 * m * (1.0 - m) + 0.09).sqrt();
+        let ratio = (4.0 / (sd * lambda)).exp();
+        m = n_in * ratio / (n_in * ratio + n_out);
+    }
+    m
+}
+
+#[test]
+fn aln_mean_reaches_its_fixed_point_and_sum_is_mean_with_lambda_over_b() {
+    one_thread();
+    // mean at the paper's λ = 10: a mild tilt, at the predicted fixed point
+    let mean = train_aln(params(10.0, RewardSign::HighLoss), 300);
+    let m = band_mass(&mean.distribution()) as f64;
+    let want = fixed_point_band_mass(10.0);
+    assert!((want - 0.239).abs() < 0.002, "{want}");
+    assert!(
+        (m - want).abs() < 0.015,
+        "λ=10 mean: band mass {m}, fixed point {want}"
+    );
+    // sum: B = 64 times the REINFORCE term, i.e. mean with λ/64: almost all mass on the band
+    let sum = train_aln(
+        AlnParams {
+            reduction: Reduction::Sum,
+            ..params(10.0, RewardSign::HighLoss)
+        },
+        300,
+    );
+    let m = band_mass(&sum.distribution());
+    assert!(m > 0.95, "λ=10 sum: band mass {m}");
+    let scaled = train_aln(params(10.0 / 64.0, RewardSign::HighLoss), 300);
+    // (not bit-equal: the f32 rounding of 64× larger gradients and Adam's ε
+    // differ, then the draws)
+    let tv = sum
+        .probs()
+        .iter()
+        .zip(scaled.probs())
+        .map(|(a, b)| (a - b).abs())
+        .sum::<f64>()
+        / 2.0;
+    assert!(tv < 0.03, "sum at λ and mean at λ/B: total variation {tv}");
+    let m_scaled = band_mass(&scaled.distribution());
+    assert!((m - m_scaled).abs() < 0.002, "band mass {m} vs {m_scaled}");
+}
+
+#[test]
+fn aln_per_timestep_reward_ignores_a_stationary_hard_band_and_follows_a_rising_one() {
+    one_thread();
+    let p = AlnParams {
+        reward: TimestepReward::PerTimestep,
+        ..params(1.0, RewardSign::HighLoss)
+    };
+    // the band is hard but its loss stationary: r̄(k) ≈ 0, π stays uniform
+    // (zscore at this λ puts > 0.5 on it, see the test above)
+    let flat = train_aln(p.clone(), 300);
+    let m = band_mass(&flat.distribution());
+    assert!((m - 0.2).abs() < 0.02, "stationary band mass {m}");
+    // a band whose loss rises stays above its running mean: mass moves there
+    let rising = train(
+        AlnSampler::new(p.clone(), 3).unwrap(),
+        300,
+        |t, step, rng| {
+            let base = if BAND.contains(&(t as usize)) {
+                1.0 + 0.01 * step as f32
+            } else {
+                1.0
+            };
+            (base + 0.3 * normal(rng)).max(0.0)
+        },
+    );
+    let m = band_mass(&rising.distribution());
+    assert!(m > 0.3, "rising band mass {m}");
+    // the running statistics are part of the state: equal updates after a
+    // restore give equal π (the restored sampler would reward 0 without them)
+    let st = rising.save_state().unwrap();
+    let mut b = AlnSampler::new(p.clone(), 7).unwrap();
+    b.load_state(&st).unwrap();
+    let mut a = rising;
+    let (mut ra, mut rb, mut rl) = (seeded(5), seeded(5), seeded(6));
+    for step in 300..310 {
+        let ta = a.sample(64, &mut ra).unwrap();
+        assert_eq!(ta, b.sample(64, &mut rb).unwrap());
+        let l: Vec<f32> = ta
+            .iter()
+            .map(|&t| landscape(t, &mut rl) * (1 + t as usize % 3) as f32)
+            .collect();
+        let pr = TrainProgress {
+            step,
+            total_steps: 400,
+        };
+        a.update(&ta, &l, pr).unwrap();
+        b.update(&ta, &l, pr).unwrap();
+    }
+    assert_eq!(a.distribution(), b.distribution());
+    // a zscore checkpoint does not resume a per_timestep run
+    let z = train_aln(params(1.0, RewardSign::HighLoss), 2)
+        .save_state()
+        .unwrap();
+    let e = b.load_state(&z).unwrap_err().to_string();
+    assert!(
+        e.contains("reward") && e.contains("per_timestep") && e.contains("zscore"),
+        "{e}"
+    );
+}
+
+#[test]
+fn kim_moves_mass_to_the_band_whose_loss_falls_not_to_the_high_loss_band() {
+    one_thread();
+    // band B (bins 2, 3) falls from 5 to 1 over 200 steps; band A (bins 6, 7)
+    // stays at 5; the rest stays at 1
+    let (a, b) = (60..80, 20..40);
+    let kim = train(
+        KimSampler::new(KimParams {
+            entropy_coef: 1e-3,
+            ..Default::default()
+        })
+        .unwrap(),
+        200,
+        |t, step, rng| {
+            let t = t as usize;
+            let base = if a.contains(&t) {
+                5.0
+            } else if b.contains(&t) {
+                5.0 - 0.02 * step as f32
+            } else {
+                1.0
+            };
+            (base + 0.3 * normal(rng)).max(0.0)
+        },
+    );
+    let p = kim.distribution();
+    let (ma, mb) = (p[a].iter().sum::<f32>(), p[b].iter().sum::<f32>());
+    assert!(
+        mb > 0.6 && ma < 0.1,
+        "falling band {mb}, high flat band {ma}"
+    );
+    let d = kim.decrease_rates();
+    for (j, r) in d.iter().enumerate() {
+        let want = if j == 2 || j == 3 { 0.02 } else { 0.0 };
+        assert!(
+            (r - want).abs() < 0.003,
+            "band {j}: decrease {r} per step, want {want}"
+        );
+    }
+    let st = kim.save_state().unwrap();
+    let mut other = KimSampler::new(KimParams {
+        bins: 5,
+        ..Default::default()
+    })
+    .unwrap();
+    let e = other.load_state(&st).unwrap_err().to_string();
+    assert!(
+        e.contains("bins") && e.contains('5') && e.contains("10"),
+        "{e}"
+    );
+}
+
+#[test]
+fn min_snr_weights_are_the_closed_form_and_clamp_at_gamma() {
+    use vadf_api::testing::fixtures;
+    use vadf_api::Registry;
+    let reg = Registry::with_builtins().unwrap();
+    let ctx = fixtures::context(&reg, fixtures::dims(2, 2, 16));
+    let build = |src: &str| {
+        let t: toml::Table = src.parse().unwrap();
+        reg.build_timestep_sampler(&ctx, &t).unwrap()
+    };
+    let linear = "kind = \"min-snr\"\nnum_train_timesteps = 50\nbeta_schedule = \"linear\"";
+    let eps = build(linear);
+    let x0 = build(&format!(
+        "{linear}\ngamma = 2.0\nprediction_type = \"sample\""
+    ));
+    // SNR_k = ᾱ_k/(1 − ᾱ_k), ᾱ_k = Π_{j ≤ k} (1 − β_j), β linear from 1e-4 to 0.02
+    let mut acp = 1.0;
+    let snr: Vec<f64> = (0..50)
+        .map(|k| {
+            acp *= 1.0 - (1e-4 + (0.02 - 1e-4) * k as f64 / 49.0);
+            acp / (1.0 - acp)
+        })
+        .collect();
+    let ts: Vec<i64> = (0..50).collect();
+    let (we, wx) = (eps.loss_weights(&ts), x0.loss_weights(&ts));
+    for k in 0..50 {
+        let (e, x) = (snr[k].min(5.0) / snr[k], snr[k].min(2.0));
+        assert!(
+            ((we[k] as f64) - e).abs() < 1e-6 * e,
+            "ε k={k}: {} vs {e}",
+            we[k]
+        );
+        assert!(
+            ((wx[k] as f64) - x).abs() < 1e-6 * x,
+            "x₀ k={k}: {} vs {x}",
+            wx[k]
+        );
+    }
+    // both sides of the clamp occur: SNR_0 ≈ 1e4, SNR_49 ≈ 1.5
+    assert!(snr[0] > 5e3 && snr[49] < 2.0);
+    assert!((we[0] as f64 - 5.0 / snr[0]).abs() < 1e-9 && we[49] == 1.0);
+    assert!(wx[0] == 2.0 && (wx[49] as f64 - snr[49]).abs() < 1e-6);
+    // timesteps stay uniform
+    assert!(eps.distribution().iter().all(|&p| (p - 0.02).abs() < 1e-7));
 }
 
 #[test]
@@ -279,7 +498,7 @@ fn reweight_raises_noisy_episodes_above_clean_ones() {
         (w.iter().sum::<f32>() / n as f32 - 1.0).abs() < 1e-4,
         "mean 1"
     );
-    assert!(w.iter().all(|&x| x >= 1e-4 as f32 * 0.99));
+    assert!(w.iter().all(|&x| x >= 1e-4_f32 * 0.99));
     // sampling follows the weights: noisy episodes now drawn more often than their window share
     let eps = s.sample(20_000, &mut rng).unwrap();
     let frac = eps.iter().filter(|&&e| e < 5).count() as f32 / eps.len() as f32;
@@ -287,6 +506,60 @@ fn reweight_raises_noisy_episodes_above_clean_ones() {
     assert!(
         frac > share * 1.3,
         "noisy fraction {frac} vs window share {share}"
+    );
+}
+
+/// Mean weight of episodes 0..5 minus that of the rest, and whether every
+/// one of 0..5 outweighs every other, after training with `reward` on a loss
+/// f(k)·g(episode) whose timestep factor f spans 100× and whose hard
+/// episodes (0..5, g = 2) are hard only at the low-loss timesteps k ≥ 50.
+fn reweight_on_timestep_scaled_loss(reward: EpisodeReward) -> (f32, bool) {
+    let n = 20;
+    let mut s = AlnReweight::new(AlnReweightParams {
+        reward,
+        ..Default::default()
+    });
+    s.init(&vec![10; n]).unwrap();
+    let mut rng = seeded(8);
+    for step in 0..300 {
+        let eps = s.sample(32, &mut rng).unwrap();
+        let l: Vec<f32> = eps
+            .iter()
+            .map(|&e| {
+                let k = rng.random_range(0..100) as f32;
+                let g = if e < 5 && k >= 50.0 { 2.0 } else { 1.0 };
+                10f32.powf(-2.0 * k / 100.0) * g * (0.1 * normal(&mut rng)).exp()
+            })
+            .collect();
+        s.update(
+            &eps,
+            &l,
+            TrainProgress {
+                step,
+                total_steps: 300,
+            },
+        )
+        .unwrap();
+    }
+    let w = s.weights();
+    let hard_min = w[..5].iter().cloned().fold(f32::INFINITY, f32::min);
+    let easy_max = w[5..].iter().cloned().fold(0.0, f32::max);
+    let gap = w[..5].iter().sum::<f32>() / 5.0 - w[5..].iter().sum::<f32>() / 15.0;
+    (gap, hard_min > easy_max)
+}
+
+#[test]
+fn reweight_log_zscore_sees_hardness_at_low_loss_timesteps() {
+    one_thread();
+    let (z_gap, _) = reweight_on_timestep_scaled_loss(EpisodeReward::Zscore);
+    let (log_gap, separated) = reweight_on_timestep_scaled_loss(EpisodeReward::LogZscore);
+    assert!(
+        separated,
+        "log_zscore: a hard episode weighs less than an easy one"
+    );
+    assert!(
+        log_gap > 1.5 * z_gap,
+        "log_zscore gap {log_gap}, zscore gap {z_gap}"
     );
 }
 
@@ -391,6 +664,9 @@ fn registry_builds_every_plugin_and_rejects_bad_keys() {
         "kind = \"uniform\"",
         "kind = \"importance\"\nbeta_schedule = \"linear\"",
         "kind = \"aln\"\nreward_sign = \"low-loss\"\ndebias = true",
+        "kind = \"aln\"\nreduction = \"sum\"\nreward = \"per_timestep\"\nreward_momentum = 0.9",
+        "kind = \"min-snr\"\ngamma = 1\nprediction_type = \"sample\"",
+        "kind = \"kim\"\nbins = 100",
     ] {
         let t: toml::Table = src.parse().unwrap();
         let s = reg.build_timestep_sampler(&ctx, &t).unwrap();
@@ -399,17 +675,45 @@ fn registry_builds_every_plugin_and_rejects_bad_keys() {
     for src in [
         "kind = \"uniform\"",
         "kind = \"aln-reweight\"\nalpha_max = 0.3",
+        "kind = \"aln-reweight\"\nreward = \"log_zscore\"",
     ] {
         let t: toml::Table = src.parse().unwrap();
         reg.build_episode_sampler(&ctx, &t).unwrap();
     }
-    let t: toml::Table = "kind = \"aln\"\nreward = \"x\"".parse().unwrap();
-    let e = reg
-        .build_timestep_sampler(&ctx, &t)
-        .err()
-        .unwrap()
-        .to_string();
-    assert!(e.contains("test.toml") && e.contains("reward"), "{e}");
+    let ts_error = |src: &str| {
+        let t: toml::Table = src.parse().unwrap();
+        reg.build_timestep_sampler(&ctx, &t)
+            .err()
+            .unwrap()
+            .to_string()
+    };
+    for (src, words) in [
+        (
+            "kind = \"aln\"\nreward = \"x\"",
+            &["test.toml", "reward", "per_timestep"][..],
+        ),
+        (
+            "kind = \"aln\"\nreduction = \"avg\"",
+            &["reduction", "mean", "sum"],
+        ),
+        (
+            "kind = \"aln\"\nreward_momentum = 1.0",
+            &["reward_momentum", "(0, 1)"],
+        ),
+        (
+            "kind = \"min-snr\"\ndebias = true",
+            &["unknown field", "debias"],
+        ),
+        ("kind = \"min-snr\"\ngamma = -1", &["gamma", "out of range"]),
+        (
+            "kind = \"importance\"\ngamma = 5",
+            &["unknown field", "gamma"],
+        ),
+        ("kind = \"kim\"\nbins = 101", &["bins", "1 ..= 100"]),
+    ] {
+        let e = ts_error(src);
+        assert!(words.iter().all(|w| e.contains(w)), "{src}: {e}");
+    }
     let t: toml::Table = "kind = \"importance\"\nnum_train_timesteps = 3\nbetas = [0.1]"
         .parse()
         .unwrap();
