@@ -253,7 +253,11 @@ guard_impls! {
         fallible fn init(&mut self, windows_per_episode: &[usize]) -> Result<()>;
         fallible fn sample(&mut self, batch_size: usize, rng: &mut Rng) -> Result<Vec<usize>>;
         fallible fn update(
-            &mut self, episodes: &[usize], losses: &[f32], progress: TrainProgress
+            &mut self,
+            episodes: &[usize],
+            timesteps: &[i64],
+            losses: &[f32],
+            progress: TrainProgress
         ) -> Result<()>;
         infallible fn weights(&self) -> Vec<f32>;
         state_out fn save_state(&self) -> Result<ComponentState>;

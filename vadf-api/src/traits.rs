@@ -85,9 +85,16 @@ pub trait EpisodeSampler: Send {
     fn init(&mut self, windows_per_episode: &[usize]) -> Result<()>;
     /// Draws one episode (index into the list given to `init`) per sample.
     fn sample(&mut self, batch_size: usize, rng: &mut Rng) -> Result<Vec<usize>>;
-    /// Feeds back the per-sample losses of the batch just drawn.
-    fn update(&mut self, episodes: &[usize], losses: &[f32], progress: TrainProgress)
-        -> Result<()>;
+    /// Feeds back the batch just drawn: per sample its episode, the timestep
+    /// its loss was computed at and the loss, in the same order (an error
+    /// unless all three have one entry per sample).
+    fn update(
+        &mut self,
+        episodes: &[usize],
+        timesteps: &[i64],
+        losses: &[f32],
+        progress: TrainProgress,
+    ) -> Result<()>;
     /// Current weight per episode.
     fn weights(&self) -> Vec<f32>;
     /// State for checkpoints.

@@ -42,7 +42,7 @@ fn main() {
         times.push(t0.elapsed().as_secs_f64() * 1e3);
         let t1 = Instant::now();
         let eps = ep.sample(batch, &mut rng).unwrap();
-        ep.update(&eps, &losses, pr).unwrap();
+        ep.update(&eps, &ts, &losses, pr).unwrap();
         times_ep.push(t1.elapsed().as_secs_f64() * 1e3);
     }
     let med = |v: &mut Vec<f64>| {

@@ -5,13 +5,27 @@ use vadf_api::{rng::Rng, ComponentState, EpisodeSampler, Result, TrainProgress};
 
 use crate::{check_losses, cumulative, draw_weighted, zscore, AlnError};
 
-fn check_episodes(eps: &[usize], n: usize) -> Result<(), AlnError> {
+/// Checks `update`'s input: episodes in `0..n`, one timestep and one finite loss each.
+fn check_feedback(
+    eps: &[usize],
+    ts: &[i64],
+    losses: &[f32],
+    n: usize,
+    what: &str,
+) -> Result<(), AlnError> {
     if let Some(e) = eps.iter().find(|&&e| e >= n) {
         return Err(AlnError::BadInput(format!(
             "episode {e} is outside 0..{n} (the sampler was initialised with {n} episodes)"
         )));
     }
-    Ok(())
+    if ts.len() != eps.len() {
+        return Err(AlnError::BadInput(format!(
+            "{what}: {} samples but {} timesteps; pass the timestep of each sample drawn",
+            eps.len(),
+            ts.len()
+        )));
+    }
+    check_losses(losses, eps.len(), what)
 }
 
 fn check_windows(windows: &[usize]) -> Result<(), AlnError> {
@@ -56,9 +70,20 @@ impl EpisodeSampler for UniformEpisodes {
             .map(|_| draw_weighted(&self.cum, rng.random::<f64>()))
             .collect())
     }
-    fn update(&mut self, eps: &[usize], losses: &[f32], _: TrainProgress) -> Result<()> {
-        check_episodes(eps, self.windows.len())?;
-        check_losses(losses, eps.len(), "uniform episode sampler")?;
+    fn update(
+        &mut self,
+        eps: &[usize],
+        ts: &[i64],
+        losses: &[f32],
+        _: TrainProgress,
+    ) -> Result<()> {
+        check_feedback(
+            eps,
+            ts,
+            losses,
+            self.windows.len(),
+            "uniform episode sampler",
+        )?;
         Ok(())
     }
     fn weights(&self) -> Vec<f32> {
@@ -98,7 +123,7 @@ fn check_state_n(json: &serde_json::Value, kind: &str, n: usize) -> Result<(), A
 }
 
 /// What the reward of an episode's sample is computed from. Neither compares
-/// a loss with its timestep's: `EpisodeSampler::update` gets no timesteps.
+/// a loss with its timestep's.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum EpisodeReward {
@@ -249,9 +274,14 @@ impl EpisodeSampler for AlnReweight {
             .collect())
     }
 
-    fn update(&mut self, eps: &[usize], losses: &[f32], progress: TrainProgress) -> Result<()> {
-        check_episodes(eps, self.w.len())?;
-        check_losses(losses, eps.len(), "aln-reweight")?;
+    fn update(
+        &mut self,
+        eps: &[usize],
+        ts: &[i64],
+        losses: &[f32],
+        progress: TrainProgress,
+    ) -> Result<()> {
+        check_feedback(eps, ts, losses, self.w.len(), "aln-reweight")?;
         let r = zscore(
             &losses
                 .iter()

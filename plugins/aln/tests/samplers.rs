@@ -477,6 +477,7 @@ fn reweight_raises_noisy_episodes_above_clean_ones() {
         let l: Vec<f32> = eps.iter().map(|&e| episode_loss(e, &mut rng)).collect();
         s.update(
             &eps,
+            &vec![0; eps.len()],
             &l,
             TrainProgress {
                 step,
@@ -523,16 +524,18 @@ fn reweight_on_timestep_scaled_loss(reward: EpisodeReward) -> (f32, bool) {
     let mut rng = seeded(8);
     for step in 0..300 {
         let eps = s.sample(32, &mut rng).unwrap();
+        let ts: Vec<i64> = eps.iter().map(|_| rng.random_range(0..100)).collect();
         let l: Vec<f32> = eps
             .iter()
-            .map(|&e| {
-                let k = rng.random_range(0..100) as f32;
-                let g = if e < 5 && k >= 50.0 { 2.0 } else { 1.0 };
-                10f32.powf(-2.0 * k / 100.0) * g * (0.1 * normal(&mut rng)).exp()
+            .zip(&ts)
+            .map(|(&e, &k)| {
+                let g = if e < 5 && k >= 50 { 2.0 } else { 1.0 };
+                10f32.powf(-2.0 * k as f32 / 100.0) * g * (0.1 * normal(&mut rng)).exp()
             })
             .collect();
         s.update(
             &eps,
+            &ts,
             &l,
             TrainProgress {
                 step,
@@ -594,6 +597,7 @@ fn reweight_alpha_anneals_and_state_round_trips() {
             .collect();
         s.update(
             &eps,
+            &vec![0; eps.len()],
             &l,
             TrainProgress {
                 step,
@@ -619,6 +623,7 @@ fn reweight_alpha_anneals_and_state_round_trips() {
     let e = s
         .update(
             &[7],
+            &[0],
             &[1.0],
             TrainProgress {
                 step: 0,

@@ -12,6 +12,7 @@ enum Flaw {
     AcceptsForeignState,
     PanicsBeforeInit,
     ShortWeights,
+    IgnoresTimesteps,
 }
 
 struct Weighted {
@@ -72,11 +73,23 @@ impl EpisodeSampler for Weighted {
             .collect())
     }
 
-    fn update(&mut self, eps: &[usize], losses: &[f32], _: TrainProgress) -> Result<()> {
+    fn update(
+        &mut self,
+        eps: &[usize],
+        ts: &[i64],
+        losses: &[f32],
+        _: TrainProgress,
+    ) -> Result<()> {
         if eps.len() != losses.len() || losses.iter().any(|l| !l.is_finite()) {
             return Err(VadfError::invalid(
                 "losses",
                 "one finite loss per episode drawn",
+            ));
+        }
+        if eps.len() != ts.len() && !self.has(Flaw::IgnoresTimesteps) {
+            return Err(VadfError::invalid(
+                "timesteps",
+                "one timestep per episode drawn",
             ));
         }
         if eps.iter().any(|&e| e >= self.w.len()) {
@@ -138,4 +151,6 @@ suite_cases! {
     Flaw::PanicsBeforeInit => "sample before init panicked",
     // weights of the wrong length fail
     Flaw::ShortWeights => "3 entries for 4 episodes",
+    // accepting fewer timesteps than episodes fails
+    Flaw::IgnoresTimesteps => "2 timesteps for 3 episodes was accepted",
 }

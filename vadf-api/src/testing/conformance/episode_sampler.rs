@@ -3,8 +3,10 @@
 //! episode; draws are episode indices and never an episode without windows;
 //! two builds draw alike from equal generators; `save_state` → `load_state`
 //! into a fresh build restores draws and weights, and a state saved for
-//! another number of episodes is refused; bad feedback (wrong lengths, NaN
-//! losses, unknown episodes) is an error.
+//! another number of episodes is refused; bad feedback (as many timesteps or
+//! losses as episodes but one, NaN losses, unknown episodes) is an error.
+//! The timesteps fed back lie in `0..10`, so a sampler that range-checks
+//! them against its K must be built with K ≥ 10.
 use super::{close, or_panic, ConformanceFailure, Report};
 use crate::rng::{seeded, Rng};
 use crate::{EpisodeSampler, Result, TrainProgress};
@@ -73,17 +75,25 @@ fn progress(step: usize) -> TrainProgress {
     }
 }
 
+/// Timesteps for a batch: sample i at `i % 10`.
+fn timesteps(n: usize) -> Vec<i64> {
+    (0..n as i64).map(|i| i % 10).collect()
+}
+
 /// Synthetic losses that depend on the episode, so re-weighting samplers learn.
 fn losses(eps: &[usize]) -> Vec<f32> {
     eps.iter().map(|&e| 0.1 + 0.05 * e as f32).collect()
 }
 
+/// `update` with [`timesteps`] and [`losses`] of `eps`.
+fn feed(s: &mut dyn EpisodeSampler, eps: &[usize], step: usize) -> Result<()> {
+    s.update(eps, &timesteps(eps.len()), &losses(eps), progress(step))
+}
+
 fn train_step(r: &mut Report, s: &mut dyn EpisodeSampler, rng: &mut Rng, step: usize) {
     if let Some(eps) = r.call(&format!("sample (step {step})"), || s.sample(BATCH, rng)) {
         draws(r, &eps);
-        r.call(&format!("update (step {step})"), || {
-            s.update(&eps, &losses(&eps), progress(step))
-        });
+        r.call(&format!("update (step {step})"), || feed(s, &eps, step));
     }
 }
 
@@ -113,15 +123,19 @@ fn draws(r: &mut Report, eps: &[usize]) {
 
 fn bad_feedback(r: &mut Report, s: &mut dyn EpisodeSampler) {
     let p = progress(STEPS);
+    let ts = timesteps(3);
     r.rejects("update with 2 losses for 3 episodes", || {
-        s.update(&[0, 1, 3], &[0.1, 0.2], p)
+        s.update(&[0, 1, 3], &ts, &[0.1, 0.2], p)
+    });
+    r.rejects("update with 2 timesteps for 3 episodes", || {
+        s.update(&[0, 1, 3], &ts[..2], &[0.1, 0.2, 0.3], p)
     });
     r.rejects("update with a NaN loss", || {
-        s.update(&[0, 1, 3], &[0.1, f32::NAN, 0.2], p)
+        s.update(&[0, 1, 3], &ts, &[0.1, f32::NAN, 0.2], p)
     });
     r.rejects(
         &format!("update with episode {} (unknown)", WINDOWS.len()),
-        || s.update(&[0, 1, WINDOWS.len()], &[0.1, 0.2, 0.3], p),
+        || s.update(&[0, 1, WINDOWS.len()], &ts, &[0.1, 0.2, 0.3], p),
     );
 }
 
@@ -167,12 +181,8 @@ fn round_trip(
         }) {
             return;
         }
-        r.call("update (saved sampler)", || {
-            a.update(&ea, &losses(&ea), progress(step))
-        });
-        r.call("update (restored sampler)", || {
-            c.update(&ec, &losses(&ec), progress(step))
-        });
+        r.call("update (saved sampler)", || feed(a, &ea, step));
+        r.call("update (restored sampler)", || feed(c.as_mut(), &ec, step));
     }
     r.expect(close(&a.weights(), &c.weights(), 1e-6), || {
         "after load_state and equal updates the weights differ".into()
