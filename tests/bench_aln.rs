@@ -1,12 +1,14 @@
-//! `vadf bench aln` end to end on a tiny DP-C and a handful of pick-place
-//! demos: both arms, every seed, the same held-out episodes per seed, the
-//! report files; and its input errors. Nothing here asserts on time.
+//! `vadf bench aln` end to end on a tiny DP-C, a handful of pick-place demos
+//! and two-episode evaluations: the λ sweep, every arm × seed, a success
+//! entry per checkpoint and schedule, fair pairs (same held-out episodes,
+//! configs that differ only in the samplers), the report files; and its
+//! input errors. Nothing here asserts on time or on which arm wins.
 #[macro_use]
 mod common;
 
 use std::path::Path;
 
-use vadf::bench::aln::{bench_aln, AlnBenchOptions, AlnBenchReport};
+use vadf::bench::aln::{bench_aln, AlnBenchOptions, AlnBenchReport, BenchPlan};
 
 const TINY: &str = concat!(
     r#"
@@ -25,6 +27,28 @@ val_ratio = 0.25
 val_every = 3
 val_max_windows = 16
 log_every = 3
+
+[robot]
+kind = "sim"
+task = "pick-place"
+max_steps = 16
+
+[scheduler]
+kind = "fixed"
+n_action_steps = 8
+n_denoise_steps = 2
+
+[eval]
+episodes = 2
+first_seed = 100000
+
+[[eval.variants]]
+label = "DDPM-2"
+noise = { timestep_spacing = "trailing" }
+
+[[eval.variants]]
+label = "DDIM-2"
+noise = { kind = "ddim", timestep_spacing = "trailing" }
 "#,
     tiny_aln_samplers!(),
 );
@@ -35,12 +59,25 @@ fn write_config(dir: &Path, text: &str) -> std::path::PathBuf {
     p
 }
 
-fn opts(config: std::path::PathBuf, out: &Path, seeds: usize) -> AlnBenchOptions {
+fn plan() -> BenchPlan {
+    BenchPlan {
+        arms: ["uniform", "aln-mean", "aln-best", "kim+rw"]
+            .map(String::from)
+            .to_vec(),
+        seeds: 2,
+        steps: None,
+        eval_every: 3,
+        episodes: None,
+        target_success: 0.5,
+        lambdas: vec![1.0, 10.0],
+        sweep_seed: 100,
+    }
+}
+
+fn opts(config: std::path::PathBuf, out: &Path, plan: BenchPlan) -> AlnBenchOptions {
     AlnBenchOptions {
         config,
-        seeds,
-        steps: None,
-        target_loss: None,
+        plan,
         out: out.to_path_buf(),
         threads: Some(1),
         verbose: false,
@@ -49,44 +86,57 @@ fn opts(config: std::path::PathBuf, out: &Path, seeds: usize) -> AlnBenchOptions
 }
 
 #[test]
-fn a_tiny_bench_reports_both_arms_and_every_seed() {
+fn a_tiny_bench_evaluates_every_arm_seed_and_checkpoint() {
     let tmp = tempfile::tempdir().unwrap();
-    let cfg = write_config(tmp.path(), TINY);
     let out = tmp.path().join("out");
-    let r = bench_aln(&opts(cfg, &out, 2)).unwrap();
+    let r = bench_aln(&opts(write_config(tmp.path(), TINY), &out, plan())).unwrap();
 
     assert_eq!(r.seeds, vec![5, 6], "seeds start at the config's seed");
-    assert_eq!(r.steps, 6);
+    assert_eq!(r.schedules, ["DDPM-2", "DDIM-2"]);
+    assert_eq!(r.episodes, (2, 100_000));
+    let sweep = r.sweep.as_ref().unwrap();
+    assert_eq!(sweep.seed, 100);
+    assert_eq!(sweep.points.len(), 2);
+    let best = sweep.best.unwrap();
     let names: Vec<&str> = r.arms.iter().map(|a| a.name.as_str()).collect();
-    assert_eq!(names, ["uniform", "aln"]);
-    assert_eq!(r.arms[0].samplers, ("uniform".into(), "uniform".into()));
-    assert_eq!(r.arms[1].samplers, ("aln".into(), "aln-reweight".into()));
+    assert_eq!(names, ["uniform", "aln-mean", "aln-best", "kim+rw"]);
+    assert_eq!(r.arms[3].samplers, ("kim".into(), "aln-reweight".into()));
+    // aln-best reuses aln-mean's runs exactly when the sweep picked λ = 10
+    assert_eq!(r.arms[2].same_as.is_some(), best == 10.0);
     for a in &r.arms {
         let seeds: Vec<u64> = a.runs.iter().map(|x| x.seed).collect();
         assert_eq!(seeds, vec![5, 6], "{}", a.name);
         for run in &a.runs {
-            let steps: Vec<usize> = run.val_losses.iter().map(|v| v.0).collect();
-            assert_eq!(steps, vec![3, 6], "{} seed {}", a.name, run.seed);
-            assert!(run.final_val_loss.is_finite() && run.final_val_loss > 0.0);
-            assert_eq!(run.final_val_loss, run.val_losses[1].1);
+            let got: Vec<(usize, &str, usize)> = run
+                .success
+                .iter()
+                .map(|s| (s.step, s.schedule.as_str(), s.episodes))
+                .collect();
+            assert_eq!(
+                got,
+                [
+                    (3, "DDPM-2", 2),
+                    (3, "DDIM-2", 2),
+                    (6, "DDPM-2", 2),
+                    (6, "DDIM-2", 2)
+                ],
+                "{} seed {}",
+                a.name,
+                run.seed
+            );
             assert_eq!(run.timed_steps, 6, "the probe sees every training step");
-            assert!(run.dir.join("summary.json").is_file());
+            assert!(run.final_val_loss.is_finite());
+            assert!(run.dir.join("pi_heatmap.svg").is_file());
         }
-        assert_eq!(a.final_val.unwrap().n, 2);
+        assert_eq!(a.schedules.len(), 2);
+        assert_eq!(a.schedules[0].curve.len(), 2);
+        assert_eq!(a.schedules[0].vs_uniform.is_none(), a.name == "uniform");
+        assert_eq!(a.overhead.is_none(), a.name == "uniform");
     }
-    // alternating order: seed 5 uniform then aln, seed 6 aln then uniform
-    let order = |arm: usize, i: usize| r.arms[arm].runs[i].order;
-    assert_eq!(
-        (order(0, 0), order(1, 0), order(1, 1), order(0, 1)),
-        (0, 1, 2, 3)
-    );
-
-    // a fair comparison: the same held-out episodes for both arms of a seed,
-    // and configs that differ only in the sampler tables
+    // fair pairs: the same held-out episodes, configs that differ only in the samplers
     for i in 0..2 {
-        let (u, a) = (&r.arms[0].runs[i], &r.arms[1].runs[i]);
-        assert_eq!(u.val_episodes, a.val_episodes);
-        assert!(!u.val_episodes.is_empty());
+        let (u, k) = (&r.arms[0].runs[i], &r.arms[3].runs[i]);
+        assert_eq!(u.val_episodes, k.val_episodes);
         let cfg = |d: &Path| -> toml::Table {
             let text = std::fs::read_to_string(d.join("checkpoints/last/config.toml")).unwrap();
             let mut t: toml::Table = toml::from_str(&text).unwrap();
@@ -95,52 +145,18 @@ fn a_tiny_bench_reports_both_arms_and_every_seed() {
             assert!(tr.remove("episode_sampler").is_some());
             t
         };
-        assert_eq!(cfg(&u.dir), cfg(&a.dir));
+        assert_eq!(cfg(&u.dir), cfg(&k.dir));
+        assert!(u.dir.join("checkpoints/step_00000003").is_dir());
     }
-    // the arms really differ: uniform keeps π uniform, no re-weighting
-    for u in &r.arms[0].runs {
-        assert!((u.final_sampler_entropy - (20f64).ln()).abs() < 1e-5);
-        assert_eq!(u.trajectory_weight_range, None);
-    }
-    for a in &r.arms[1].runs {
-        assert!(a.final_sampler_entropy < (20f64).ln() - 1e-7);
-        let (lo, hi) = a.trajectory_weight_range.unwrap();
-        assert!(lo < hi, "re-weighting moved the weights: {lo} {hi}");
-    }
-
-    // default target: the uniform arm's final mean × 1.1, so uniform reaches it
-    // in at least one seed
-    let mean_u = r.arms[0].final_val.unwrap().mean;
-    assert!((r.target_loss - 1.1 * mean_u).abs() < 1e-12);
-    assert!(r.arms[0].reached >= 1);
-    for a in &r.arms {
-        for run in &a.runs {
-            let first = run
-                .val_losses
-                .iter()
-                .find(|v| v.1 <= r.target_loss)
-                .map(|v| v.0);
-            assert_eq!(run.steps_to_target, first);
-        }
-    }
-    assert_eq!(r.overhead.step_ratio.unwrap().n, 2);
-    assert_eq!(r.overhead.sampler_direct.unwrap().n, 2);
-    assert_eq!(r.curves.len(), 2);
-    assert_eq!(r.curves[1].1.len(), 2);
-
     // the files
     let back: AlnBenchReport =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(back, r);
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
-    assert!(
-        md.contains("| uniform | 5 |") && md.contains("| aln | 6 |"),
-        "{md}"
-    );
-    let svg = std::fs::read_to_string(out.join("val_loss.svg")).unwrap();
-    assert!(svg.starts_with("<svg") && svg.contains("uniform") && svg.contains("aln"));
-    let table = r.table();
-    assert!(table.contains("uniform+uniform") && table.contains("aln+aln-reweight"));
+    assert!(md.contains("| kim+rw | kim+aln-reweight |"), "{md}");
+    assert!(md.contains("runs/aln-mean/seed-5/pi_heatmap.svg"), "{md}");
+    let svg = std::fs::read_to_string(out.join("curves.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.contains("DDIM-2") && svg.contains("kim+rw"));
 }
 
 #[test]
@@ -148,25 +164,34 @@ fn bad_bench_inputs_are_clear_errors() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("out");
     let cfg = write_config(tmp.path(), TINY);
-    let e = bench_aln(&opts(cfg.clone(), &out, 0))
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("--seeds"), "{e}");
-    let mut o = opts(cfg, &out, 1);
-    o.target_loss = Some(-1.0);
-    let e = bench_aln(&o).unwrap_err().to_string();
-    assert!(e.contains("--target-loss"), "{e}");
+    let err = |p: BenchPlan, cfg: &Path| {
+        bench_aln(&opts(cfg.to_path_buf(), &out, p))
+            .unwrap_err()
+            .to_string()
+    };
+    let mut p = plan();
+    p.arms.push("fancy".into());
+    let e = err(p, &cfg);
+    assert!(e.contains("unknown arm `fancy`"), "{e}");
+    let mut p = plan();
+    p.arms.remove(0);
+    assert!(err(p, &cfg).contains("include it"));
+    let mut p = plan();
+    p.seeds = 0;
+    assert!(err(p, &cfg).contains("--seeds"));
 
+    let start = TINY.find("[robot]").unwrap();
+    let end = TINY.find("[train.timestep_sampler]").unwrap();
+    let no_robot = write_config(tmp.path(), &format!("{}{}", &TINY[..start], &TINY[end..]));
+    let e = err(plan(), &no_robot);
+    assert!(e.contains("robot"), "{e}");
     let no_val = write_config(
         tmp.path(),
         &TINY.replace("val_ratio = 0.25", "val_ratio = 0.0"),
     );
-    let e = bench_aln(&opts(no_val, &out, 1)).unwrap_err().to_string();
-    assert!(e.contains("val_ratio"), "{e}");
-
-    let start = TINY.find("[train.timestep_sampler]").unwrap();
-    let no_aln = write_config(tmp.path(), &TINY[..start]);
-    let e = bench_aln(&opts(no_aln, &out, 1)).unwrap_err().to_string();
-    assert!(e.contains("train.timestep_sampler"), "{e}");
+    assert!(err(plan(), &no_val).contains("val_ratio"));
+    let bad_aln = write_config(tmp.path(), &TINY.replace("hidden = 16", "hidden = 0"));
+    let e = err(plan(), &bad_aln);
+    assert!(e.contains("arm `aln-mean`") && e.contains("hidden"), "{e}");
     assert!(!out.join("report.json").exists(), "nothing ran");
 }

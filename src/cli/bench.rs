@@ -10,7 +10,7 @@ use crate::bench;
 
 /// The Push-T DP-C config `vadf bench denoiser` times by default.
 const BENCH_DPC_PUSHT: &str = include_str!("../../examples/configs/bench-dpc-pusht.toml");
-/// The ALN arm `vadf bench aln` trains by default.
+/// The run config `vadf bench aln` trains and evaluates by default.
 const BENCH_ALN: &str = include_str!("../../examples/configs/bench-aln.toml");
 
 /// `vadf bench` subcommands.
@@ -40,26 +40,48 @@ pub enum Command {
         #[command(flatten)]
         plugins: super::AllowPlugins,
     },
-    /// Uniform vs ALN(+reweight) from the same seeds: steps to a target
-    /// validation loss, validation loss at the step budget, ALN's step-time overhead.
+    /// Task success vs training steps of each training-time sampler arm
+    /// (uniform, importance, min-snr, kim, ALN mean / sum at the paper's λ,
+    /// ALN at the swept λ; each with and without re-weighting), 3 seeds,
+    /// every M steps on the sim with fixed DDPM and DDIM; steps to a target
+    /// success, paired tests against uniform, validation loss, π(k), overhead.
     Aln {
-        /// The TOML config; its sampler tables are the ALN arm (default: the built-in examples/configs/bench-aln.toml).
+        /// The TOML run config (default: the built-in examples/configs/bench-aln.toml).
         config: Option<PathBuf>,
-        /// Seeds per arm (the config's seed, +1, ...).
-        #[arg(long, default_value_t = 3)]
-        seeds: usize,
+        /// The quick preset: 5 arms x 3 seeds x 200 steps, 6 episodes (a smoke run, under 10 min).
+        #[arg(long)]
+        quick: bool,
+        /// Arms, comma-separated (default: all 14; names: uniform, importance, min-snr, kim,
+        /// aln-mean, aln-sum, aln-best, each also with `+rw`).
+        #[arg(long, value_delimiter = ',')]
+        arms: Option<Vec<String>>,
+        /// Training seeds per arm (the config's seed, +1, ...).
+        #[arg(long)]
+        seeds: Option<usize>,
         /// Steps per run (default: the config's train.steps).
         #[arg(long)]
         steps: Option<usize>,
-        /// Target validation loss (default: the uniform arm's final mean val loss x 1.1).
+        /// Evaluate every M steps (checkpoints at M, 2M, ..., and the last step).
         #[arg(long)]
-        target_loss: Option<f64>,
+        eval_every: Option<usize>,
+        /// Episodes per schedule and checkpoint (default: the config's [eval] episodes).
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Success rate of "steps to target" (default 0.8).
+        #[arg(long)]
+        target_success: Option<f64>,
+        /// λ values swept for aln-best, comma-separated (default 0.1,1,10).
+        #[arg(long, value_delimiter = ',')]
+        lambdas: Option<Vec<f64>>,
+        /// Training seed of the λ sweep (default 100; not a training seed of the arms).
+        #[arg(long)]
+        sweep_seed: Option<u64>,
         /// torch intra-op threads (default: tch's count).
         #[arg(long)]
         threads: Option<i32>,
-        /// Output folder: report.json, report.md, val_loss.svg, runs/.
-        #[arg(long, default_value = "runs/bench-aln")]
-        out: PathBuf,
+        /// Output folder (default: runs/bench-aln, with --quick runs/bench-aln-quick).
+        #[arg(long)]
+        out: Option<PathBuf>,
         /// `--allow-plugin PATH`: the plugin libraries it may load.
         #[command(flatten)]
         plugins: super::AllowPlugins,
@@ -127,28 +149,52 @@ pub fn run(c: Command) -> Result<()> {
         }
         Command::Aln {
             config,
+            quick,
+            arms,
             seeds,
             steps,
-            target_loss,
+            eval_every,
+            episodes,
+            target_success,
+            lambdas,
+            sweep_seed,
             threads,
             out,
             plugins,
         } => {
+            let mut plan = if quick {
+                bench::aln::BenchPlan::quick()
+            } else {
+                bench::aln::BenchPlan::full()
+            };
+            plan.arms = arms.unwrap_or(plan.arms);
+            plan.seeds = seeds.unwrap_or(plan.seeds);
+            plan.steps = steps.or(plan.steps);
+            plan.eval_every = eval_every.unwrap_or(plan.eval_every);
+            plan.episodes = episodes.or(plan.episodes);
+            plan.target_success = target_success.unwrap_or(plan.target_success);
+            plan.lambdas = lambdas.unwrap_or(plan.lambdas);
+            plan.sweep_seed = sweep_seed.unwrap_or(plan.sweep_seed);
+            let out = out.unwrap_or_else(|| {
+                PathBuf::from(if quick {
+                    "runs/bench-aln-quick"
+                } else {
+                    "runs/bench-aln"
+                })
+            });
             let config = match config {
                 Some(c) => c,
                 None => built_in_config(&out, "bench-aln.toml", BENCH_ALN)?,
             };
             let r = bench::aln::bench_aln(&bench::aln::AlnBenchOptions {
                 config,
-                seeds,
-                steps,
-                target_loss,
+                plan,
                 out: out.clone(),
                 threads,
                 verbose: true,
                 allow: plugins.list()?,
             })?;
-            print!("{}\n{}", r.table(), r.notes());
+            print!("{}\n{}", r.notes(), r.tables(false));
             println!("report: {}", out.join("report.md").display());
         }
         Command::Hvts {
