@@ -200,10 +200,20 @@ impl AlnBenchReport {
                     .map(|o| format!("{} trains as {o} (its runs reused)\n", a.name))
             })
             .collect();
+        let top = self
+            .arms
+            .iter()
+            .flat_map(|a| a.schedules.iter().flat_map(|s| s.curve.iter()))
+            .fold(0f64, |m, p| m.max(p.1.mean));
+        let nothing = if top == 0.0 {
+            "every success rate is 0 %: the success columns and verdicts compare nothing at this budget (train longer: --steps)\n"
+        } else {
+            ""
+        };
         format!(
             "{} arms × {} training seeds {:?} × {} steps (batch {}), evaluated at every checkpoint \
              (every {} steps) on {} episodes per schedule (reset seeds {}..), {} torch threads, {:.1} min\n\
-             {sweep}{reused}\
+             {sweep}{reused}{nothing}\
              Δ vs uniform: per training seed, arm − uniform success averaged over the checkpoints; \
              verdict from the paired t 95 % interval (df = seeds − 1: with 3 seeds t = 4.30, only a large, \
              consistent difference is significant; the bootstrap over 3 seeds has 10 distinct resamples \
