@@ -3,6 +3,9 @@ use rand::Rng as _;
 use serde::{Deserialize, Serialize};
 use vadf_api::{rng::Rng, ComponentState, EpisodeSampler, Result, TrainProgress};
 
+use crate::schedule::default_k;
+use crate::stats::{RunningStats, PER_TIMESTEP_MIN_COUNT};
+use crate::timestep::{check_timesteps, default_reward_momentum, variant_name};
 use crate::{check_losses, cumulative, draw_weighted, zscore, AlnError};
 
 /// Checks `update`'s input: episodes in `0..n`, one timestep and one finite loss each.
@@ -122,8 +125,7 @@ fn check_state_n(json: &serde_json::Value, kind: &str, n: usize) -> Result<(), A
     Ok(())
 }
 
-/// What the reward of an episode's sample is computed from. Neither compares
-/// a loss with its timestep's.
+/// What the reward of an episode's sample is the batch z-score of.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum EpisodeReward {
@@ -138,6 +140,13 @@ pub enum EpisodeReward {
     /// timestep has the same say in the episode's weight; its variance still
     /// adds noise (only the timesteps themselves could remove it).
     LogZscore,
+    /// (ℓ − m_k)/(σ_k + 1e-8), m_k and σ_k the running mean and sd of the
+    /// losses seen at the sample's timestep k before this batch (momentum
+    /// `reward_momentum` per loss; 0 until k has been seen 8 times): "hard
+    /// for its k", so an episode's weight measures the episode, not the
+    /// timesteps it drew. The batch z-score of it removes the drift of a
+    /// falling loss, which m_k lags.
+    PerTimestep,
 }
 
 /// Parameters of `aln-reweight`.
@@ -157,9 +166,15 @@ pub struct AlnReweightParams {
     /// that equal weights reproduce the uniform window sampling (default true).
     #[serde(default = "default_true")]
     pub by_windows: bool,
-    /// The reward: `zscore` of the loss (default) or `log_zscore`.
+    /// The reward: `zscore` of the loss (default), `log_zscore` or `per_timestep`.
     #[serde(default)]
     pub reward: EpisodeReward,
+    /// Training timesteps K (`per_timestep` only: one running mean and sd per k).
+    #[serde(default = "default_k")]
+    pub num_train_timesteps: usize,
+    /// Momentum of the per-timestep running mean and variance (`per_timestep` only), per loss seen at k.
+    #[serde(default = "default_reward_momentum")]
+    pub reward_momentum: f64,
 }
 
 fn default_alpha_max() -> f64 {
@@ -183,13 +198,16 @@ impl Default for AlnReweightParams {
             floor: default_floor(),
             by_windows: true,
             reward: EpisodeReward::default(),
+            num_train_timesteps: default_k(),
+            reward_momentum: default_reward_momentum(),
         }
     }
 }
 
 /// ALN's hard-sample re-weighting: one weight w_i per training trajectory.
 /// After each batch the reward r = (ℓ − μ)/(σ + 1e-8) is normalised over the
-/// batch (of ln(ℓ + 1e-8) with `reward = "log_zscore"`), averaged per episode
+/// batch (of ln(ℓ + 1e-8) with `reward = "log_zscore"`, of the loss
+/// standardised at its timestep with `per_timestep`), averaged per episode
 /// when an episode occurs several times, and each episode in the batch gets
 /// w_i ← (1−α) w_i + α (r_i + 1); then w ← max(w, floor) and w is normalised
 /// to mean 1 (so that the target r + 1, whose batch mean is 1, is on the same
@@ -202,17 +220,36 @@ pub struct AlnReweight {
     windows: Vec<usize>,
     w: Vec<f64>,
     cum: Vec<f64>,
+    /// Running loss statistics per timestep (`per_timestep` only).
+    stats: Option<RunningStats>,
 }
 
 impl AlnReweight {
     /// A sampler with the given parameters (call `init` before use).
     pub fn new(params: AlnReweightParams) -> Self {
+        let stats = (params.reward == EpisodeReward::PerTimestep)
+            .then(|| RunningStats::new(params.num_train_timesteps, params.reward_momentum));
         AlnReweight {
             params,
             windows: vec![],
             w: vec![],
             cum: vec![],
+            stats,
         }
+    }
+
+    /// What the reward z-scores, per sample; `per_timestep` then records the losses.
+    fn scores(&mut self, ts: &[i64], losses: &[f32]) -> Result<Vec<f64>, AlnError> {
+        let raw = losses.iter().map(|&l| l as f64);
+        Ok(match (&mut self.stats, self.params.reward) {
+            (Some(stats), _) => {
+                check_timesteps(ts, self.params.num_train_timesteps)?;
+                let samples: Vec<(usize, f64)> = ts.iter().map(|&t| t as usize).zip(raw).collect();
+                stats.standardise_then_observe(&samples, PER_TIMESTEP_MIN_COUNT)
+            }
+            (None, EpisodeReward::LogZscore) => raw.map(|l| (l + 1e-8).ln()).collect(),
+            (None, _) => raw.collect(),
+        })
     }
 
     /// α at `progress`: `min + ½(max − min)(1 + cos(π·step/total))`.
@@ -282,15 +319,7 @@ impl EpisodeSampler for AlnReweight {
         progress: TrainProgress,
     ) -> Result<()> {
         check_feedback(eps, ts, losses, self.w.len(), "aln-reweight")?;
-        let r = zscore(
-            &losses
-                .iter()
-                .map(|&l| match self.params.reward {
-                    EpisodeReward::Zscore => l as f64,
-                    EpisodeReward::LogZscore => (l as f64 + 1e-8).ln(),
-                })
-                .collect::<Vec<_>>(),
-        );
+        let r = zscore(&self.scores(ts, losses)?);
         let mut sum = std::collections::BTreeMap::<usize, (f64, usize)>::new();
         for (&e, &ri) in eps.iter().zip(&r) {
             let s = sum.entry(e).or_insert((0.0, 0));
@@ -312,18 +341,36 @@ impl EpisodeSampler for AlnReweight {
     }
 
     fn save_state(&self) -> Result<ComponentState> {
+        // f64 tensors, not JSON, so a resumed run gets the exact bits back
+        let mut tensors = vec![("weights".into(), tch::Tensor::from_slice(&self.w))];
+        if let Some(stats) = &self.stats {
+            tensors.extend(stats.state_tensors("stats"));
+        }
         Ok(ComponentState {
             json: serde_json::json!({
                 "kind": "aln-reweight",
                 "n_episodes": self.w.len(),
+                "reward": variant_name(&self.params.reward),
             }),
-            // f64 tensor, not JSON, so a resumed run gets the exact bits back
-            tensors: vec![("weights".into(), tch::Tensor::from_slice(&self.w))],
+            tensors,
         })
     }
 
     fn load_state(&mut self, state: &ComponentState) -> Result<()> {
         check_state_n(&state.json, "aln-reweight", self.w.len())?;
+        let want = variant_name(&self.params.reward);
+        // (a checkpoint from before `reward` was saved used zscore)
+        let found = state
+            .json
+            .get("reward")
+            .and_then(|v| v.as_str())
+            .unwrap_or("zscore");
+        if found != want {
+            return Err(AlnError::State(format!(
+                "aln-reweight `reward`: this run has {want}, the checkpoint {found}"
+            ))
+            .into());
+        }
         let t = state
             .tensors
             .iter()
@@ -339,6 +386,9 @@ impl EpisodeSampler for AlnReweight {
                 w.len()
             ))
             .into());
+        }
+        if let Some(stats) = &mut self.stats {
+            stats.load("stats", &state.tensors)?;
         }
         self.w = w;
         self.refresh();

@@ -10,7 +10,8 @@
 //!   `kim` (π over bands of k rewarded by the rate of loss decrease).
 //! - [`EpisodeSampler`](vadf_api::EpisodeSampler) plugins `uniform` (∝ windows per
 //!   episode, Diffusion Policy's uniform window sampling) and `aln-reweight`
-//!   (one weight per trajectory, EMA update with cosine-annealed α).
+//!   (one weight per trajectory, EMA update with cosine-annealed α; its
+//!   `per_timestep` reward compares each loss with its timestep's).
 //!
 //! None of them touches the backbone: they only see timesteps, episode
 //! indices and per-sample losses, so they work with any `Denoiser`,
@@ -250,6 +251,8 @@ mod register {
         ctx.check_range("alpha_max", p.alpha_max, 0.0, 1.0)?;
         ctx.check_range("alpha_min", p.alpha_min, 0.0, p.alpha_max)?;
         ctx.check_range("floor", p.floor, 1e-12, 1.0)?;
+        check_k(ctx, p.num_train_timesteps)?;
+        check_momentum(ctx, "reward_momentum", p.reward_momentum)?;
         Ok(p)
     }
     fn validate_reweight(ctx: &BuildContext, t: &toml::Table) -> Result<()> {

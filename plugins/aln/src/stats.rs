@@ -1,8 +1,13 @@
 //! Running mean and variance per slot (a timestep or a band of timesteps),
-//! shared by `aln`'s per-timestep reward and `kim`'s loss-decrease estimate.
+//! shared by the `per_timestep` rewards of `aln` and `aln-reweight` and
+//! `kim`'s loss-decrease estimate.
 use tch::Tensor;
 
 use crate::AlnError;
+
+/// Observations of a slot before `per_timestep` rewards standardise against
+/// it (σ_k from fewer is unreliable).
+pub(crate) const PER_TIMESTEP_MIN_COUNT: f64 = 8.0;
 
 /// Exponentially weighted mean and variance per slot. The n-th observation
 /// of a slot has weight a = 1 − min(β, 1 − 1/n): the first 1/(1 − β)

@@ -7,7 +7,7 @@ use vadf_api::{rng::Rng, ComponentState, Result, TimestepSampler, TrainProgress}
 
 use crate::policy::{coefficients, Reduction, SoftmaxPolicy};
 use crate::schedule::{default_k, importance_distribution, ScheduleParams};
-use crate::stats::{momentum_error, RunningStats};
+use crate::stats::{momentum_error, RunningStats, PER_TIMESTEP_MIN_COUNT};
 use crate::{check_losses, cumulative, draw_weighted, normalised_reward, AlnError};
 
 pub(crate) fn check_timesteps(ts: &[i64], k: usize) -> Result<(), AlnError> {
@@ -225,9 +225,6 @@ pub enum TimestepReward {
     PerTimestep,
 }
 
-/// Observations of a timestep before `per_timestep` rewards it (σ_k from fewer is unreliable).
-const PER_TIMESTEP_MIN_COUNT: f64 = 8.0;
-
 /// Parameters of `aln`.
 #[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
@@ -443,7 +440,7 @@ impl AlnSampler {
 }
 
 /// The serde name of a unit enum variant (`"per_timestep"`), for states and messages.
-fn variant_name<T: Serialize>(v: &T) -> String {
+pub(crate) fn variant_name<T: Serialize>(v: &T) -> String {
     serde_json::to_value(v)
         .ok()
         .and_then(|j| j.as_str().map(str::to_owned))

@@ -81,4 +81,8 @@ fn aln_reweight_conforms() {
     episode_conforms("kind = \"aln-reweight\"");
     episode_conforms("kind = \"aln-reweight\"\nby_windows = false\nalpha_max = 0.5");
     episode_conforms("kind = \"aln-reweight\"\nreward = \"log_zscore\"");
+    // the suite's timesteps lie in 0..10
+    episode_conforms(
+        "kind = \"aln-reweight\"\nreward = \"per_timestep\"\nnum_train_timesteps = 10\nreward_momentum = 0.5",
+    );
 }

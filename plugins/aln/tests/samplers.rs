@@ -512,9 +512,13 @@ fn reweight_raises_noisy_episodes_above_clean_ones() {
 
 /// Mean weight of episodes 0..5 minus that of the rest, and whether every
 /// one of 0..5 outweighs every other, after training with `reward` on a loss
-/// f(k)·g(episode) whose timestep factor f spans 100× and whose hard
-/// episodes (0..5, g = 2) are hard only at the low-loss timesteps k ≥ 50.
-fn reweight_on_timestep_scaled_loss(reward: EpisodeReward) -> (f32, bool) {
+/// f(k)·g(episode) whose timestep factor f spans 100× (f falls with k) and
+/// whose hard episodes (0..5, g = 2) are hard only at the low-loss timesteps
+/// k ≥ 50. The hard episodes draw k from `hard_ks` (the others from 0..100).
+fn reweight_on_timestep_scaled_loss(
+    reward: EpisodeReward,
+    hard_ks: std::ops::Range<i64>,
+) -> (f32, bool) {
     let n = 20;
     let mut s = AlnReweight::new(AlnReweightParams {
         reward,
@@ -524,7 +528,10 @@ fn reweight_on_timestep_scaled_loss(reward: EpisodeReward) -> (f32, bool) {
     let mut rng = seeded(8);
     for step in 0..300 {
         let eps = s.sample(32, &mut rng).unwrap();
-        let ts: Vec<i64> = eps.iter().map(|_| rng.random_range(0..100)).collect();
+        let ts: Vec<i64> = eps
+            .iter()
+            .map(|&e| rng.random_range(if e < 5 { hard_ks.clone() } else { 0..100 }))
+            .collect();
         let l: Vec<f32> = eps
             .iter()
             .zip(&ts)
@@ -554,8 +561,8 @@ fn reweight_on_timestep_scaled_loss(reward: EpisodeReward) -> (f32, bool) {
 #[test]
 fn reweight_log_zscore_sees_hardness_at_low_loss_timesteps() {
     one_thread();
-    let (z_gap, _) = reweight_on_timestep_scaled_loss(EpisodeReward::Zscore);
-    let (log_gap, separated) = reweight_on_timestep_scaled_loss(EpisodeReward::LogZscore);
+    let (z_gap, _) = reweight_on_timestep_scaled_loss(EpisodeReward::Zscore, 0..100);
+    let (log_gap, separated) = reweight_on_timestep_scaled_loss(EpisodeReward::LogZscore, 0..100);
     assert!(
         separated,
         "log_zscore: a hard episode weighs less than an easy one"
@@ -564,6 +571,88 @@ fn reweight_log_zscore_sees_hardness_at_low_loss_timesteps() {
         log_gap > 1.5 * z_gap,
         "log_zscore gap {log_gap}, zscore gap {z_gap}"
     );
+}
+
+#[test]
+fn reweight_per_timestep_ranks_episodes_by_hardness_not_by_the_timesteps_they_drew() {
+    one_thread();
+    // The hard episodes draw only the low-loss timesteps: their raw (and log)
+    // losses are below the clean episodes', which also draw the high-loss ones.
+    let (z_gap, _) = reweight_on_timestep_scaled_loss(EpisodeReward::Zscore, 50..100);
+    let (log_gap, _) = reweight_on_timestep_scaled_loss(EpisodeReward::LogZscore, 50..100);
+    assert!(
+        z_gap < 0.0 && log_gap < 0.0,
+        "zscore gap {z_gap}, log_zscore gap {log_gap}: expected both to rank the hard episodes lower"
+    );
+    for hard_ks in [50..100, 0..100] {
+        let (gap, separated) =
+            reweight_on_timestep_scaled_loss(EpisodeReward::PerTimestep, hard_ks.clone());
+        assert!(
+            separated && gap > 0.5,
+            "per_timestep, hard episodes drawing {hard_ks:?}: gap {gap}, every hard one above every clean one: {separated}"
+        );
+    }
+}
+
+#[test]
+fn reweight_per_timestep_state_round_trips_and_other_rewards_are_refused() {
+    one_thread();
+    let per_timestep = |k: usize| AlnReweightParams {
+        reward: EpisodeReward::PerTimestep,
+        num_train_timesteps: k,
+        ..Default::default()
+    };
+    let build = |p: AlnReweightParams| {
+        let mut s = AlnReweight::new(p);
+        s.init(&[5, 6, 7]).unwrap();
+        s
+    };
+    let batch = |rng: &mut vadf_api::rng::Rng| {
+        let eps: Vec<usize> = (0..8).map(|_| rng.random_range(0..3)).collect();
+        let ts: Vec<i64> = (0..8).map(|_| rng.random_range(0..4)).collect();
+        let l: Vec<f32> = eps
+            .iter()
+            .zip(&ts)
+            .map(|(&e, &k)| ((e + 1) * (k as usize + 1)) as f32 + rng.random::<f32>())
+            .collect();
+        (eps, ts, l)
+    };
+    let pr = |step| TrainProgress {
+        step,
+        total_steps: 40,
+    };
+    let mut a = build(per_timestep(4));
+    let mut rng = seeded(4);
+    for step in 0..20 {
+        let (e, t, l) = batch(&mut rng);
+        a.update(&e, &t, &l, pr(step)).unwrap();
+    }
+    let st = a.save_state().unwrap();
+    let mut b = build(per_timestep(4));
+    b.load_state(&st).unwrap();
+    // equal updates give equal weights only if the statistics came back too
+    for step in 20..25 {
+        let (e, t, l) = batch(&mut rng);
+        a.update(&e, &t, &l, pr(step)).unwrap();
+        b.update(&e, &t, &l, pr(step)).unwrap();
+    }
+    assert_eq!(a.weights(), b.weights());
+    let err = |s: &mut AlnReweight, st| s.load_state(st).unwrap_err().to_string();
+    let e = err(&mut build(AlnReweightParams::default()), &st);
+    assert!(
+        e.contains("this run has zscore, the checkpoint per_timestep"),
+        "{e}"
+    );
+    let zscore_state = build(AlnReweightParams::default()).save_state().unwrap();
+    let e = err(&mut build(per_timestep(4)), &zscore_state);
+    assert!(
+        e.contains("this run has per_timestep, the checkpoint zscore"),
+        "{e}"
+    );
+    let e = err(&mut build(per_timestep(5)), &st);
+    assert!(e.contains("expected 5"), "{e}");
+    let e = a.update(&[0], &[4], &[1.0], pr(0)).unwrap_err().to_string();
+    assert!(e.contains("timestep 4 is outside 0..4"), "{e}");
 }
 
 #[test]
