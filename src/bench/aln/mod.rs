@@ -59,6 +59,16 @@ pub struct AlnBenchOptions {
     pub allow: vadf_runtime::AllowList,
 }
 
+/// What [`Bench::preflight`] finds out before the first run.
+struct Preflight {
+    /// The runs' training options (every arm's but the sampler tables).
+    train: vadf_runtime::trainer::TrainOptions,
+    /// Episodes per schedule and checkpoint, and the first reset seed.
+    episodes: (usize, u64),
+    /// The `[eval]` variants' labels.
+    schedules: Vec<String>,
+}
+
 /// What every run shares: the base config, its arm tables, the plan.
 struct Bench<'a> {
     base: Composition,
@@ -67,6 +77,7 @@ struct Bench<'a> {
 }
 
 impl Bench<'_> {
+    /// The plan's overrides for a run of `seed`, checkpointed every `checkpoint_every` steps.
     fn settings(&self, seed: u64, checkpoint_every: usize) -> RunSettings {
         RunSettings {
             seed,
@@ -90,15 +101,8 @@ impl Bench<'_> {
     }
 
     /// Checks that every arm composes and can be evaluated before the first
-    /// (long) run; returns the training and evaluation options and the
-    /// schedules' labels.
-    fn preflight(
-        &self,
-    ) -> Result<(
-        vadf_runtime::trainer::TrainOptions,
-        (usize, u64),
-        Vec<String>,
-    )> {
+    /// (long) run.
+    fn preflight(&self) -> Result<Preflight> {
         let mut last = None;
         for name in &self.opts.plan.arms {
             let arm = self.arm_base.arm(name, Some(PAPER_LAMBDA))?;
@@ -124,11 +128,15 @@ impl Bench<'_> {
             ));
         }
         let eval = vadf_runtime::eval::eval_options(&c)?;
-        let labels = vadf_runtime::eval::resolve(&c, &eval)?
+        let schedules = vadf_runtime::eval::resolve(&c, &eval)?
             .into_iter()
             .map(|v| v.label)
             .collect();
-        Ok((train, (eval.episodes, eval.first_seed), labels))
+        Ok(Preflight {
+            train,
+            episodes: (eval.episodes, eval.first_seed),
+            schedules,
+        })
     }
 
     fn config_error(&self, key: &str, message: &str) -> VadfError {
@@ -230,7 +238,11 @@ pub fn bench_aln(opts: &AlnBenchOptions) -> Result<AlnBenchReport> {
         base,
         opts,
     };
-    let (train, episodes, schedules) = bench.preflight()?;
+    let Preflight {
+        train,
+        episodes,
+        schedules,
+    } = bench.preflight()?;
     let sweep = plan.needs_sweep().then(|| bench.sweep()).transpose()?;
     let best = sweep.as_ref().and_then(|s| s.best);
     if plan.needs_sweep() && best.is_none() {
