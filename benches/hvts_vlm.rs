@@ -34,6 +34,9 @@ struct Args {
     /// Output folder.
     #[arg(long, default_value = "runs/bench-hvts-vlm")]
     out: PathBuf,
+    /// Which settings: `all`, `non-blocking` or `blocking` (the reference rows run every time).
+    #[arg(long, default_value = "all", value_parser = ["all", "non-blocking", "blocking"])]
+    settings: String,
     /// Passed by `cargo bench`; ignored.
     #[arg(long, hide = true)]
     bench: bool,
@@ -51,7 +54,14 @@ fn main() {
     let opts = VlmBenchOptions {
         episodes: args.episodes,
         blocking_episodes: args.blocking_episodes,
-        settings: Setting::grid(),
+        settings: Setting::grid()
+            .into_iter()
+            .filter(|s| match args.settings.as_str() {
+                "blocking" => s.blocking,
+                "non-blocking" => !s.blocking,
+                _ => true,
+            })
+            .collect(),
     };
     let double = Double(VlmTestDouble::start(Wire::OpenAi));
     let allow = vadf_runtime::AllowList::none();

@@ -54,6 +54,10 @@ table = "schedule.toml"
 task = "push the block to the goal"
 n_stages = 4
 every_m = 2
+# Checked for the trajectory oracle; the benchmark lifts it for blocking VLMs.
+blocking = true
+control_hz = 10.0
+deadline_ms = 100
 ranges = { n_action_steps = [4, 7], n_denoise_steps = [20, 40] }
 
 [scheduler.oracle]

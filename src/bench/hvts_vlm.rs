@@ -301,6 +301,18 @@ pub trait Endpoint {
     fn serve(&self, responder: Arc<Responder>);
 }
 
+/// Chunks whose believed stage is the true one at the chunk's start, among
+/// chunks with a known truth (`stages`: the robot's stage names in order).
+pub fn stage_accuracy(episodes: &[EpisodeRecord], stages: &[String]) -> f64 {
+    let known: Vec<_> = episodes
+        .iter()
+        .flat_map(|e| &e.chunks)
+        .filter_map(|c| Some((c.stage.as_deref()?, stages.get(c.true_stage?)?)))
+        .collect();
+    let right = known.iter().filter(|(b, t)| b == t).count();
+    right as f64 / known.len().max(1) as f64
+}
+
 /// One setting's outcome.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VlmRow {
@@ -327,12 +339,6 @@ impl VlmRow {
         stages: &[String],
         reference: &ReportRow,
     ) -> Self {
-        let known: Vec<_> = episodes
-            .iter()
-            .flat_map(|e| &e.chunks)
-            .filter_map(|c| Some((c.stage.as_deref()?, stages.get(c.true_stage?)?)))
-            .collect();
-        let right = known.iter().filter(|(b, t)| b == t).count();
         let late = episodes
             .iter()
             .flat_map(|e| &e.chunks)
@@ -341,7 +347,7 @@ impl VlmRow {
         let n = |r: &ReportRow| r.episodes * r.checkpoints;
         VlmRow {
             setting,
-            stage_accuracy: right as f64 / known.len().max(1) as f64,
+            stage_accuracy: stage_accuracy(episodes, stages),
             late,
             success_difference: difference(
                 row.successes,
@@ -364,6 +370,8 @@ pub struct VlmBench {
     pub control_hz: f64,
     /// The twin (fixed DDPM-50) and HVTS with the trajectory oracle.
     pub reference: Vec<ReportRow>,
+    /// [`stage_accuracy`] of HVTS with the trajectory oracle.
+    pub reference_accuracy: f64,
     /// One row per simulated VLM.
     pub rows: Vec<VlmRow>,
     /// Wall time of the whole benchmark, seconds.
@@ -374,10 +382,11 @@ impl VlmBench {
     /// The result as Markdown.
     pub fn markdown(&self) -> String {
         let mut s = format!(
-            "# `cargo bench --bench hvts_vlm`: the VLM oracle in closed loop\n\nCheckpoint `{}`; robot at {} Hz; {:.1} min. Reference rows (same seeds):\n\n{}\n",
+            "# `cargo bench --bench hvts_vlm`: the VLM oracle in closed loop\n\nCheckpoint `{}`; robot at {} Hz; {:.1} min. Reference rows (same seeds; the trajectory oracle's stage accuracy {:.0}%):\n\n{}\n",
             self.checkpoint.display(),
             self.control_hz,
             self.seconds / 60.0,
+            100.0 * self.reference_accuracy,
             report::rows_markdown(&self.reference)
         );
         s.push_str("Each VLM setting: the double names the true stage of the classified frame with probability p; non-blocking replies arrive `delay × control_hz` robot steps later, blocking ones stall the control loop for `delay` of wall time. Δ success against HVTS with the trajectory oracle (Newcombe 95%). Stall-free: oracle ms per chunk on the control thread ≤ 5% of the policy's.\n\n| setting | episodes | success | Δ success vs trajectory oracle | stage accuracy | late | policy ms/chunk | oracle ms/chunk | control ms/episode | chunks/episode | stall-free |\n|---|---:|---|---|---:|---:|---:|---:|---:|---:|---|\n");
@@ -533,6 +542,7 @@ pub fn bench_vlm(
         .into_iter()
         .map(|s| s.name)
         .collect();
+    let reference_accuracy = stage_accuracy(&hvts::episodes_by_variant(&reference)[1], &stages);
     let mut rows = Vec::new();
     for setting in &opts.settings {
         let n = if setting.blocking {
@@ -550,11 +560,15 @@ pub fn bench_vlm(
                     .unwrap_or(&toml::Table::new()),
                 &vlm_scheduler(setting, &endpoint.base_url()),
             );
-            let mut sched = sched;
             // A blocking VLM stalls the loop for longer than a control
             // period: the stall is what this setting measures, so the
-            // config's `control_hz` check (which refuses it) is lifted.
-            sched.remove("control_hz");
+            // config's `control_hz` check (which refuses it) is lifted,
+            // where the variant inherits it too.
+            let mut sched = sched;
+            if setting.blocking {
+                sched.remove("control_hz");
+                sub(t, "scheduler")?.remove("control_hz");
+            }
             v.insert("label".into(), setting.label().into());
             v.insert("scheduler".into(), sched.into());
             keep_variants(t, vec![v])
@@ -580,6 +594,7 @@ pub fn bench_vlm(
         checkpoint: checkpoint.to_path_buf(),
         control_hz,
         reference: reference.rows,
+        reference_accuracy,
         rows,
         seconds: started.elapsed().as_secs_f64(),
     };
@@ -790,12 +805,15 @@ mod tests {
             checkpoint: "ck".into(),
             control_hz: 10.0,
             reference: vec![reference.clone(), reference],
+            reference_accuracy: 0.8,
             rows: vec![v],
             seconds: 60.0,
         }
         .markdown();
         assert!(
-            md.contains("| VLM 1 s, p = 1, non-blocking | 50 |") && md.contains("| 50% | 1 |"),
+            md.contains("stage accuracy 80%")
+                && md.contains("| VLM 1 s, p = 1, non-blocking | 50 |")
+                && md.contains("| 50% | 1 |"),
             "{md}"
         );
     }
