@@ -44,13 +44,7 @@ struct Args {
 
 fn main() {
     let args = Args::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("VADF_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    vadf::cli::init_logging();
     let opts = VlmBenchOptions {
         episodes: args.episodes,
         blocking_episodes: args.blocking_episodes,

@@ -13,13 +13,7 @@ use vadf::error_chain;
 const TEST_PANIC: &str = "VADF_TEST_PANIC";
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("VADF_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    vadf::cli::init_logging();
     std::panic::set_hook(Box::new(debug_panic_hook));
     let run = || {
         let cli = Cli::parse();

@@ -186,8 +186,10 @@ impl Verdict {
         let [lo, hi] = self.success_difference;
         let s = &self.speedup;
         let mut why = Vec::new();
+        // A NaN bound (no chunks) is not faster either.
+        let faster = |ci: [f64; 2]| ci[0] > 1.0;
         for (what, ci) in [("chunk", s.chunk_ci), ("episode", s.episode_ci)] {
-            if !(ci[0] > 1.0) {
+            if !faster(ci) {
                 why.push(if ci[1] < 1.0 {
                     format!("slower per {what} than its twin")
                 } else {

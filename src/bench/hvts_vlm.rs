@@ -508,6 +508,8 @@ pub fn bench_vlm(
     if opts.episodes == 0 || opts.blocking_episodes == 0 {
         return Err(VadfError::invalid("episodes", "must be at least 1"));
     }
+    // A bad checkpoint is said before the tables are planned.
+    vadf_runtime::checkpoint::read_config(checkpoint)?;
     let started = Instant::now();
     let out = std::path::absolute(out).map_err(|e| VadfError::io(out, e))?;
     let table = out.join("schedule.toml");
@@ -783,7 +785,7 @@ mod tests {
                 blocking: true,
             },
             row(10.0, 1000.0),
-            &[ep.clone()],
+            std::slice::from_ref(&ep),
             &stages,
             &reference,
         );

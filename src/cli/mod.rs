@@ -17,6 +17,18 @@ pub mod sim;
 pub mod train;
 pub mod validate;
 
+/// Logs to stderr, filtered by `VADF_LOG` (default `warn`): the `vadf`
+/// binary's and the bench binaries' logging.
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("VADF_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
+
 /// `--allow-plugin PATH` of the subcommands that build plugins: a config's
 /// `[plugins] load` library is loaded only when allowed here or in the
 /// user's allow-list file (`vadf plugins allow PATH`).
