@@ -149,7 +149,11 @@ fn a_tiny_bench_evaluates_every_arm_seed_and_checkpoint() {
         assert!(u.dir.join("checkpoints/step_00000003").is_dir());
     }
     // 16 control steps cannot finish a pick-place: the report says the verdicts compare nothing
-    assert!(r.notes().contains("every success rate is 0 %"), "{}", r.notes());
+    assert!(
+        r.notes().contains("every success rate is 0 %"),
+        "{}",
+        r.notes()
+    );
     // the files
     let back: AlnBenchReport =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();

@@ -277,7 +277,9 @@ impl Trainer {
         }
         let per_v: Vec<f32> = Vec::<f32>::try_from(&per.detach().to_device(Device::Cpu))?;
         self.parts.timestep_sampler.update(&ts, &per_v, progress)?;
-        self.parts.episode_sampler.update(&eps, &ts, &per_v, progress)?;
+        self.parts
+            .episode_sampler
+            .update(&eps, &ts, &per_v, progress)?;
         self.step += 1;
         Ok(StepResult {
             loss: lv,
