@@ -364,18 +364,15 @@ pub fn variant_roles(comp: &Composition) -> Result<(Vec<ResolvedVariant>, Vec<Ro
 }
 
 /// Every variant's episodes over all checkpoints, checkpoint by checkpoint,
-/// each checkpoint's in seed order (so that two variants' lists pair up).
+/// each checkpoint's in seed order as evaluation returns them (so that two
+/// variants' lists pair up; [`Speedup::paired`] checks that they do).
 pub fn episodes_by_variant(eval: &EvalReport) -> Vec<Vec<EpisodeRecord>> {
     let n = eval.per_checkpoint.first().map_or(0, |(_, r)| r.len());
     (0..n)
         .map(|v| {
             eval.per_checkpoint
                 .iter()
-                .flat_map(|(_, results)| {
-                    let mut eps = results[v].episodes.clone();
-                    eps.sort_by_key(|e| e.seed);
-                    eps
-                })
+                .flat_map(|(_, results)| results[v].episodes.iter().cloned())
                 .collect()
         })
         .collect()
