@@ -57,6 +57,22 @@ pub fn conv1d(
     )
 }
 
+/// `nn.Conv2d(in_dim, out_dim, kernel)` (stride 1, no padding) with PyTorch's initialisation.
+pub fn conv2d(vs: &nn::Path, in_dim: i64, out_dim: i64, kernel: i64) -> nn::Conv2D {
+    let init = torch_uniform(in_dim * kernel * kernel);
+    nn::conv2d(
+        vs,
+        in_dim,
+        out_dim,
+        kernel,
+        nn::ConvConfig {
+            ws_init: init,
+            bs_init: init,
+            ..Default::default()
+        },
+    )
+}
+
 /// `nn.ConvTranspose1d(in_dim, out_dim, kernel, stride, padding)` with PyTorch's
 /// initialisation (fan-in from the weight's second dimension, as PyTorch computes it).
 pub fn conv_transpose1d(

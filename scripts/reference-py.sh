@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# The reference Python packages the vision fixtures are made with
+# (tools/make_vision_fixtures.py), installed next to the project's torch 2.13
+# without their pins, in a directory of their own outside the venv:
+#   torchvision 0.28.0 (torch 2.13's) and lerobot 0.4.4, whose PyPI metadata
+#   requires torch < 2.11 but whose diffusion policy (what we use of it:
+#   DiffusionRgbEncoder, DiffusionPolicy) runs on 2.13; the fixture script
+#   exercises exactly that and fails if it does not.
+# The project venv keeps torch 2.13; CI does not need any of this (the
+# fixtures are committed). Prints the PYTHONPATH to use:
+#   PYTHONPATH=$(bash scripts/reference-py.sh) .venv/bin/python tools/make_vision_fixtures.py
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+source scripts/env.sh >/dev/null
+dir="${VADF_REFERENCE_PY:-$HOME/.cache/vadf-rs/reference-py}"
+stamp="$dir/.installed-2"
+if [ ! -e "$stamp" ]; then
+  # lerobot and the modules its diffusion policy imports, each without dependencies
+  "$VIRTUAL_ENV/bin/pip" install --quiet --upgrade --no-deps --target "$dir" \
+    torchvision==0.28.0 pillow==13.0.0 lerobot==0.4.4 \
+    accelerate==1.16.0 av==18.1.1 datasets==5.2.0 deepdiff==9.3.0 diffusers==0.43.0 \
+    dill==0.4.1 draccus==0.11.6 einops==0.8.2 future==1.0.0 imageio==2.38.2 \
+    iso8601==2.1.0 mergedeep==1.3.4 multiprocess==0.70.19 mypy_extensions==1.2.0 \
+    orderly_set==5.5.0 pandas==3.1.2 pyarrow==26.0.1 python_dateutil==4.0.0 pytz==2026.6 \
+    pyyaml_include==2.2 pyserial==3.5 toml==0.10.2 typing_inspect==0.9.0 tzdata==2026.6 \
+    xxhash==4.1.0 requests==2.34.2 urllib3==2.8.1 idna==3.22 certifi==2026.10.19.post1 \
+    charset_normalizer==3.5.3 regex==2026.12.10 importlib_metadata==10.2.0 zipp==4.1.2 \
+    tqdm==4.70.2 >&2
+  touch "$stamp"
+fi
+echo "$dir"
