@@ -466,3 +466,48 @@ fn a_misspelt_key_in_any_table_of_any_example_is_refused() {
         accepted.join("\n")
     );
 }
+
+/// The count a config's header states for `vadf inspect params <it>`
+/// (`... -> 288,378,562 parameters`), if it states one.
+fn stated_parameters(text: &str, file: &str) -> Option<i64> {
+    let line = text
+        .lines()
+        .find(|l| l.contains(&format!("vadf inspect params {CONFIGS}/{file}")))?;
+    let after = line.split("->").nth(1)?;
+    let digits: String = after
+        .split_whitespace()
+        .next()?
+        .chars()
+        .filter(|c| *c != ',')
+        .collect();
+    digits.parse().ok()
+}
+
+/// The parameter counts the configs state (DP's image Push-T DP-C, LeRobot's
+/// diffusion_pusht, DP's low-dim DP-T: the references' own counts, from
+/// tools/make_vision_fixtures.py and tools/make_dpt_fixture.py) are what
+/// `vadf inspect params` counts in the built backbone.
+#[test]
+fn stated_parameter_counts_are_the_built_backbones() {
+    let mut checked = Vec::new();
+    for path in configs().into_iter().filter(|p| external(p).is_none()) {
+        let text = std::fs::read_to_string(&path).unwrap();
+        let Some(stated) = stated_parameters(&text, &name(&path)) else {
+            continue;
+        };
+        let comp = Composition::from_str(&path, &text).unwrap();
+        let count = vadf::cli::inspect::param_count(&comp).unwrap();
+        assert_eq!(count.total, stated, "{}", name(&path));
+        checked.push(name(&path));
+    }
+    for must in [
+        "dp-image-pusht.toml",
+        "lerobot-diffusion-pusht.toml",
+        "pusht-dpt-params.toml",
+    ] {
+        assert!(
+            checked.iter().any(|c| c == must),
+            "{must} states no count: {checked:?}"
+        );
+    }
+}

@@ -6,7 +6,8 @@
   torchvision ResNet-18: `resnet18(weights=None)`, `fc = Identity()`,
   BatchNorm2d -> GroupNorm(c // 16, c) (DP's replace_bn_with_gn), centre crop
   to 76x76 at eval (torchvision CenterCrop, as DP's CropRandomizer in eval),
-  ImageNet Normalize. Names: `obs_encoder.key_model_map.image.*`.
+  ImageNet Normalize, fed frames in [-1, 1] as DP's policy does (its image
+  range normaliser). Names: `obs_encoder.key_model_map.image.*`.
 - LeRobot's encoder: the real `lerobot.policies.diffusion.modeling_diffusion
   .DiffusionRgbEncoder` (lerobot 0.4.4 on torch 2.13, see
   scripts/reference-py.sh), crop 84x84, 32 keypoints, GroupNorm. Names:
@@ -130,7 +131,8 @@ def main():
     lr = classes[4](lerobot_config(classes)).eval()
     rule_fill(lr)
     with torch.no_grad():
-        dp_out = dp(frames)
+        # DP's policy normalises frames to [-1, 1] (get_image_range_normalizer) before the encoder
+        dp_out = dp(frames * 2 - 1)
         lr_out = lr(frames)
     tensors = {
         "frames": frames.contiguous(),

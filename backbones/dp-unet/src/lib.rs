@@ -4,7 +4,11 @@
 //! [`vadf_api::Denoiser`] registered under the name `dp-unet`. The
 //! observation condition is DP's `obs_as_global_cond`: the `n_obs_steps`
 //! state rows flattened, `[B, n_obs_steps * state_dim]`, appended to the
-//! timestep embedding and fed to every residual block by FiLM.
+//! timestep embedding and fed to every residual block by FiLM. With an
+//! `image_encoder` table ([`vadf_vision`]: DP's ResNet-18 or LeRobot's
+//! spatial-softmax encoder) each step's camera frame is encoded and its
+//! features joined to the step's state, in the reference's order (DP:
+//! image then state; LeRobot: state then image), before flattening.
 //!
 //! Parameter names are DP's `state_dict` names (see `vadf-nn`), so DP
 //! weights load with [`DpUnet::load_dp_state_dict`]; [`names`] says which
@@ -18,6 +22,7 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 use vadf_api::{BuildContext, Denoiser, ObsBatch, PolicyDims, Result, VadfError};
 use vadf_nn::{ConditionalUnet1D, LoadReport, UnetConfig};
+use vadf_vision::{ImageEncoder, ImageEncoderConfig};
 
 /// The crate's errors.
 #[derive(Debug, thiserror::Error)]
@@ -49,19 +54,23 @@ pub enum DpUnetError {
     /// The shared layers failed.
     #[error(transparent)]
     Nn(#[from] vadf_nn::NnError),
+    /// The image encoder failed.
+    #[error(transparent)]
+    Vision(#[from] vadf_vision::VisionError),
 }
 
 impl From<DpUnetError> for VadfError {
     fn from(e: DpUnetError) -> Self {
         match e {
             DpUnetError::Nn(n) => n.into(),
+            DpUnetError::Vision(v) => v.into(),
             other => VadfError::plugin("vadf-dp-unet", other),
         }
     }
 }
 
 /// The `dp-unet` plugin's TOML table; defaults are DP-C's (Push-T low-dim).
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DpUnetConfig {
     /// Width of the timestep embedding.
@@ -77,6 +86,8 @@ pub struct DpUnetConfig {
     /// Observations as a global condition (DP's default). `false` (DP's
     /// inpainting variant, observations inside the trajectory) is not supported.
     pub obs_as_global_cond: bool,
+    /// The camera frame's encoder (none: state only); needs `policy.image_size`.
+    pub image_encoder: Option<ImageEncoderConfig>,
 }
 
 impl Default for DpUnetConfig {
@@ -88,6 +99,7 @@ impl Default for DpUnetConfig {
             n_groups: 8,
             cond_predict_scale: true,
             obs_as_global_cond: true,
+            image_encoder: None,
         }
     }
 }
@@ -114,7 +126,7 @@ impl DpUnetConfig {
         }
         let u = UnetConfig {
             input_dim: dims.action_dim as i64,
-            global_cond_dim: Some((dims.n_obs_steps * dims.state_dim) as i64),
+            global_cond_dim: Some(dims.n_obs_steps as i64 * self.step_features(dims)?),
             diffusion_step_embed_dim: self.diffusion_step_embed_dim,
             down_dims: self.down_dims.clone(),
             kernel_size: self.kernel_size,
@@ -137,11 +149,41 @@ impl DpUnetConfig {
     }
 }
 
+impl DpUnetConfig {
+    /// Condition features per observation step: the state, plus the image
+    /// features when there is an encoder (checked against `policy.image_size`).
+    pub fn step_features(&self, dims: &PolicyDims) -> std::result::Result<i64, DpUnetError> {
+        let state = dims.state_dim as i64;
+        match (&self.image_encoder, dims.image_size) {
+            (None, None) => Ok(state),
+            (Some(e), Some([h, w])) => {
+                e.validate([h as i64, w as i64])?;
+                Ok(state + e.feature_dim())
+            }
+            (Some(_), None) => Err(DpUnetError::Config {
+                key: "image_encoder",
+                message: "the policy has no images: set `[policy] image_size = [H, W]` \
+                          (and a robot or dataset that provides frames of that size)"
+                    .into(),
+            }),
+            (None, Some(_)) => Err(DpUnetError::Config {
+                key: "image_encoder",
+                message: "`policy.image_size` is set but the backbone has no image encoder: \
+                          add `[backbone.image_encoder]` with `kind = \"dp\"` (Diffusion \
+                          Policy's ResNet-18) or `kind = \"lerobot\"` (LeRobot's spatial softmax)"
+                    .into(),
+            }),
+        }
+    }
+}
+
 /// DP-C: a [`ConditionalUnet1D`] over the action chunk, conditioned on the
-/// flattened observation window.
+/// flattened observation window (and its encoded camera frames).
 pub struct DpUnet {
     vs: VarStore,
     net: ConditionalUnet1D,
+    image: Option<(ImageEncoder, bool)>,
+    cond_dim: i64,
     dims: PolicyDims,
 }
 
@@ -163,10 +205,19 @@ impl DpUnet {
         tch::manual_seed(seed as i64);
         let vs = VarStore::new(device);
         let net = ConditionalUnet1D::new(&vs.root(), &ucfg)?;
+        let image = match (&config.image_encoder, dims.image_size) {
+            (Some(e), Some([h, w])) => Some((
+                ImageEncoder::new(&vs.root(), e, [h as i64, w as i64])?,
+                e.state_first(),
+            )),
+            _ => None,
+        };
         drop(guard);
         Ok(DpUnet {
             vs,
             net,
+            image,
+            cond_dim: ucfg.global_cond_dim.unwrap_or(0),
             dims: dims.clone(),
         })
     }
@@ -193,7 +244,7 @@ impl Denoiser for DpUnet {
         &mut self.vs
     }
 
-    fn encode(&self, obs: &ObsBatch, _train: bool) -> Result<Tensor> {
+    fn encode(&self, obs: &ObsBatch, train: bool) -> Result<Tensor> {
         let s = obs.state.size();
         let (to, ds) = (self.dims.n_obs_steps as i64, self.dims.state_dim as i64);
         if s.len() != 3 || s[1] != to || s[2] != ds || s[0] < 1 {
@@ -210,11 +261,36 @@ impl Denoiser for DpUnet {
                 format!("{:?}", obs.state.kind()),
             ));
         }
-        // DP: global_cond = nobs[:, :To].reshape(B, -1)
-        Ok(obs
-            .state
+        let state = obs.state.f_to_device(self.vs.device())?;
+        let Some((encoder, state_first)) = &self.image else {
+            // DP: global_cond = nobs[:, :To].reshape(B, -1)
+            return Ok(state.f_reshape([s[0], to * ds])?);
+        };
+        let [h, w] = self.dims.image_size.map_or([0, 0], |s| s.map(i64::from));
+        let expected = format!(
+            "[{}, {to}, 3, {h}, {w}] float in [0, 1] (policy.image_size)",
+            s[0]
+        );
+        let images = obs
+            .image
+            .as_ref()
+            .ok_or_else(|| VadfError::shape("obs.image", expected.clone(), "none"))?;
+        if images.size() != [s[0], to, 3, h, w] || images.kind() != Kind::Float {
+            return Err(VadfError::shape(
+                "obs.image",
+                expected,
+                format!("{:?} {:?}", images.size(), images.kind()),
+            ));
+        }
+        // DP: obs_encoder(x[:, :To].reshape(-1, ...)).reshape(B, -1); LeRobot:
+        // cat([state, rgb_encoder(...)], -1).flatten(1)
+        let x = images
             .f_to_device(self.vs.device())?
-            .f_reshape([s[0], to * ds])?)
+            .f_reshape([s[0] * to, 3, h, w])?;
+        let f = encoder.forward(&x, train).map_err(DpUnetError::from)?;
+        let f = f.f_reshape([s[0], to, encoder.feature_dim()])?;
+        let parts = if *state_first { [state, f] } else { [f, state] };
+        Ok(Tensor::f_cat(&parts, -1)?.f_reshape([s[0], self.cond_dim])?)
     }
 
     fn predict(
@@ -247,7 +323,7 @@ impl Denoiser for DpUnet {
                 format!("{:?}", timesteps.kind()),
             ));
         }
-        let g = (self.dims.n_obs_steps * self.dims.state_dim) as i64;
+        let g = self.cond_dim;
         if cond.size() != [s[0], g] {
             return Err(VadfError::shape(
                 "cond",
@@ -265,6 +341,9 @@ fn parse(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<DpUnetConf
         DpUnetError::Config { key, message } => ctx.config_error(key, message),
         DpUnetError::Nn(vadf_nn::NnError::Config { key, message }) => {
             ctx.config_error(key, message)
+        }
+        DpUnetError::Vision(vadf_vision::VisionError::Config { key, message }) => {
+            ctx.config_error("image_encoder", format!("`{key}`: {message}"))
         }
         other => other.into(),
     })?;

@@ -1,7 +1,8 @@
 //! The two image encoders, selected by [`ImageEncoderConfig::kind`]:
 //!
 //! - `dp`: Diffusion Policy's `MultiImageObsEncoder` for one RGB key
-//!   (`diffusion_policy/model/vision/multi_image_obs_encoder.py`): crop
+//!   (`diffusion_policy/model/vision/multi_image_obs_encoder.py`) after
+//!   DP's image range normaliser (`[0, 1]` → `[-1, 1]`): crop
 //!   (`CropRandomizer` at train, `CenterCrop` at eval), ImageNet
 //!   normalisation, ResNet-18 with GroupNorm and `fc = Identity`, i.e. global
 //!   average pooling to 512 features. Parameters under
@@ -13,7 +14,7 @@
 //!   and ReLU. Parameters under `rgb_encoder.` (`backbone.{0,1,4..7}`,
 //!   `pool.nets`, `out`); the fixed `pool.pos_grid` buffer is computed, not stored.
 use serde::{Deserialize, Serialize};
-use tch::nn::{self, Module as _};
+use tch::nn;
 use tch::{Kind, Tensor};
 
 use crate::crop::{Crop, RandomCrop};
@@ -57,6 +58,11 @@ pub struct ImageEncoderConfig {
     /// See `mean`.
     #[serde(default)]
     pub std: Option<[f64; 3]>,
+    /// Map `[0, 1]` to `[-1, 1]` before the crop: DP's image range
+    /// normaliser (`get_image_range_normalizer`), which its policies apply
+    /// to frames before the encoder. Default: true for `dp`, false for `lerobot`.
+    #[serde(default)]
+    pub signed_input: Option<bool>,
     /// Spatial-softmax keypoints (`lerobot` only; default 32).
     #[serde(default)]
     pub keypoints: Option<i64>,
@@ -79,6 +85,7 @@ impl ImageEncoderConfig {
             crop: None,
             mean: None,
             std: None,
+            signed_input: None,
             keypoints: None,
             camera: None,
         }
@@ -183,6 +190,7 @@ enum Head {
 /// An image encoder: `[N, 3, H, W]` in `[0, 1]` → `[N, feature_dim]`.
 #[derive(Debug)]
 pub struct ImageEncoder {
+    signed_input: bool,
     crop: Option<Crop>,
     norm: Option<(Tensor, Tensor)>,
     trunk: ResNet18,
@@ -270,6 +278,9 @@ impl ImageEncoder {
             }
         };
         Ok(ImageEncoder {
+            signed_input: config
+                .signed_input
+                .unwrap_or(config.kind == EncoderKind::Dp),
             crop,
             norm,
             trunk,
@@ -307,6 +318,9 @@ impl ImageEncoder {
             Some(c) => c.apply(images, train)?,
             None => images.shallow_clone(),
         };
+        if self.signed_input {
+            x = x * 2.0 - 1.0;
+        }
         if let Some((m, sd)) = &self.norm {
             x = (x - m) / sd;
         }
