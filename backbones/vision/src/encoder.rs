@@ -168,6 +168,17 @@ impl ImageEncoderConfig {
                 if self.keypoints.is_some_and(|k| k < 1) {
                     return refuse("keypoints", "at least 1".into());
                 }
+                let [h, w] = self.crop.unwrap_or(image_size);
+                if ResNet18::feature_map_size(h, w) == (1, 1) {
+                    return refuse(
+                        "crop",
+                        format!(
+                            "a {h}x{w} input leaves ResNet-18 a 1x1 feature map, where every \
+                             spatial-softmax keypoint is the same constant (no gradient reaches \
+                             the trunk): use frames and crop of at least 33 pixels a side"
+                        ),
+                    );
+                }
             }
         }
         Ok(())
@@ -340,5 +351,67 @@ impl ImageEncoder {
                 xy.apply(out).relu()
             }
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unusable_configs_are_refused_naming_the_key() {
+        let mut lr = ImageEncoderConfig::new(EncoderKind::Lerobot);
+        lr.crop = Some([28, 28]);
+        let e = lr.validate([96, 96]).unwrap_err().to_string();
+        assert!(e.contains("`crop`") && e.contains("1x1 feature map"), "{e}");
+        lr.crop = Some([84, 84]);
+        assert!(lr.validate([96, 96]).is_ok());
+        lr.crop = Some([100, 84]);
+        assert!(lr
+            .validate([96, 96])
+            .unwrap_err()
+            .to_string()
+            .contains("fit inside"));
+        let mut dp = ImageEncoderConfig::new(EncoderKind::Dp);
+        dp.keypoints = Some(32);
+        assert!(dp
+            .validate([96, 96])
+            .unwrap_err()
+            .to_string()
+            .contains("`keypoints`"));
+        dp.keypoints = None;
+        dp.width = 24;
+        assert!(dp
+            .validate([96, 96])
+            .unwrap_err()
+            .to_string()
+            .contains("`width`"));
+        dp.width = 64;
+        dp.mean = Some([0.5; 3]);
+        assert!(dp
+            .validate([96, 96])
+            .unwrap_err()
+            .to_string()
+            .contains("both"));
+        dp.std = Some([0.0, 1.0, 1.0]);
+        assert!(dp
+            .validate([96, 96])
+            .unwrap_err()
+            .to_string()
+            .contains("positive"));
+    }
+
+    #[test]
+    fn feature_map_sizes_are_what_a_forward_gives() {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let r = ResNet18::new(&vs.root(), 16, crate::resnet::Layout::Torchvision).unwrap();
+        for (h, w) in [(84, 84), (76, 76), (44, 30), (33, 33)] {
+            let f = r.forward(&Tensor::zeros(
+                [1, 3, h, w],
+                (Kind::Float, tch::Device::Cpu),
+            ));
+            let (fh, fw) = ResNet18::feature_map_size(h, w);
+            assert_eq!(f.size(), [1, 128, fh, fw], "{h}x{w}");
+        }
     }
 }
