@@ -28,6 +28,7 @@ Run from the repository root:
 """
 import json
 import math
+import pathlib
 import os
 import sys
 import types
@@ -121,6 +122,52 @@ def lerobot_config(classes, **kw):
     )
 
 
+POLICY = dict(horizon=8, n_obs_steps=2, n_action_steps=4)
+UNET = dict(diffusion_step_embed_dim=16, down_dims=[16, 32], kernel_size=5, n_groups=8)
+
+
+def policy_fixtures(classes, frames):
+    """Whole image policies for the importers: DP's (MultiImageObsEncoder +
+    ConditionalUnet1D, global_cond = [image features, agent_pos] per step) and
+    LeRobot's real DiffusionPolicy (global_cond = [state, image features]),
+    small U-Nets, rule weights, one noise prediction each. LeRobot's
+    config.json is the one `_save_pretrained` writes; its model.safetensors
+    (45 MB) is rebuilt by the test from the names and the rule."""
+    b, to = 2, POLICY["n_obs_steps"]
+    g = torch.Generator().manual_seed(5)
+    sample = torch.randn((b, POLICY["horizon"], 2), generator=g)
+    timestep = torch.tensor([3, 71], dtype=torch.int64)
+    state = torch.randn((b, to, 2), generator=g)  # normalised, as the network sees it
+    images = frames.repeat(2, 1, 1, 1)[: b * to].reshape(b, to, 3, *IMAGE)
+    images[1] = images[1].flip(-1)
+    # DP
+    enc = DpImageEncoder().eval()
+    rule_fill(enc)
+    unet = ConditionalUnet1D(input_dim=2, global_cond_dim=(512 + 2) * to, cond_predict_scale=True, **UNET).eval()
+    rule_fill(unet)
+    with torch.no_grad():
+        feats = enc(images.reshape(b * to, 3, *IMAGE) * 2 - 1).reshape(b, to, -1)
+        dp_out = unet(sample, timestep, global_cond=torch.cat([feats, state], -1).reshape(b, -1))
+    # LeRobot
+    cfg = lerobot_config(classes, **POLICY, **{k: v for k, v in UNET.items()})
+    policy = classes[3](cfg).eval()
+    rule_fill(policy)
+    with torch.no_grad():
+        batch = {"observation.state": state, "observation.images": images.unsqueeze(2)}
+        cond = policy.diffusion._prepare_global_conditioning(batch)
+        lr_out = policy.diffusion.unet(sample, timestep, global_cond=cond)
+    lr_dir = os.path.join(OUT, "..", "import", "lerobot-image")
+    os.makedirs(lr_dir, exist_ok=True)
+    cfg._save_pretrained(pathlib.Path(lr_dir))
+    tensors = {"policy.sample": sample, "policy.timestep": timestep, "policy.state": state,
+               "policy.images": images.contiguous(), "dp_policy.expected": dp_out.contiguous(),
+               "lerobot_policy.expected": lr_out.contiguous()}
+    meta = {"dp_policy": {"obs_encoder": shapes(enc.key_model_map, "obs_encoder.key_model_map."),
+                          "model": shapes(unet, "model.")},
+            "lerobot_policy": {"policy": shapes(policy)}}
+    return tensors, meta
+
+
 def main():
     torch.manual_seed(0)
     classes = import_lerobot_diffusion()
@@ -146,6 +193,9 @@ def main():
                     "buffers": {"diffusion.rgb_encoder.pool.pos_grid": lr.pool.pos_grid.tolist()}},
     }
     os.makedirs(OUT, exist_ok=True)
+    more, more_meta = policy_fixtures(classes, frames)
+    tensors.update(more)
+    meta.update(more_meta)
     save_file(tensors, os.path.join(OUT, "vision_encoders.safetensors"))
     with open(os.path.join(OUT, "vision_encoders.json"), "w") as f:
         json.dump(meta, f, indent=1)

@@ -141,8 +141,10 @@ pub(crate) fn sorted_variables(denoiser: &dyn Denoiser) -> Vec<(String, Tensor)>
 ///
 /// `inputs` is a safetensors file with `sample` `[B, horizon, action_dim]`,
 /// `timestep` `[B]` (int64) and either `obs` `[B, n_obs_steps, state_dim]`
-/// (already normalised, as the network sees it) or `cond` (the backbone's
-/// condition). Writes `output` (and `cond`) to `out`.
+/// (already normalised, as the network sees it; with `image`
+/// `[B, n_obs_steps, 3, H, W]` in `[0, 1]` and `points` `[B, n_obs_steps, N, 3]`
+/// for backbones that see them) or `cond` (the backbone's condition).
+/// Writes `output` (and `cond`) to `out`.
 pub fn forward(
     checkpoint: &Path,
     inputs: &Path,
@@ -272,8 +274,8 @@ fn condition(
             denoiser.encode(
                 &ObsBatch {
                     state: obs.to_kind(Kind::Float),
-                    image: None,
-                    points: None,
+                    image: inputs.get("image").map(|t| t.to_kind(Kind::Float)),
+                    points: inputs.get("points").map(|t| t.to_kind(Kind::Float)),
                 },
                 false,
             )

@@ -7,12 +7,15 @@ use crate::DpUnetError;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
     /// A DP policy `state_dict` (e.g. from `tools/export_dp_ckpt.py`): the
-    /// `ConditionalUnet1D` under `model.` in DP's own names,
-    /// `normalizer.params_dict.*` and anything else beside it.
+    /// `ConditionalUnet1D` under `model.` in DP's own names, an image
+    /// policy's `obs_encoder.*` (kept as they are: the `dp` image encoder's
+    /// names), `normalizer.params_dict.*` and anything else beside it.
     DpPolicy,
     /// A LeRobot diffusion `model.safetensors`: the U-Net under
-    /// `diffusion.unet.` in LeRobot's spelling ([`lerobot_to_dp_name`]),
-    /// `Normalize` buffers beside it.
+    /// `diffusion.unet.` in LeRobot's spelling ([`lerobot_to_dp_name`]), an
+    /// image policy's `diffusion.rgb_encoder.*` (as the `lerobot` image
+    /// encoder's `rgb_encoder.*`; its fixed `pool.pos_grid` buffer is not a
+    /// weight), `Normalize` buffers beside it.
     LeRobot,
 }
 
@@ -30,15 +33,16 @@ pub struct NameMap {
 const DP_PREFIX: &str = "model.";
 const LEROBOT_PREFIX: &str = "diffusion.unet.";
 const LEROBOT_IMAGES: &str = "diffusion.rgb_encoder.";
+const DP_IMAGES: &str = "obs_encoder.";
+/// The image encoders' names in this backbone.
+const IMAGE_PREFIXES: [&str; 2] = ["obs_encoder.", "rgb_encoder."];
 
 impl NameMap {
     /// Sorts `names` of a checkpoint in `format`.
     ///
     /// # Errors
-    /// [`DpUnetError::Tensor`] naming a LeRobot image encoder tensor (this
-    /// backbone conditions on low-dim state only) or a `diffusion.unet.*`
-    /// name that is no U-Net parameter; [`DpUnetError::NoNetwork`] when no
-    /// name is the network's.
+    /// [`DpUnetError::Tensor`] naming a `diffusion.unet.*` name that is no
+    /// U-Net parameter; [`DpUnetError::NoNetwork`] when no name is the network's.
     pub fn new<'a>(
         format: Format,
         names: impl IntoIterator<Item = &'a str>,
@@ -50,20 +54,24 @@ impl NameMap {
                 for n in &names {
                     match n.strip_prefix(DP_PREFIX) {
                         Some(rest) => weights.push((n.to_string(), rest.to_string())),
+                        None if n.starts_with(DP_IMAGES) => {
+                            weights.push((n.to_string(), n.to_string()))
+                        }
                         None => other.push(n.to_string()),
                     }
                 }
             }
             Format::LeRobot => {
-                if let Some(n) = names.iter().find(|n| n.starts_with(LEROBOT_IMAGES)) {
-                    return Err(DpUnetError::Tensor {
-                        name: n.to_string(),
-                        message: "this LeRobot policy encodes images; the dp-unet backbone \
-                                  conditions on low-dim state only"
-                            .into(),
-                    });
-                }
                 for n in &names {
+                    if let Some(rest) = n.strip_prefix("diffusion.") {
+                        if n.starts_with(LEROBOT_IMAGES) {
+                            match n.ends_with(".pool.pos_grid") {
+                                true => other.push(n.to_string()),
+                                false => weights.push((n.to_string(), rest.to_string())),
+                            }
+                            continue;
+                        }
+                    }
                     let Some(rest) = n.strip_prefix(LEROBOT_PREFIX) else {
                         other.push(n.to_string());
                         continue;
@@ -108,9 +116,19 @@ impl NameMap {
     /// whether or not the source has it.
     pub fn source_name(&self, dp: &str) -> String {
         match self.format {
+            Format::DpPolicy if dp.starts_with(DP_IMAGES) => dp.to_string(),
             Format::DpPolicy => format!("{DP_PREFIX}{dp}"),
+            Format::LeRobot if dp.starts_with("rgb_encoder.") => format!("diffusion.{dp}"),
             Format::LeRobot => format!("{LEROBOT_PREFIX}{}", dp_to_lerobot_name(dp)),
         }
+    }
+
+    /// The source name of an image encoder weight, if the checkpoint has one.
+    pub fn image_tensor(&self) -> Option<&str> {
+        self.weights
+            .iter()
+            .find(|(_, ours)| IMAGE_PREFIXES.iter().any(|p| ours.starts_with(p)))
+            .map(|(src, _)| src.as_str())
     }
 }
 
@@ -298,18 +316,43 @@ mod tests {
             e.contains("`diffusion.unet.bogus.weight`") && e.contains("not a parameter"),
             "{e}"
         );
-        let e = NameMap::new(
+        let m = NameMap::new(
             Format::LeRobot,
             [
                 "diffusion.unet.final_conv.1.weight",
                 "diffusion.rgb_encoder.backbone.0.weight",
+                "diffusion.rgb_encoder.pool.pos_grid",
             ],
         )
-        .unwrap_err()
-        .to_string();
-        assert!(
-            e.contains("`diffusion.rgb_encoder.backbone.0.weight`") && e.contains("images"),
-            "{e}"
+        .unwrap();
+        assert_eq!(m.weights[1].1, "rgb_encoder.backbone.0.weight");
+        assert_eq!(
+            m.other,
+            vec!["diffusion.rgb_encoder.pool.pos_grid".to_string()]
+        );
+        assert_eq!(
+            m.image_tensor(),
+            Some("diffusion.rgb_encoder.backbone.0.weight")
+        );
+        assert_eq!(
+            m.source_name("rgb_encoder.out.bias"),
+            "diffusion.rgb_encoder.out.bias"
+        );
+        let dp = NameMap::new(
+            Format::DpPolicy,
+            [
+                "model.final_conv.1.weight",
+                "obs_encoder.key_model_map.image.conv1.weight",
+            ],
+        )
+        .unwrap();
+        assert_eq!(
+            dp.weights[1].1,
+            "obs_encoder.key_model_map.image.conv1.weight"
+        );
+        assert_eq!(
+            dp.source_name("obs_encoder.key_model_map.image.bn1.bias"),
+            "obs_encoder.key_model_map.image.bn1.bias"
         );
         let e = NameMap::new(Format::LeRobot, ["normalize_inputs.x"])
             .unwrap_err()

@@ -35,6 +35,7 @@ fn tiny() -> DpUnetConfig {
         n_groups: 8,
         cond_predict_scale: true,
         obs_as_global_cond: true,
+        image_encoder: None,
     }
 }
 
@@ -164,6 +165,7 @@ fn dp_weights_through_the_denoiser_match_pytorch() {
         n_groups: 4,
         cond_predict_scale: true,
         obs_as_global_cond: true,
+        image_encoder: None,
     };
     let mut d = DpUnet::new(&cfg, &dims(3, 2, 16), Device::Cpu, 0).unwrap();
     let weights = vadf_nn::strip_prefix(&t, "weights");

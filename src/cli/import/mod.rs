@@ -12,6 +12,8 @@
 //!   `Normalize` buffers (`normalize_inputs.buffer_observation_state.{min,max}`
 //!   or `{mean,std}`, `unnormalize_outputs.buffer_action.*`), and the network
 //!   and scheduler options of `config.json` checked against the given config.
+//! - Image policies (DP's `obs_encoder.*`, LeRobot's `diffusion.rgb_encoder.*`)
+//!   load into the config's `[backbone.image_encoder]` ([`images`]).
 //!
 //! Which tensors are the network's, under which name, is the backbone's
 //! knowledge ([`vadf_dp_unet::names`]). Both build the config's backbone, load
@@ -20,6 +22,8 @@
 //! write `model.safetensors` and `ema.safetensors` (the same weights: DP's
 //! exported EMA policy, LeRobot's only weights), `normalizer.json` and
 //! `config.toml` (the given config's text).
+mod images;
+
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -203,12 +207,13 @@ fn finish_import(
     norm: Normalisation,
     out: &Path,
 ) -> Result<ImportReport> {
+    let image_used = images::check(&cfg.comp, &net)?;
     let (tensors, parameters) = write_import(cfg, &net, norm.normalizers, out)?;
     let mut unused: Vec<String> = net
         .names
         .other
         .into_iter()
-        .filter(|n| !norm.used.contains(n))
+        .filter(|n| !norm.used.contains(n) && !image_used.contains(n))
         .collect();
     unused.sort();
     Ok(ImportReport {
@@ -425,8 +430,8 @@ impl LeRobotConfig {
 
 /// Imports a LeRobot diffusion checkpoint directory into `out`.
 ///
-/// Only state-based LeRobot policies fit the `dp-unet` backbone: image
-/// encoders (`diffusion.rgb_encoder.*`) are refused. An
+/// An image policy's `diffusion.rgb_encoder.*` loads into the config's
+/// `lerobot` image encoder, its vision options checked ([`images`]). An
 /// `observation.environment_state` feature is concatenated after
 /// `observation.state` per step, as LeRobot's global conditioning does, so the
 /// config's `state_dim` must be their sum. Without normaliser buffers (newer
@@ -452,6 +457,7 @@ pub fn import_lerobot(
 fn check_lerobot_config(comp: &Composition, lr: &LeRobotConfig, config: &Path) -> Result<()> {
     let mut errors = Vec::new();
     network_mismatches(comp, lr, &mut errors)?;
+    images::lerobot_mismatches(comp, lr, &mut errors);
     noise_mismatches(comp, lr, &mut errors);
     if !errors.is_empty() {
         return Err(VadfError::invalid(
