@@ -269,6 +269,21 @@ impl Composition {
                 "state_dim and action_dim must be at least 1".into(),
             ));
         }
+        if let Some(ix) = &p.state_indices {
+            let mut sorted = ix.clone();
+            sorted.sort_unstable();
+            sorted.dedup();
+            if ix.len() != p.state_dim || sorted.len() != ix.len() {
+                return Err(err(
+                    "state_indices",
+                    format!(
+                        "{ix:?}: {} distinct indices into the source's state, one per policy \
+                         state entry (state_dim = {})",
+                        p.state_dim, p.state_dim
+                    ),
+                ));
+            }
+        }
         if p.n_obs_steps == 0 || p.n_obs_steps > p.horizon {
             return Err(err(
                 "n_obs_steps",
@@ -377,5 +392,26 @@ mod tests {
         for good in ["demo", "pick-place.v2", "..x", "run 1"] {
             assert_eq!(load(good).unwrap().config.name, good);
         }
+    }
+
+    #[test]
+    fn state_indices_must_be_distinct_and_one_per_state_entry() {
+        let with = |ix: &str| {
+            Composition::from_str(
+                Path::new("run.toml"),
+                &format!("{POLICY}state_indices = {ix}\n"),
+            )
+        };
+        for bad in ["[0, 1]", "[0, 1, 1]", "[0, 1, 2, 3]"] {
+            let e = with(bad).err().expect(bad).to_string();
+            assert!(
+                e.contains("`policy.state_indices`") && e.contains("distinct"),
+                "{bad}: {e}"
+            );
+        }
+        let ok = with("[4, 0, 1]").unwrap();
+        assert_eq!(ok.config.policy.state_indices, Some(vec![4, 0, 1]));
+        assert!(ok.config.policy.takes_source_state(5));
+        assert!(!ok.config.policy.takes_source_state(4));
     }
 }

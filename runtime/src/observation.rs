@@ -49,21 +49,23 @@ impl<'a> ObsBatchBuilder<'a> {
     /// step in errors ("observation 2", "step 417 of the dataset").
     pub fn push(&mut self, what: &dyn Fn() -> String, step: ObsStep<'_>) -> Result<()> {
         let d = self.dims;
-        if step.state.len() != d.state_dim {
+        if !d.takes_source_state(step.state.len()) {
             return Err(RuntimeError::Shape {
                 what: format!("{} state", what()),
-                expected: format!("[{}] (policy.state_dim)", d.state_dim),
+                expected: d.source_state_needs(),
                 found: format!("[{}]", step.state.len()),
             });
         }
-        if let Some(j) = step.state.iter().position(|v| !v.is_finite()) {
+        let start = self.state.len();
+        d.push_policy_state(step.state, &mut self.state);
+        if let Some(j) = self.state[start..].iter().position(|v| !v.is_finite()) {
+            let source = d.state_indices.as_ref().map_or(j, |ix| ix[j]);
             return Err(RuntimeError::Observation(format!(
-                "state[{j}] of {} is {}",
+                "state[{source}] of {} is {}",
                 what(),
-                step.state[j]
+                step.state[source]
             )));
         }
-        self.state.extend_from_slice(step.state);
         if let Some([h, w]) = d.image_size {
             let f = step.image.ok_or_else(|| {
                 RuntimeError::Observation(format!(
@@ -140,6 +142,7 @@ mod tests {
             n_action_steps: 2,
             image_size: image.then_some([1, 2]),
             n_points: points.then_some(2),
+            state_indices: None,
         }
     }
 
@@ -208,5 +211,44 @@ mod tests {
             .finish(&LinearNormalizer::identity(2), Device::Cpu)
             .unwrap_err();
         assert!(e.to_string().contains("0 observation steps"), "{e}");
+    }
+
+    #[test]
+    fn state_indices_pick_the_policys_entries_of_the_source_state() {
+        let mut d = dims(false, false);
+        d.state_indices = Some(vec![3, 1]);
+        let mut b = ObsBatchBuilder::new(&d, 1);
+        for row in [
+            [0.0, 1.0, f32::NAN, 3.0, 4.0],
+            [10.0, 11.0, 12.0, 13.0, 14.0],
+        ] {
+            // a NaN the policy does not see is no error
+            let step = ObsStep {
+                state: &row,
+                image: None,
+                points: None,
+            };
+            b.push(&|| "obs".into(), step).unwrap();
+        }
+        let batch = b
+            .finish(&LinearNormalizer::identity(2), Device::Cpu)
+            .unwrap();
+        let v: Vec<f32> = Vec::try_from(batch.state.view([-1])).unwrap();
+        assert_eq!(v, [3.0, 1.0, 13.0, 11.0]);
+        let mut b = ObsBatchBuilder::new(&d, 1);
+        let step = ObsStep {
+            state: &[0.0, 1.0, 2.0],
+            image: None,
+            points: None,
+        };
+        let e = b
+            .push(&|| "observation 4".into(), step)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("observation 4 state")
+                && e.contains("more than 3 entries (policy.state_indices)"),
+            "{e}"
+        );
     }
 }

@@ -79,16 +79,16 @@ pub fn train_parts(comp: &Composition) -> Result<(TrainParts, TrainOptions)> {
     let data = dataset.load()?;
     data.validate()?;
     let p = &comp.config.policy;
-    if data.state_dim != p.state_dim || data.action_dim != p.action_dim {
+    if !p.takes_source_state(data.state_dim) || data.action_dim != p.action_dim {
         return Err(RuntimeError::Config {
             file: comp.file.clone(),
             key: "policy".into(),
             message: format!(
-                "the dataset ({}) has state_dim {} and action_dim {}, the policy says {} and {}",
+                "the dataset ({}) has state_dim {} and action_dim {}; the policy needs a state of {} and {} actions",
                 dataset.describe(),
                 data.state_dim,
                 data.action_dim,
-                p.state_dim,
+                p.source_state_needs(),
                 p.action_dim
             ),
         });

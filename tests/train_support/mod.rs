@@ -13,6 +13,7 @@ pub fn dims() -> PolicyDims {
         n_action_steps: 4,
         image_size: None,
         n_points: None,
+        state_indices: None,
     }
 }
 

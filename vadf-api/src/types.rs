@@ -68,12 +68,47 @@ pub struct PolicyDims {
     /// Points per cloud, when the policy uses point clouds.
     #[serde(default)]
     pub n_points: Option<usize>,
+    /// Which entries of the source's state (the robot's observation, the
+    /// dataset's rows) the policy sees, e.g. only the agent's own for an
+    /// image policy as DP's `agent_pos`; none: the whole row, of `state_dim`
+    /// entries. Its length is `state_dim`. The stage oracles see the whole row.
+    #[serde(default)]
+    pub state_indices: Option<Vec<usize>>,
 }
 
 impl PolicyDims {
     /// Largest executable chunk: actions run from index `n_obs_steps - 1` to the horizon's end.
     pub fn max_action_steps(&self) -> usize {
         self.horizon + 1 - self.n_obs_steps
+    }
+
+    /// Whether a source whose state rows have `width` entries can feed the
+    /// policy: every `state_indices` entry inside, or exactly `state_dim`.
+    pub fn takes_source_state(&self, width: usize) -> bool {
+        match &self.state_indices {
+            Some(ix) => ix.iter().all(|&i| i < width),
+            None => width == self.state_dim,
+        }
+    }
+
+    /// What the policy needs of a source's state rows, for messages.
+    pub fn source_state_needs(&self) -> String {
+        match &self.state_indices {
+            Some(ix) => format!(
+                "more than {} entries (policy.state_indices)",
+                ix.iter().max().copied().unwrap_or(0)
+            ),
+            None => format!("{} entries (policy.state_dim)", self.state_dim),
+        }
+    }
+
+    /// Appends the policy's state out of a source row to `out` (the row is
+    /// assumed checked with [`PolicyDims::takes_source_state`]).
+    pub fn push_policy_state(&self, row: &[f32], out: &mut Vec<f32>) {
+        match &self.state_indices {
+            Some(ix) => out.extend(ix.iter().map(|&i| row[i])),
+            None => out.extend_from_slice(row),
+        }
     }
 }
 

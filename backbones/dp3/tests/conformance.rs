@@ -10,6 +10,7 @@ fn dp3_conforms() {
     let reg = Registry::with_builtins().unwrap();
     let dims = PolicyDims {
         n_points: Some(24),
+        state_indices: None,
         ..fixtures::dims(4, 3, 4)
     };
     let ctx = fixtures::context(&reg, dims.clone()).with_seed(4);

@@ -16,6 +16,7 @@ fn one_thread() {
 fn dims() -> PolicyDims {
     PolicyDims {
         n_points: Some(512),
+        state_indices: None,
         ..fixtures::dims(9, 4, 4)
     }
 }

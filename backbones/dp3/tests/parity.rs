@@ -41,6 +41,7 @@ fn policy_matches_pytorch() {
         n_action_steps: 1,
         image_size: None,
         n_points: Some(u("n_points")),
+        state_indices: None,
     };
     let params = Dp3Params {
         diffusion_step_embed_dim: m["diffusion_step_embed_dim"].as_i64().unwrap(),

@@ -337,6 +337,7 @@ mod tests {
                 n_action_steps: 2,
                 image_size: None,
                 n_points: None,
+                state_indices: None,
             },
         }
     }

@@ -71,12 +71,13 @@ type Split = (Vec<usize>, Vec<usize>, Vec<Vec<Window>>, Vec<Window>);
 fn check_parts(parts: &TrainParts) -> Result<()> {
     let d = &parts.dims;
     parts.data.validate()?;
-    if parts.data.state_dim != d.state_dim || parts.data.action_dim != d.action_dim {
+    if !d.takes_source_state(parts.data.state_dim) || parts.data.action_dim != d.action_dim {
         return Err(RuntimeError::shape(
             "dataset",
             format!(
-                "state {} / action {} (policy dims)",
-                d.state_dim, d.action_dim
+                "state of {} / action {} (policy dims)",
+                d.source_state_needs(),
+                d.action_dim
             ),
             format!(
                 "state {} / action {}",
@@ -137,7 +138,7 @@ fn fit_normalizers(
     let mut ac = Vec::new();
     for &e in train_eps {
         for t in data.episode_range(e) {
-            st.extend_from_slice(data.state_row(t));
+            d.push_policy_state(data.state_row(t), &mut st);
             ac.extend_from_slice(data.action_row(t));
         }
     }

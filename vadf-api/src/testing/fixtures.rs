@@ -20,6 +20,7 @@ pub fn dims(state_dim: usize, action_dim: usize, horizon: usize) -> PolicyDims {
         n_action_steps: horizon.saturating_sub(1).clamp(1, 8),
         image_size: None,
         n_points: None,
+        state_indices: None,
     }
 }
 

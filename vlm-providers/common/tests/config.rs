@@ -15,6 +15,7 @@ fn with_ctx(f: impl FnOnce(&BuildContext)) {
             n_action_steps: 8,
             image_size: None,
             n_points: None,
+            state_indices: None,
         },
         device: vadf_api::tch::Device::Cpu,
         file: "test.toml".into(),

@@ -234,6 +234,7 @@ fn context(reg: &Registry) -> vadf_api::BuildContext<'_> {
             n_action_steps: 8,
             image_size: None,
             n_points: None,
+            state_indices: None,
         },
         device: vadf_api::tch::Device::Cpu,
         file: "test.toml".into(),

@@ -12,8 +12,16 @@ use super::segment;
 use crate::budgets;
 use crate::error::HvtsError;
 
+/// The oracle reads the source's whole state: its width is the policy's
+/// `state_dim` unless the policy picks `state_indices` out of a wider row,
+/// whose width is then checked against the demos and each query.
 fn check(ctx: &BuildContext, p: &TrajectoryParams) -> Result<()> {
-    check_params(p, Some(ctx.policy.state_dim)).map_err(|(k, m)| ctx.config_error(&k, m))
+    let width = ctx
+        .policy
+        .state_indices
+        .is_none()
+        .then_some(ctx.policy.state_dim);
+    check_params(p, width).map_err(|(k, m)| ctx.config_error(&k, m))
 }
 
 pub(crate) fn validate(ctx: &BuildContext, table: &toml::Table) -> Result<()> {

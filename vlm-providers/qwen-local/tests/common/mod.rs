@@ -14,6 +14,7 @@ pub fn ctx<'a>(reg: &'a vadf_api::Registry, file: &Path) -> vadf_api::BuildConte
             n_action_steps: 8,
             image_size: None,
             n_points: None,
+            state_indices: None,
         },
         device: vadf_api::tch::Device::Cpu,
         file: file.to_path_buf(),
