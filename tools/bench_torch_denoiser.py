@@ -11,7 +11,10 @@ from tools/dp_reference.py (the transcription of Diffusion Policy's
 ConditionalUnet1D), loads those weights strictly, sets torch's intra-op
 thread count to the spec's (tch's), and times, under torch.no_grad():
 
-- `forward b=B`: obs -> global_cond (DP's flatten) + one U-Net forward, batch B;
+- `forward b=B`: obs -> global_cond (DP's flatten; for an image policy the
+  frames through the image encoder, joined per step as DP / LeRobot join
+  them) + one U-Net forward, batch B;
+- `encode b=B (F frames)`: the global condition alone (image policies);
 - `chunk NAME`: one reverse process of n_d steps at batch 1, as DP's
   conditional_sample: set_timesteps, then per step U-Net + scheduler.step,
   with diffusers' DDPMScheduler / DDIMScheduler when diffusers is installed,
@@ -22,7 +25,11 @@ Each case: `warmup` untimed runs, then the median of `iters` timed runs
 
 Spec keys: weights, unet (ConditionalUnet1D kwargs), horizon, action_dim,
 state_dim, n_obs_steps, threads, forward [{case, batch, iters, warmup}],
-chunks [{case, scheduler: ddpm|ddim, n_d, iters, warmup, noise: {...}}].
+chunks [{case, scheduler: ddpm|ddim, n_d, iters, warmup, noise: {...}}],
+encode [{case, batch, iters, warmup}], image_encoder (null, or {config: the
+backbone's image_encoder table, image_size, state_first, feature_dim}: the
+encoder of tools/vision_reference.py, eval mode, its weights the ones under
+`obs_encoder.` / `rgb_encoder.`).
 """
 import json
 import math
@@ -35,6 +42,7 @@ from safetensors.torch import load_file
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from dp_reference import ConditionalUnet1D  # noqa: E402
+import vision_reference  # noqa: E402
 
 try:
     from diffusers import DDIMScheduler, DDPMScheduler
@@ -113,34 +121,81 @@ def make_scheduler(kind, noise):
     return PlainScheduler(kind, cfg)
 
 
+class Condition(torch.nn.Module):
+    """The global condition: DP's flatten of the state, or for an image policy
+    the encoder's features of each step's frame joined with its state."""
+
+    def __init__(self, spec):
+        super().__init__()
+        self.to, self.e = spec["n_obs_steps"], spec.get("image_encoder")
+        if self.e is None:
+            return
+        c = self.e["config"]
+        mean, std = c.get("mean"), c.get("std")
+        self.signed = c.get("signed_input")
+        if c["kind"] == "dp":
+            if mean is None:
+                mean, std = vision_reference.IMAGENET_MEAN, vision_reference.IMAGENET_STD
+            self.signed = True if self.signed is None else self.signed
+            self.obs_encoder = vision_reference.DpImageEncoder(c.get("camera") or "image", c["width"], c.get("crop"), mean, std)
+        else:
+            self.rgb_encoder = vision_reference.LerobotRgbEncoder(self.e["image_size"], c["width"], c.get("crop"),
+                                                                  c.get("keypoints") or 32, mean, std)
+
+    def forward(self, obs, images):
+        b = obs.shape[0]
+        if self.e is None:
+            return obs[:, :self.to].reshape(b, -1)
+        x = images[:, :self.to].reshape(b * self.to, *images.shape[2:])
+        if self.signed:
+            x = x * 2 - 1  # DP's image range normaliser
+        encoder = self.obs_encoder if self.e["config"]["kind"] == "dp" else self.rgb_encoder
+        f = encoder(x).reshape(b, self.to, -1)
+        parts = [obs[:, :self.to], f] if self.e["state_first"] else [f, obs[:, :self.to]]
+        return torch.cat(parts, -1).reshape(b, -1)
+
+
 def main():
     spec = json.load(open(sys.argv[1]))
     torch.set_num_threads(spec["threads"])
     net = ConditionalUnet1D(**spec["unet"])
-    net.load_state_dict(load_file(spec["weights"]), strict=True)  # raises on any name/shape mismatch
+    weights = load_file(spec["weights"])
+    enc_prefixes = ("obs_encoder.", "rgb_encoder.")
+    # raises on any name/shape mismatch
+    net.load_state_dict({k: v for k, v in weights.items() if not k.startswith(enc_prefixes)}, strict=True)
     net.eval()
+    condition = Condition(spec).eval()
+    missing, unexpected = condition.load_state_dict(
+        {k: v for k, v in weights.items() if k.startswith(enc_prefixes)}, strict=False)
+    if unexpected or [m for m in missing if not m.endswith("pos_grid")]:
+        raise SystemExit(f"image encoder weights: missing {missing}, unexpected {unexpected}")
     h, a = spec["horizon"], spec["action_dim"]
     to, sd = spec["n_obs_steps"], spec["state_dim"]
+    hw = (spec.get("image_encoder") or {}).get("image_size") or [1, 1]
+
+    def inputs(b):
+        return torch.randn(b, to, sd), torch.rand(b, to, 3, *hw), torch.randn(b, h, a)
+
     results = []
     with torch.no_grad():
         for c in spec["forward"]:
             b = c["batch"]
-            obs = torch.randn(b, to, sd)
-            sample = torch.randn(b, h, a)
+            obs, images, sample = inputs(b)
             t = torch.full((b,), 10, dtype=torch.long)
 
             def fwd():
-                cond = obs[:, :to].reshape(b, -1)
-                net(sample, t, global_cond=cond)
+                net(sample, t, global_cond=condition(obs, images))
 
             results.append(dict(case=c["case"], ms=median_ms(c["warmup"], c["iters"], fwd)))
+        for c in spec.get("encode", []):
+            obs, images, _ = inputs(c["batch"])
+            results.append(dict(case=c["case"], ms=median_ms(c["warmup"], c["iters"], lambda: condition(obs, images))))
         for c in spec["chunks"]:
             sched = make_scheduler(c["scheduler"], c["noise"])
-            obs = torch.randn(1, to, sd)
-            sample = torch.randn(1, h, a)
+            obs, images, sample = inputs(1)
 
             def chunk():
-                cond = obs[:, :to].reshape(1, -1)
+                cond = condition(obs, images)
                 sched.set_timesteps(c["n_d"])
                 x = sample
                 for t in sched.timesteps:

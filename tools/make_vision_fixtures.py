@@ -17,7 +17,8 @@ Weights are not stored (ResNet-18 is 45 MB): every parameter is filled by a
 rule both sides compute, in the state_dict's order (`rule_fill` here,
 `fill_by_rule` in backbones/vision/tests/parity.rs). The fixture stores the
 reference's parameter names and shapes, the input frames and, per
-encoder, the eval-mode output. It also prints the reference parameter counts
+encoder, the eval-mode output. It checks tools/vision_reference.py (the transcription the bench's
+PyTorch side uses) against the real modules, and prints the reference parameter counts
 of DP's image Push-T DP-C policy (encoder + ConditionalUnet1D(global_cond
 (512 + 2) * 2)) and of LeRobot's DiffusionPolicy at its diffusion_pusht
 settings, which examples/configs/dp-image-pusht.toml and
@@ -40,6 +41,7 @@ from safetensors.torch import save_file
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from dp_reference import ConditionalUnet1D  # noqa: E402
+import vision_reference  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(__file__), "..", "tests", "fixtures", "parity")
 IMAGE = (96, 96)
@@ -168,6 +170,19 @@ def policy_fixtures(classes, frames):
     return tensors, meta
 
 
+def check_transcription(dp, lr, frames):
+    """tools/vision_reference.py (the bench's PyTorch side, no torchvision or
+    lerobot needed) has the real modules' names and outputs on their weights."""
+    ref_dp = vision_reference.DpImageEncoder(crop=(76, 76)).eval()
+    ref_dp.load_state_dict(dp.state_dict(), strict=True)
+    ref_lr = vision_reference.LerobotRgbEncoder(IMAGE, crop=(84, 84), keypoints=32).eval()
+    ref_lr.load_state_dict(lr.state_dict(), strict=True)
+    with torch.no_grad():
+        for ours, real, x in [(ref_dp, dp, frames * 2 - 1), (ref_lr, lr, frames)]:
+            err = (ours(x) - real(x)).abs().max().item()
+            assert err <= 1e-6, f"vision_reference.{type(ours).__name__} differs by {err}"
+
+
 def main():
     torch.manual_seed(0)
     classes = import_lerobot_diffusion()
@@ -181,6 +196,7 @@ def main():
         # DP's policy normalises frames to [-1, 1] (get_image_range_normalizer) before the encoder
         dp_out = dp(frames * 2 - 1)
         lr_out = lr(frames)
+    check_transcription(dp, lr, frames)
     tensors = {
         "frames": frames.contiguous(),
         "dp.expected": dp_out.contiguous(),

@@ -1,5 +1,6 @@
-//! `vadf bench denoiser`: forward and chunk latency of a backbone, against
-//! PyTorch eager on the same weights, measured side by side in one run.
+//! `vadf bench denoiser`: forward and chunk latency of a backbone (and, for
+//! an image policy, its image encoder's), against PyTorch eager on the same
+//! weights, measured side by side in one run.
 
 use std::path::Path;
 
@@ -30,13 +31,17 @@ impl Timing {
     }
 }
 
-/// Random observations and a sample for a backbone's shapes.
+/// Random observations (frames in `[0, 1]` when the policy has images) and
+/// a sample for a backbone's shapes.
 pub fn random_inputs(comp: &Composition, batch: i64) -> (ObsBatch, Tensor) {
     let p = &comp.config.policy;
     let opts = (Kind::Float, tch::Device::Cpu);
+    let to = p.n_obs_steps as i64;
     let obs = ObsBatch {
-        state: Tensor::randn([batch, p.n_obs_steps as i64, p.state_dim as i64], opts),
-        image: None,
+        state: Tensor::randn([batch, to, p.state_dim as i64], opts),
+        image: p
+            .image_size
+            .map(|[h, w]| Tensor::rand([batch, to, 3, h as i64, w as i64], opts)),
         points: None,
     };
     let sample = Tensor::randn([batch, p.horizon as i64, p.action_dim as i64], opts);
@@ -57,6 +62,19 @@ pub fn time_forward(
         let cond = denoiser.encode(&obs, false)?;
         denoiser.predict(&sample, &t, &cond, false).map(|_| ())
     })
+}
+
+/// Latency of encoding a batch of observations (`encode` alone: for an image
+/// policy, `batch × n_obs_steps` frames through the image encoder).
+pub fn time_encode(
+    comp: &Composition,
+    denoiser: &dyn Denoiser,
+    batch: i64,
+    iters: usize,
+) -> Result<f64> {
+    let _guard = tch::no_grad_guard();
+    let (obs, _) = random_inputs(comp, batch);
+    median_ms(3, iters, || denoiser.encode(&obs, false).map(|_| ()))
 }
 
 /// Latency of producing one chunk with `n_d` reverse steps (batch 1).
@@ -120,7 +138,7 @@ impl DenoiserBench {
     /// The table: case, rust ms, torch ms, ratio.
     pub fn table(&self) -> String {
         let mut s = format!(
-            "{:<18} {:>10} {:>10} {:>8}\n",
+            "{:<24} {:>10} {:>10} {:>8}\n",
             "case", "rust ms", "torch ms", "ratio"
         );
         for t in &self.timings {
@@ -129,7 +147,7 @@ impl DenoiserBench {
                 _ => ("-".into(), "-".into()),
             };
             s.push_str(&format!(
-                "{:<18} {:>10.2} {:>10} {:>8}\n",
+                "{:<24} {:>10.2} {:>10} {:>8}\n",
                 t.case, t.rust_ms, tm, r
             ));
         }
@@ -160,9 +178,17 @@ pub const CHUNK_CASES: [(&str, &str, usize); 2] = [
 
 /// Forward batch sizes.
 pub const FORWARD_BATCHES: [i64; 2] = [1, 56];
+/// Batch sizes of the `encode` cases of an image policy.
+pub const ENCODE_BATCHES: [i64; 2] = [1, 64];
+
+/// The name of an `encode` case (frames = batch × n_obs_steps).
+fn encode_case(b: i64, n_obs_steps: usize) -> String {
+    format!("encode b={b} ({} frames)", b * n_obs_steps as i64)
+}
 
 /// Times the config's backbone (forward at batch 1 and 56, a DDPM-100 and a
-/// DDIM-10 chunk at batch 1) and, for `dp-unet`, PyTorch eager on the same
+/// DDIM-10 chunk at batch 1; with images also `encode` alone at batch 1 and
+/// 64) and, for `dp-unet`, PyTorch eager on the same
 /// weights through `python3 script` (default: the built-in copy of
 /// `tools/bench_torch_denoiser.py`).
 /// A missing python, torch or script only skips the comparison (the reason
@@ -185,6 +211,16 @@ pub fn bench_denoiser(
             rust_ms: time_forward(comp, denoiser.as_ref(), b, iters.forward)?,
             torch_ms: None,
         });
+    }
+    let p = &comp.config.policy;
+    if p.image_size.is_some() {
+        for b in ENCODE_BATCHES {
+            timings.push(Timing {
+                case: encode_case(b, p.n_obs_steps),
+                rust_ms: time_encode(comp, denoiser.as_ref(), b, iters.forward)?,
+                torch_ms: None,
+            });
+        }
     }
     let mut noise_tables = Vec::new();
     for (case, kind, n_d) in CHUNK_CASES {
@@ -280,6 +316,19 @@ fn torch_spec(
         .iter()
         .map(|b| serde_json::json!({"case": format!("forward b={b}"), "batch": b, "iters": iters.forward, "warmup": 3}))
         .collect();
+    let encode: Vec<serde_json::Value> = match &bbc.image_encoder {
+        Some(_) => ENCODE_BATCHES
+            .iter()
+            .map(|b| serde_json::json!({"case": encode_case(*b, p.n_obs_steps), "batch": b, "iters": iters.forward, "warmup": 3}))
+            .collect(),
+        None => Vec::new(),
+    };
+    let image_encoder = bbc.image_encoder.as_ref().map(|e| {
+        serde_json::json!({
+            "config": e, "image_size": p.image_size, "state_first": e.state_first(),
+            "feature_dim": e.feature_dim(),
+        })
+    });
     let chunks: Vec<serde_json::Value> = CHUNK_CASES
         .iter()
         .zip(noise_tables)
@@ -291,7 +340,7 @@ fn torch_spec(
         "weights": weights,
         "unet": {
             "input_dim": p.action_dim,
-            "global_cond_dim": p.n_obs_steps * p.state_dim,
+            "global_cond_dim": p.n_obs_steps as i64 * bbc.step_features(p).unwrap_or(p.state_dim as i64),
             "diffusion_step_embed_dim": bbc.diffusion_step_embed_dim,
             "down_dims": bbc.down_dims,
             "kernel_size": bbc.kernel_size,
@@ -300,7 +349,7 @@ fn torch_spec(
         },
         "horizon": p.horizon, "action_dim": p.action_dim, "state_dim": p.state_dim,
         "n_obs_steps": p.n_obs_steps, "threads": side.threads,
-        "forward": forward, "chunks": chunks,
+        "forward": forward, "chunks": chunks, "encode": encode, "image_encoder": image_encoder,
     })
 }
 
@@ -356,10 +405,13 @@ fn parse_torch_output(stdout: &[u8], script: &Path) -> std::result::Result<Torch
 const TORCH_SCRIPT: &str = include_str!("../../tools/bench_torch_denoiser.py");
 /// The transcription of DP's `ConditionalUnet1D` the PyTorch side imports.
 const DP_REFERENCE: &str = include_str!("../../tools/dp_reference.py");
+/// The transcription of DP's and LeRobot's image encoders it imports.
+const VISION_REFERENCE: &str = include_str!("../../tools/vision_reference.py");
 
 /// Writes the built-in PyTorch side into `dir`; returns the script to run.
 fn write_torch_scripts(dir: &std::path::Path) -> std::io::Result<std::path::PathBuf> {
     std::fs::write(dir.join("dp_reference.py"), DP_REFERENCE)?;
+    std::fs::write(dir.join("vision_reference.py"), VISION_REFERENCE)?;
     let script = dir.join("bench_torch_denoiser.py");
     std::fs::write(&script, TORCH_SCRIPT)?;
     Ok(script)
