@@ -1,7 +1,9 @@
-//! An image-conditioned DP-C end to end on the sim: frames rendered into
-//! the demos and into every observation, the encoder trained with the
-//! U-Net (its weights move), the checkpoint evaluated closed loop, for both
-//! reference encoders; and a robot without frames is a clear error.
+//! Policies that see, end to end on the sim: an image-conditioned DP-C
+//! (frames rendered into the demos and into every observation, both
+//! reference encoders) and DP3 on the sim's point clouds, each seeing only
+//! the agent's own state (`state_indices`); the encoder trains with the
+//! U-Net (its weights move) and the checkpoint runs closed loop. A robot
+//! without frames is a clear error.
 use std::path::Path;
 
 const CONFIG: &str = r#"
@@ -9,21 +11,16 @@ name = "image-policy"
 seed = 3
 
 [policy]
-state_dim = 8
+state_dim = 4
+state_indices = [0, 1, 2, 3]
 action_dim = 3
 horizon = 8
 n_obs_steps = 2
 n_action_steps = 4
-image_size = [48, 48]
+POLICY
 
 [backbone]
-kind = "dp-unet"
-diffusion_step_embed_dim = 16
-down_dims = [16, 32]
-n_groups = 4
-
-[backbone.image_encoder]
-ENCODER
+BACKBONE
 
 [noise]
 kind = "ddpm"
@@ -33,15 +30,13 @@ num_train_timesteps = 10
 kind = "sim-expert"
 task = "pick-place"
 episodes = 2
-with_frames = true
-image_size = 48
+DATASET
 
 [robot]
 kind = "sim"
 task = "pick-place"
 max_steps = 12
-image_size = 48
-OBS_IMAGE
+ROBOT
 
 [train]
 steps = 3
@@ -59,11 +54,43 @@ n_denoise_steps = 5
 episodes = 1
 "#;
 
-fn config(dir: &Path, encoder: &str, obs_image: bool) -> vadf::Composition {
+/// The run config with the sensing parts filled in.
+struct Sensing<'a> {
+    policy: &'a str,
+    backbone: &'a str,
+    dataset: &'a str,
+    robot: &'a str,
+}
+
+/// An image DP-C with `encoder` (its `[backbone.image_encoder]` body); the
+/// robot renders frames when `frames`.
+fn image(encoder: &str, frames: bool) -> String {
+    let backbone = format!(
+        "kind = \"dp-unet\"\ndiffusion_step_embed_dim = 16\ndown_dims = [16, 32]\nn_groups = 4\n\
+         [backbone.image_encoder]\n{encoder}"
+    );
+    sensing(&Sensing {
+        policy: "image_size = [48, 48]",
+        backbone: &backbone,
+        dataset: "with_frames = true\nimage_size = 48",
+        robot: if frames {
+            "image_size = 48\nobs_image = true"
+        } else {
+            "image_size = 48"
+        },
+    })
+}
+
+fn sensing(s: &Sensing) -> String {
+    CONFIG
+        .replace("POLICY", s.policy)
+        .replace("BACKBONE", s.backbone)
+        .replace("DATASET", s.dataset)
+        .replace("ROBOT", s.robot)
+}
+
+fn config(dir: &Path, text: &str) -> vadf::Composition {
     let file = dir.join("run.toml");
-    let text = CONFIG
-        .replace("ENCODER", encoder)
-        .replace("OBS_IMAGE", if obs_image { "obs_image = true" } else { "" });
     std::fs::write(&file, text).unwrap();
     vadf::Composition::load(&file).unwrap()
 }
@@ -81,26 +108,39 @@ fn encoder_tensors(file: &Path, prefix: &str) -> Vec<(String, tch::Tensor)> {
 #[test]
 fn image_policies_train_and_run_on_the_sims_frames() {
     tch::set_num_threads(1);
-    for (encoder, prefix) in [
+    for (text, prefix) in [
         (
-            "kind = \"dp\"\nwidth = 16\ncrop = [44, 44]",
+            image("kind = \"dp\"\nwidth = 16\ncrop = [44, 44]", true),
             "obs_encoder.key_model_map.image.",
         ),
         (
-            "kind = \"lerobot\"\nwidth = 16\ncrop = [44, 44]\nkeypoints = 8",
+            image(
+                "kind = \"lerobot\"\nwidth = 16\ncrop = [44, 44]\nkeypoints = 8",
+                true,
+            ),
             "rgb_encoder.",
+        ),
+        (
+            sensing(&Sensing {
+                policy: "n_points = 64",
+                backbone: "kind = \"dp3\"\nencoder_output_dim = 16\nstate_mlp_size = [16, 16]\n\
+                           diffusion_step_embed_dim = 16\ndown_dims = [16, 32]",
+                dataset: "points = 64",
+                robot: "obs_points = 64",
+            }),
+            "obs_encoder.",
         ),
     ] {
         let tmp = tempfile::tempdir().unwrap();
-        let comp = config(tmp.path(), encoder, true);
+        let comp = config(tmp.path(), &text);
         let run = tmp.path().join("run");
         let s = vadf_runtime::train::train(&comp, &run, None).unwrap();
         let ck = s.last_checkpoint.unwrap();
         // the encoder is part of the model and learns with it
         let trained = encoder_tensors(&ck.join("model.safetensors"), prefix);
-        assert!(trained.len() > 40, "{prefix}: {} tensors", trained.len());
+        assert!(trained.len() >= 10, "{prefix}: {} tensors", trained.len());
         let init = {
-            let comp = config(tmp.path(), encoder, true);
+            let comp = config(tmp.path(), &text);
             let d = vadf::cli::inspect::param_count(&comp).unwrap();
             assert!(d.by_module.contains_key(prefix.split('.').next().unwrap()));
             let fresh = comp
@@ -142,7 +182,7 @@ fn image_policies_train_and_run_on_the_sims_frames() {
 fn a_robot_without_frames_is_a_clear_error_for_an_image_policy() {
     tch::set_num_threads(1);
     let tmp = tempfile::tempdir().unwrap();
-    let comp = config(tmp.path(), "kind = \"dp\"\nwidth = 16", false);
+    let comp = config(tmp.path(), &image("kind = \"dp\"\nwidth = 16", false));
     let s = vadf_runtime::train::train(&comp, &tmp.path().join("run"), None).unwrap();
     let e =
         vadf_runtime::eval::evaluate(&comp, &s.last_checkpoint.unwrap(), |_, _| {}).unwrap_err();

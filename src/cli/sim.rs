@@ -17,12 +17,16 @@ pub enum Command {
         /// Seed of the first episode (then +1 each).
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Also render one RGB frame per step (data/img).
-        #[arg(long)]
+        /// Also render one RGB frame per step (data/img, as DP's image Push-T).
+        #[arg(long, alias = "images")]
         frames: bool,
         /// Frame size in pixels (square).
         #[arg(long, default_value_t = 96)]
         image_size: u32,
+        /// Also sample one point cloud of this many points per step
+        /// (data/point_cloud, DP3's layout).
+        #[arg(long)]
+        points: Option<usize>,
         /// Output zarr directory.
         #[arg(long)]
         out: PathBuf,
@@ -31,26 +35,15 @@ pub enum Command {
 
 /// Runs the subcommand.
 pub fn run(c: Command) -> Result<()> {
-    match c {
-        Command::Demos {
-            task,
-            episodes,
-            seed,
-            frames,
-            image_size,
-            out,
-        } => sim_demos(&task, episodes, seed, frames, image_size, &out),
-    }
-}
-
-fn sim_demos(
-    task: &str,
-    episodes: usize,
-    seed: u64,
-    frames: bool,
-    image_size: u32,
-    out: &Path,
-) -> Result<()> {
+    let Command::Demos {
+        task,
+        episodes,
+        seed,
+        frames,
+        image_size,
+        points,
+        out,
+    } = c;
     let task: vadf_sim::TaskKind = task.parse()?;
     let mut opts = vadf_sim::DemoOptions::new(task, episodes, seed);
     opts.with_frames = frames;
@@ -58,19 +51,28 @@ fn sim_demos(
         height: image_size,
         width: image_size,
     };
-    let demos = vadf_sim::generate_demos(&opts)?;
+    opts.sim.obs_points = points;
+    opts.sim.check()?;
+    sim_demos(&opts, &out)
+}
+
+fn sim_demos(opts: &vadf_sim::DemoOptions, out: &Path) -> Result<()> {
+    let demos = vadf_sim::generate_demos(opts)?;
     vadf_data::write_replay_zarr(&demos.buffer, out, &vadf_data::ReplayKeys::default())?;
+    let mut extra = String::new();
+    if opts.with_frames {
+        let s = opts.sim.image_size;
+        extra.push_str(&format!(", frames {}x{}", s.height, s.width));
+    }
+    if let Some(n) = opts.sim.obs_points {
+        extra.push_str(&format!(", point clouds of {n}"));
+    }
     println!(
-        "wrote {} episodes ({} steps, state {} / action {}{}) to {}",
+        "wrote {} episodes ({} steps, state {} / action {}{extra}) to {}",
         demos.buffer.n_episodes(),
         demos.buffer.len(),
         demos.buffer.state_dim,
         demos.buffer.action_dim,
-        if frames {
-            format!(", frames {image_size}x{image_size}")
-        } else {
-            String::new()
-        },
         out.display()
     );
     Ok(())

@@ -17,7 +17,7 @@ use std::sync::Arc;
 
 use serde::Deserialize;
 use serde_json::json;
-use vadf_api::{atomic, BuildContext, Dataset, EpisodeBuffer, RgbFrame};
+use vadf_api::{atomic, BuildContext, Dataset, EpisodeBuffer, PointCloud, RgbFrame};
 use zarrs::array::data_type::{
     Float32DataType, Float64DataType, Int16DataType, Int32DataType, Int64DataType, Int8DataType,
     UInt16DataType, UInt32DataType, UInt64DataType, UInt8DataType,
@@ -41,6 +41,9 @@ pub struct ZarrKeys {
     pub action: KeySpec,
     /// An image array `[T, H, W, 3]` (uint8, or float in `[0, 255]` as DP stores `img`) → frames.
     pub image: Option<String>,
+    /// A point-cloud array `[T, N, C]` float, C ≥ 3 (DP3's `point_cloud`:
+    /// xyz, then colour when C = 6, which is dropped) → clouds of xyz.
+    pub points: Option<String>,
 }
 
 impl Default for ZarrKeys {
@@ -49,6 +52,7 @@ impl Default for ZarrKeys {
             obs: vec![KeySpec::all("state")],
             action: KeySpec::all("action"),
             image: None,
+            points: None,
         }
     }
 }
@@ -69,6 +73,9 @@ pub struct ZarrParams {
     /// Image key, e.g. `"img"`; its frames go to `EpisodeBuffer::frames`.
     #[serde(default)]
     pub image_key: Option<String>,
+    /// Point-cloud key, e.g. `"point_cloud"` (DP3); its clouds go to `EpisodeBuffer::points`.
+    #[serde(default)]
+    pub points_key: Option<String>,
     /// Check the loaded widths against `policy.state_dim` / `policy.action_dim` (default true).
     #[serde(default = "yes")]
     pub check_dims: bool,
@@ -93,6 +100,7 @@ impl ZarrParams {
             obs: self.obs_keys.clone(),
             action: self.action_key.clone(),
             image: self.image_key.clone(),
+            points: self.points_key.clone(),
         }
     }
 }
@@ -129,7 +137,7 @@ impl Dataset for ZarrDataset {
     fn describe(&self) -> String {
         let obs: Vec<String> = self.keys.obs.iter().map(|k| k.to_string()).collect();
         format!(
-            "zarr replay buffer {} (obs [{}], action {}{})",
+            "zarr replay buffer {} (obs [{}], action {}{}{})",
             self.path.display(),
             obs.join(", "),
             self.keys.action,
@@ -137,6 +145,11 @@ impl Dataset for ZarrDataset {
                 .image
                 .as_ref()
                 .map(|i| format!(", image {i}"))
+                .unwrap_or_default(),
+            self.keys
+                .points
+                .as_ref()
+                .map(|p| format!(", points {p}"))
                 .unwrap_or_default()
         )
     }
@@ -519,6 +532,55 @@ fn read_frames(src: &Source, name: &str, n_steps: usize) -> Result<Vec<RgbFrame>
     Ok(frames)
 }
 
+fn read_clouds(src: &Source, name: &str, n_steps: usize) -> Result<Vec<PointCloud>, DataError> {
+    let a = src.open("data", name)?;
+    let key = format!("data/{name}");
+    let shape = a.shape().to_vec();
+    if shape.len() != 3 || shape[0] != n_steps as u64 || shape[1] == 0 || shape[2] < 3 {
+        return Err(DataError::Inconsistent {
+            path: src.path.to_path_buf(),
+            key,
+            message: format!(
+                "shape {shape:?}: expected [{n_steps}, N, C] with N >= 1 points of C >= 3 channels \
+                 (xyz first, as DP3's point_cloud)"
+            ),
+        });
+    }
+    let Some(num) = Num::of(&a).filter(|n| matches!(n, Num::F32 | Num::F64)) else {
+        return Err(DataError::Dtype {
+            path: src.path.to_path_buf(),
+            key,
+            found: dtype_name(&a),
+            expected: "float32 or float64".into(),
+        });
+    };
+    src.check(&key, &a, num)?;
+    let (n_points, c) = (
+        to_usize(src.path, &key, shape[1])?,
+        to_usize(src.path, &key, shape[2])?,
+    );
+    let mut clouds = Vec::with_capacity(n_steps);
+    let step = block_rows(&a);
+    let mut r = 0u64;
+    while r < n_steps as u64 {
+        let e = r.saturating_add(step).min(n_steps as u64);
+        let block = read_block(src, &key, &a, num, r..e)?;
+        for (t, cloud) in block.chunks_exact(n_points * c).enumerate() {
+            let points: Vec<[f32; 3]> = cloud.chunks_exact(c).map(|p| [p[0], p[1], p[2]]).collect();
+            if let Some(i) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+                return Err(DataError::Inconsistent {
+                    path: src.path.to_path_buf(),
+                    key,
+                    message: format!("point {i} of step {} is not finite", r as usize + t),
+                });
+            }
+            clouds.push(PointCloud { points });
+        }
+        r = e;
+    }
+    Ok(clouds)
+}
+
 fn read_episode_ends(src: &Source) -> Result<Vec<usize>, DataError> {
     let key = "meta/episode_ends";
     let a = src.open("meta", "episode_ends")?;
@@ -620,6 +682,10 @@ pub fn read_replay_zarr(
         Some(name) => Some(read_frames(&src, name, n)?),
         None => None,
     };
+    let points = match &keys.points {
+        Some(name) => Some(read_clouds(&src, name, n)?),
+        None => None,
+    };
     let b = EpisodeBuffer {
         state_dim,
         action_dim,
@@ -627,7 +693,7 @@ pub fn read_replay_zarr(
         action,
         episode_ends,
         frames,
-        points: None,
+        points,
     };
     b.validate().map_err(|e| DataError::Inconsistent {
         path: path.to_path_buf(),
@@ -648,6 +714,9 @@ pub struct ReplayKeys {
     pub action: String,
     /// Image array, written when the buffer has frames (default `img`).
     pub image: String,
+    /// Point-cloud array `[T, N, 3]`, written when the buffer has clouds
+    /// (default `point_cloud`, DP3's).
+    pub points: String,
 }
 
 impl Default for ReplayKeys {
@@ -656,6 +725,7 @@ impl Default for ReplayKeys {
             state: "state".into(),
             action: "action".into(),
             image: "img".into(),
+            points: "point_cloud".into(),
         }
     }
 }
@@ -716,7 +786,8 @@ fn write_array<T: zarrs::array::Element>(
 
 /// Writes `buffer` as a Diffusion Policy replay buffer (Zarr v2): `data/<state>`
 /// `[T, state_dim]` float32, `data/<action>` `[T, action_dim]` float32,
-/// `data/<image>` `[T, H, W, 3]` uint8 when the buffer has frames, and
+/// `data/<image>` `[T, H, W, 3]` uint8 when the buffer has frames,
+/// `data/<points>` `[T, N, 3]` float32 when it has point clouds (DP3), and
 /// `meta/episode_ends` int64; blosc lz4 as numcodecs' default. Python's
 /// `ReplayBuffer.create_from_path(path)` opens it.
 ///
@@ -740,7 +811,7 @@ pub fn write_replay_zarr(
     if buffer.is_empty() {
         return Err(bad("episode buffer", "no episodes to write".into()));
     }
-    for k in [&keys.state, &keys.action, &keys.image] {
+    for k in [&keys.state, &keys.action, &keys.image, &keys.points] {
         if k.is_empty() || k.contains(['/', '\\', '.']) {
             return Err(bad(
                 k,
@@ -842,6 +913,36 @@ fn write_store(buffer: &EpisodeBuffer, tmp: &Path, keys: &ReplayKeys) -> Result<
             &[n, h as u64, w as u64, 3],
             Some(blosc()),
             &px,
+        )?;
+    }
+    if let Some(clouds) = &buffer.points {
+        let np = clouds[0].points.len();
+        if let Some((i, c)) = clouds
+            .iter()
+            .enumerate()
+            .find(|(_, c)| c.points.len() != np)
+        {
+            return Err(DataError::Inconsistent {
+                path: tmp.to_path_buf(),
+                key: "points".into(),
+                message: format!(
+                    "cloud {i} has {} points, cloud 0 has {np}: a zarr point-cloud array needs one size",
+                    c.points.len()
+                ),
+            });
+        }
+        let xyz: Vec<f32> = clouds
+            .iter()
+            .flat_map(|c| c.points.iter().flatten().copied())
+            .collect();
+        write_array(
+            &store,
+            tmp,
+            &format!("data/{}", keys.points),
+            "<f4",
+            &[n, np as u64, 3],
+            Some(blosc()),
+            &xyz,
         )?;
     }
     let ends: Vec<i64> = buffer.episode_ends.iter().map(|&e| e as i64).collect();

@@ -21,6 +21,7 @@ fn pusht_keys() -> ZarrKeys {
         ],
         action: KeySpec::all("action"),
         image: Some("img".into()),
+        points: None,
     }
 }
 

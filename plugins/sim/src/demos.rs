@@ -19,6 +19,7 @@ pub struct DemoOptions {
     pub seed: u64,
     /// Render one frame per step into the buffer.
     pub with_frames: bool,
+    // One point cloud per step goes into the buffer when `sim.obs_points` is set.
     /// Fraction of pick-place demos that show a deliberately missed grasp and
     /// its recovery (reopen, re-approach, grasp), so a learned policy has seen
     /// a closed-but-empty gripper. 0 (the default) = clean demos only.
@@ -163,6 +164,7 @@ pub fn generate_demos(opts: &DemoOptions) -> Result<Demos, SimError> {
         state_dim: task.state_dim(),
         action_dim: task.action_dim(),
         frames: opts.with_frames.then(Vec::new),
+        points: opts.sim.obs_points.map(|_| Vec::new()),
         ..Default::default()
     };
     let mut demos = Demos {
@@ -187,6 +189,13 @@ pub fn generate_demos(opts: &DemoOptions) -> Result<Demos, SimError> {
             .expect("episode rows have the task's sizes");
         if let Some(f) = buffer.frames.as_mut() {
             f.extend(ep.frames);
+        }
+        if let (Some(p), Some(n)) = (buffer.points.as_mut(), opts.sim.obs_points) {
+            p.extend(
+                ep.states
+                    .iter()
+                    .map(|s| crate::cloud::sample(&task.solids(s), n)),
+            );
         }
         demos.stages.extend(ep.stages);
         demos.seeds.push(seed);

@@ -3,7 +3,7 @@ use std::fmt;
 
 use serde::de::{self, Deserializer, Visitor};
 use serde::Deserialize;
-use vadf_api::{Observation, Result, RgbFrame, RobotIo, RobotSpec, StepOutcome};
+use vadf_api::{Observation, PointCloud, Result, RgbFrame, RobotIo, RobotSpec, StepOutcome};
 
 use crate::task::TaskKind;
 use crate::world::{Task, CONTROL_HZ};
@@ -101,6 +101,10 @@ pub struct SimConfig {
     /// Whether observations carry a rendered frame (off: none; `SimEnv::render` draws one on request).
     #[serde(default)]
     pub obs_image: bool,
+    /// Points per cloud when observations carry the scene's point cloud
+    /// (`crate::cloud`: top faces, `z` the height; none: no cloud).
+    #[serde(default)]
+    pub obs_points: Option<usize>,
     /// Multiplies every success tolerance of the task (1 = the documented values).
     #[serde(default = "one")]
     pub tolerance_scale: f32,
@@ -115,6 +119,7 @@ impl SimConfig {
             max_steps: None,
             on_bad_action: OnBadAction::Reject,
             obs_image: false,
+            obs_points: None,
             tolerance_scale: 1.0,
         }
     }
@@ -147,6 +152,13 @@ impl SimConfig {
                 name: "tolerance_scale",
                 value: self.tolerance_scale.to_string(),
                 valid: "0.1 ..= 5.0",
+            });
+        }
+        if let Some(n) = self.obs_points.filter(|n| !(1..=100_000).contains(n)) {
+            return Err(SimError::Param {
+                name: "obs_points",
+                value: n.to_string(),
+                valid: "1 ..= 100000 points",
             });
         }
         Ok(())
@@ -231,6 +243,11 @@ impl SimEnv {
             .render(self.cfg.image_size.width, self.cfg.image_size.height)
     }
 
+    /// The current scene's point cloud of `n` points.
+    pub fn cloud(&self, n: usize) -> PointCloud {
+        crate::cloud::sample(&self.cfg.task.solids(&self.task.state()), n)
+    }
+
     fn reset_world(&mut self, seed: u64) {
         self.task.reset(seed);
         self.steps = 0;
@@ -241,7 +258,7 @@ impl SimEnv {
         Observation {
             state: self.task.state(),
             image: self.cfg.obs_image.then(|| self.render()),
-            points: None,
+            points: self.cfg.obs_points.map(|n| self.cloud(n)),
         }
     }
 

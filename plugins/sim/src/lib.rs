@@ -18,6 +18,7 @@
 #![warn(missing_docs)]
 
 mod bench;
+pub mod cloud;
 mod demos;
 mod env;
 mod error;

@@ -4,6 +4,7 @@ use rand::Rng as _;
 use vadf_api::rng::{seeded, Rng};
 use vadf_api::RgbFrame;
 
+use crate::cloud::{Face, Solid};
 use crate::geom::{track, Aabb, V2};
 use crate::render::Canvas;
 use crate::world::{Expert, Task, CONTROL_DT, SUBSTEPS};
@@ -226,6 +227,37 @@ pub fn render_state(s: &[f32], w: u32, h: u32) -> RgbFrame {
         );
     }
     c.finish()
+}
+
+/// The solids of a pick-place state for its point cloud: zone pad, wall,
+/// object (lifted while held: state[3]) and the gripper's two jaws.
+pub fn solids_state(s: &[f32]) -> Vec<Solid> {
+    let (g, object) = (V2::new(s[0], s[1]), V2::new(s[4], s[5]));
+    let aperture = s[2].clamp(0.0, 1.0);
+    let gap = GRIPPER_R * (1.0 - 0.7 * aperture);
+    let jaw = |side: f32| Solid {
+        face: Face::Box(Aabb {
+            centre: V2::new(g.x + side * gap, g.y),
+            half: V2::new(0.005, 0.022),
+        }),
+        z: 0.08,
+    };
+    vec![
+        Solid {
+            face: Face::Disc(V2::new(s[6], s[7]), ZONE_R),
+            z: 0.005,
+        },
+        Solid {
+            face: Face::Box(WALL),
+            z: 0.06,
+        },
+        Solid {
+            face: Face::Disc(object, OBJECT_R),
+            z: if s[3] > 0.5 { 0.05 } else { 0.03 },
+        },
+        jaw(-1.0),
+        jaw(1.0),
+    ]
 }
 
 /// Phases of the scripted pick-place expert.

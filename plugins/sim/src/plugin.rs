@@ -62,6 +62,9 @@ struct SimExpertParams {
     with_frames: bool,
     #[serde(default)]
     image_size: ImageSize,
+    /// Points per cloud, one cloud per step (DP3's `point_cloud`); none: no clouds.
+    #[serde(default)]
+    points: Option<usize>,
     #[serde(default)]
     max_steps: Option<usize>,
     #[serde(default = "one")]
@@ -77,6 +80,7 @@ fn parse_dataset(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<De
     let sim = SimConfig {
         task: p.task,
         image_size: p.image_size,
+        obs_points: p.points,
         max_steps: p.max_steps,
         tolerance_scale: p.tolerance_scale,
         ..SimConfig::new(p.task)

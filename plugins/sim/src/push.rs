@@ -4,6 +4,7 @@ use rand::Rng as _;
 use vadf_api::rng::{seeded, Rng};
 use vadf_api::RgbFrame;
 
+use crate::cloud::{Face, Solid};
 use crate::geom::{track, V2};
 use crate::render::Canvas;
 use crate::world::{Expert, Task, CONTROL_DT, SUBSTEPS};
@@ -159,6 +160,24 @@ pub fn render_state(s: &[f32], w: u32, h: u32) -> RgbFrame {
     c.disc(V2::new(s[2], s[3]), PUCK_R, [235, 120, 30], 1.0);
     c.disc(V2::new(s[0], s[1]), PUSHER_R, [30, 60, 170], 1.0);
     c.finish()
+}
+
+/// The solids of a push state for its point cloud: goal pad, puck, pusher.
+pub fn solids_state(s: &[f32]) -> Vec<Solid> {
+    vec![
+        Solid {
+            face: Face::Disc(V2::new(s[4], s[5]), PUCK_R + GOAL_TOL),
+            z: 0.005,
+        },
+        Solid {
+            face: Face::Disc(V2::new(s[2], s[3]), PUCK_R),
+            z: 0.03,
+        },
+        Solid {
+            face: Face::Disc(V2::new(s[0], s[1]), PUSHER_R),
+            z: 0.05,
+        },
+    ]
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]

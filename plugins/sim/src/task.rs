@@ -4,10 +4,10 @@ use std::str::FromStr;
 
 use serde::Deserialize;
 use vadf_api::rng::Rng;
-use vadf_api::RgbFrame;
+use vadf_api::{PointCloud, RgbFrame};
 
 use crate::world::{Expert, Task};
-use crate::{pick_place, push, SimError};
+use crate::{cloud, pick_place, push, SimError};
 
 /// The built-in tasks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize)]
@@ -155,6 +155,27 @@ impl TaskKind {
             TaskKind::PickPlace => pick_place::render_state(state, width, height),
             TaskKind::Push => push::render_state(state, width, height),
         })
+    }
+
+    /// The point cloud of a state vector: `n` points on the scene's top
+    /// faces, `z` their height ([`crate::cloud`]).
+    pub fn cloud_state(self, state: &[f32], n: usize) -> Result<PointCloud, SimError> {
+        if state.len() != self.state_dim() {
+            return Err(SimError::StateLen {
+                task: self.name(),
+                expected: self.state_dim(),
+                found: state.len(),
+            });
+        }
+        Ok(cloud::sample(&self.solids(state), n))
+    }
+
+    /// The solids of a state vector of this task's width.
+    pub(crate) fn solids(self, state: &[f32]) -> Vec<cloud::Solid> {
+        match self {
+            TaskKind::PickPlace => pick_place::solids_state(state),
+            TaskKind::Push => push::solids_state(state),
+        }
     }
 }
 
