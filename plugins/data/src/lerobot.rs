@@ -132,7 +132,9 @@ fn build(ctx: &BuildContext, table: &toml::Table) -> vadf_api::Result<Box<dyn Da
     check_params(ctx, &p)?;
     let expect = p
         .check_dims
-        .then_some((ctx.policy.state_dim, ctx.policy.action_dim));
+        // a policy that picks `state_indices` reads a wider row: the trainer checks it
+        .then_some((ctx.policy.state_dim, ctx.policy.action_dim))
+        .filter(|_| ctx.policy.state_indices.is_none());
     let keys = LerobotKeys {
         state: p.state_keys,
         action: p.action_key,
