@@ -192,3 +192,113 @@ fn a_robot_without_frames_is_a_clear_error_for_an_image_policy() {
         "{msg}"
     );
 }
+
+/// Demos of the ARX5's default joint layout (6 joints + gripper, actions
+/// the same) near its home pose, with a 32x32 frame per step.
+fn arx5_demos(path: &Path) {
+    let (mut state, mut action, mut frames) = (Vec::new(), Vec::new(), Vec::new());
+    for t in 0..20 {
+        let v = 0.01 * (t as f32 * 0.7).sin();
+        let row = [v, -v, v, 0.0, v, 0.0, 0.005 + v.abs() / 2.0];
+        state.extend_from_slice(&row);
+        action.extend_from_slice(&row);
+        let shade = (t * 12) as u8;
+        frames.push(vadf_api::RgbFrame::new(32, 32, vec![shade; 32 * 32 * 3]).unwrap());
+    }
+    let buffer = vadf_api::EpisodeBuffer {
+        state_dim: 7,
+        action_dim: 7,
+        state,
+        action,
+        episode_ends: vec![10, 20],
+        frames: Some(frames),
+        points: None,
+    };
+    vadf_data::write_replay_zarr(&buffer, path, &vadf_data::ReplayKeys::default()).unwrap();
+}
+
+#[test]
+fn an_image_policy_runs_on_the_arx5_sim_backend_with_a_replay_camera() {
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let frames = tmp.path().join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    for (i, c) in [[200u8, 30, 30], [30, 200, 30], [30, 30, 200]]
+        .iter()
+        .enumerate()
+    {
+        let img = image::RgbImage::from_pixel(40, 30, image::Rgb(*c));
+        img.save(tmp.path().join(format!("frames/frame_{i:03}.png")))
+            .unwrap();
+    }
+    arx5_demos(&tmp.path().join("demos.zarr"));
+    let text = format!(
+        r#"
+name = "arx5-image"
+seed = 1
+
+[policy]
+state_dim = 7
+action_dim = 7
+horizon = 8
+n_obs_steps = 2
+n_action_steps = 4
+image_size = [32, 32]
+
+[backbone]
+kind = "dp-unet"
+diffusion_step_embed_dim = 16
+down_dims = [16, 32]
+n_groups = 4
+
+[backbone.image_encoder]
+kind = "dp"
+width = 16
+
+[noise]
+kind = "ddpm"
+num_train_timesteps = 10
+
+[dataset]
+kind = "zarr"
+path = "demos.zarr"
+image_key = "img"
+
+[robot]
+kind = "arx5"
+backend = "sim"
+can_interface = "vision-arx5"
+lock_dir = {lock:?}
+control_hz = 50.0
+max_steps = 6
+
+[robot.camera]
+kind = "replay"
+path = "frames"
+resize = [32, 32]
+
+[scheduler]
+kind = "fixed"
+n_action_steps = 4
+n_denoise_steps = 5
+
+[train]
+steps = 2
+batch_size = 4
+warmup_steps = 1
+val_ratio = 0.0
+log_every = 1
+
+[eval]
+episodes = 1
+"#,
+        lock = tmp.path()
+    );
+    let comp = config(tmp.path(), &text);
+    let s = vadf_runtime::train::train(&comp, &tmp.path().join("run"), None).unwrap();
+    let res = vadf_runtime::eval::evaluate(&comp, &s.last_checkpoint.unwrap(), |_, _| {}).unwrap();
+    let ep = &res[0].episodes[0];
+    // the arm never reports success: the episode runs to max_steps on camera frames
+    assert_eq!(ep.steps, 6, "{ep:?}");
+    assert!(!ep.chunks.is_empty());
+}

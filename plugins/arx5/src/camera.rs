@@ -355,3 +355,48 @@ mod tests {
         assert!(mjpeg_to_rgb(&[1, 2, 3]).is_err());
     }
 }
+
+/// A source whose frames are resized to `[height, width]` (bilinear, the
+/// `image` crate's triangle filter).
+pub struct Resized {
+    inner: Box<dyn CameraSource>,
+    size: [u32; 2],
+}
+
+impl Resized {
+    /// `inner`'s frames at `size` (`[height, width]`).
+    pub fn new(inner: Box<dyn CameraSource>, size: [u32; 2]) -> Self {
+        Resized { inner, size }
+    }
+}
+
+impl CameraSource for Resized {
+    fn describe(&self) -> String {
+        format!(
+            "{} resized to {}x{}",
+            self.inner.describe(),
+            self.size[0],
+            self.size[1]
+        )
+    }
+
+    fn size(&self) -> [u32; 2] {
+        self.size
+    }
+
+    fn frame(&mut self, step: usize) -> Result<RgbFrame, Arx5Error> {
+        let f = self.inner.frame(step)?;
+        let [h, w] = self.size;
+        if [f.height, f.width] == self.size {
+            return Ok(f);
+        }
+        let err = |m: String| Arx5Error::Camera {
+            source_name: self.inner.describe(),
+            message: m,
+        };
+        let img = image::RgbImage::from_raw(f.width, f.height, f.data)
+            .ok_or_else(|| err("frame buffer does not match its size".into()))?;
+        let out = image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle);
+        RgbFrame::new(w, h, out.into_raw()).map_err(|e| err(e.to_string()))
+    }
+}

@@ -120,11 +120,24 @@ pub struct CameraParams {
     /// Replay: start over after the last frame (default) or hold it.
     #[serde(default = "yes")]
     pub looped: bool,
+    /// `[height, width]` every frame is resized to (bilinear), e.g. an
+    /// image policy's `policy.image_size`, as DP's real-robot env resizes
+    /// camera frames to its observation shape; none: the source's size.
+    #[serde(default)]
+    pub resize: Option<[u32; 2]>,
 }
 
 impl CameraParams {
     /// The keys of the other kind are refused; v4l2 needs its cargo feature.
     fn check(&self) -> std::result::Result<(), KeyError> {
+        if let Some([h, w]) = self.resize {
+            if !(8..=4096).contains(&h) || !(8..=4096).contains(&w) {
+                return bad(
+                    "camera.resize",
+                    &format!("[{h}, {w}]: [height, width] of 8 ..= 4096 pixels"),
+                );
+            }
+        }
         match self.kind {
             CameraKind::Replay => {
                 if self.path.is_none() {

@@ -510,6 +510,17 @@ fn open_camera(
     c: &CameraParams,
     resolve: &dyn Fn(&Path) -> PathBuf,
 ) -> Result<Box<dyn CameraSource>> {
+    let source = open_source(c, resolve)?;
+    Ok(match c.resize {
+        Some(size) => Box::new(camera::Resized::new(source, size)),
+        None => source,
+    })
+}
+
+fn open_source(
+    c: &CameraParams,
+    resolve: &dyn Fn(&Path) -> PathBuf,
+) -> Result<Box<dyn CameraSource>> {
     match c.kind {
         CameraKind::Replay => {
             let p = resolve(c.path.as_deref().expect("checked"));

@@ -194,3 +194,38 @@ fn the_robot_serves_replayed_frames_in_step() {
     assert_eq!(plain.spec().frame_size, None);
     assert_eq!(plain.reset(0).unwrap().image, None);
 }
+
+#[test]
+fn resized_frames_have_the_size_the_policy_asks_for() {
+    let d = tempfile::tempdir().unwrap();
+    write_frames(d.path(), &[[200, 10, 0], [0, 90, 40]]);
+    let cfg = format!(
+        "{}control_hz = 50.0\n[camera]\nkind = \"replay\"\npath = \"{}\"\nresize = [8, 16]",
+        common::on("c-resize"),
+        d.path().display()
+    );
+    let p: Arx5Params = vadf_api::toml::from_str(&cfg).unwrap();
+    let mut r = Arx5Robot::start(p, Path::new(".")).unwrap();
+    assert_eq!(r.spec().frame_size, Some([8, 16]));
+    let f = r.reset(0).unwrap().image.unwrap();
+    assert_eq!((f.height, f.width, f.data.len()), (8, 16, 8 * 16 * 3));
+    // a uniform frame stays that colour
+    assert!(
+        f.data.chunks(3).all(|px| px == [200, 10, 0]),
+        "{:?}",
+        &f.data[..6]
+    );
+    let bad = format!(
+        "{}[camera]\nkind = \"replay\"\npath = \"x\"\nresize = [4, 16]",
+        common::on("c-resize-bad")
+    );
+    let p: Arx5Params = vadf_api::toml::from_str(&bad).unwrap();
+    let e = Arx5Robot::start(p, Path::new("."))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("camera.resize") && e.contains("8 ..= 4096"),
+        "{e}"
+    );
+}
