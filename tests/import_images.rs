@@ -169,20 +169,11 @@ fn lerobot_dir(f: &Fixture, dir: &Path, config_json: &str) {
     std::fs::create_dir_all(dir).unwrap();
     std::fs::write(dir.join("config.json"), config_json).unwrap();
     let mut t = f.rule_weights(&["lerobot_policy", "policy"]);
-    let grid: Vec<f32> = f.meta["lerobot"]["buffers"]["diffusion.rgb_encoder.pool.pos_grid"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|r| {
-            r.as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_f64().unwrap() as f32)
-        })
-        .collect();
+    // LeRobot's buffer for the 3x3 feature map of an 84x84 crop (equal to
+    // its own: backbones/vision/tests/parity.rs)
     t.push((
         "diffusion.rgb_encoder.pool.pos_grid".into(),
-        Tensor::from_slice(&grid).view([9, 2]),
+        vadf_vision::keypoint_grid(3, 3),
     ));
     write(&dir.join("model.safetensors"), &t);
 }
