@@ -325,37 +325,6 @@ mod v4l2_source {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn yuyv_grey_and_colours() {
-        // Y = 16 is black, Y = 235 white, with neutral chroma.
-        let f = yuyv_to_rgb(&[16, 128, 235, 128], 2, 1).unwrap();
-        assert_eq!(f.data, vec![0, 0, 0, 255, 255, 255]);
-        // Strong V (red difference) gives a red-dominant pixel.
-        let f = yuyv_to_rgb(&[81, 90, 81, 240], 2, 1).unwrap();
-        assert!(
-            f.data[0] > 200 && f.data[1] < 40 && f.data[2] < 40,
-            "{:?}",
-            f.data
-        );
-        assert!(yuyv_to_rgb(&[0; 6], 2, 2).is_err());
-    }
-
-    #[test]
-    fn mjpeg_round_trip() {
-        let img = image::RgbImage::from_fn(8, 4, |x, _| image::Rgb([x as u8 * 30, 100, 50]));
-        let mut buf = std::io::Cursor::new(Vec::new());
-        img.write_to(&mut buf, image::ImageFormat::Jpeg).unwrap();
-        let f = mjpeg_to_rgb(buf.get_ref()).unwrap();
-        assert_eq!((f.width, f.height), (8, 4));
-        assert!((f.data[1] as i32 - 100).abs() < 12, "{:?}", &f.data[..3]);
-        assert!(mjpeg_to_rgb(&[1, 2, 3]).is_err());
-    }
-}
-
 /// A source whose frames are resized to `[height, width]` (bilinear, the
 /// `image` crate's triangle filter).
 pub struct Resized {
@@ -398,5 +367,36 @@ impl CameraSource for Resized {
             .ok_or_else(|| err("frame buffer does not match its size".into()))?;
         let out = image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle);
         RgbFrame::new(w, h, out.into_raw()).map_err(|e| err(e.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn yuyv_grey_and_colours() {
+        // Y = 16 is black, Y = 235 white, with neutral chroma.
+        let f = yuyv_to_rgb(&[16, 128, 235, 128], 2, 1).unwrap();
+        assert_eq!(f.data, vec![0, 0, 0, 255, 255, 255]);
+        // Strong V (red difference) gives a red-dominant pixel.
+        let f = yuyv_to_rgb(&[81, 90, 81, 240], 2, 1).unwrap();
+        assert!(
+            f.data[0] > 200 && f.data[1] < 40 && f.data[2] < 40,
+            "{:?}",
+            f.data
+        );
+        assert!(yuyv_to_rgb(&[0; 6], 2, 2).is_err());
+    }
+
+    #[test]
+    fn mjpeg_round_trip() {
+        let img = image::RgbImage::from_fn(8, 4, |x, _| image::Rgb([x as u8 * 30, 100, 50]));
+        let mut buf = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut buf, image::ImageFormat::Jpeg).unwrap();
+        let f = mjpeg_to_rgb(buf.get_ref()).unwrap();
+        assert_eq!((f.width, f.height), (8, 4));
+        assert!((f.data[1] as i32 - 100).abs() < 12, "{:?}", &f.data[..3]);
+        assert!(mjpeg_to_rgb(&[1, 2, 3]).is_err());
     }
 }

@@ -134,7 +134,7 @@ impl CameraParams {
             if !(8..=4096).contains(&h) || !(8..=4096).contains(&w) {
                 return bad(
                     "camera.resize",
-                    &format!("[{h}, {w}]: [height, width] of 8 ..= 4096 pixels"),
+                    format!("[{h}, {w}]: [height, width] of 8 ..= 4096 pixels"),
                 );
             }
         }
