@@ -98,7 +98,7 @@ impl PolicyDims {
                 "more than {} entries (policy.state_indices)",
                 ix.iter().max().copied().unwrap_or(0)
             ),
-            None => format!("{} entries (policy.state_dim)", self.state_dim),
+            None => format!("[{}] (policy.state_dim)", self.state_dim),
         }
     }
 
