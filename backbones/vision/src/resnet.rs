@@ -94,13 +94,14 @@ impl BasicBlock {
     }
 
     fn forward(&self, x: &Tensor) -> Tensor {
-        let out = x.apply(&self.conv1).apply(&self.bn1).relu();
+        // in place, as torchvision's `ReLU(inplace=True)`: no extra activation buffer
+        let out = x.apply(&self.conv1).apply(&self.bn1).relu_();
         let out = out.apply(&self.conv2).apply(&self.bn2);
         let identity = match &self.downsample {
             Some((c, n)) => x.apply(c).apply(n),
             None => x.shallow_clone(),
         };
-        (out + identity).relu()
+        (out + identity).relu_()
     }
 }
 
@@ -166,7 +167,7 @@ impl ResNet18 {
 
     /// The feature map of `x` `[N, 3, H, W]`.
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        let mut h = x.apply(&self.conv1).apply(&self.bn1).relu().max_pool2d(
+        let mut h = x.apply(&self.conv1).apply(&self.bn1).relu_().max_pool2d(
             [3, 3],
             [2, 2],
             [1, 1],
