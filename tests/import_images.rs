@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use serde_json::Value;
 use tch::Tensor;
 use vadf_runtime::checkpoint::Weights;
-use vadf_vision::testing::rule_tensor;
+use vadf_vision::testing::{read_fixture, rule_weights};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
@@ -24,12 +24,8 @@ struct Fixture {
 
 impl Fixture {
     fn read() -> Self {
-        let dir = root().join("parity");
-        let text = std::fs::read_to_string(dir.join("vision_encoders.json")).unwrap();
-        Fixture {
-            meta: serde_json::from_str(&text).unwrap(),
-            tensors: Tensor::read_safetensors(dir.join("vision_encoders.safetensors")).unwrap(),
-        }
+        let (meta, tensors) = read_fixture();
+        Fixture { meta, tensors }
     }
 
     fn get(&self, name: &str) -> Tensor {
@@ -44,23 +40,7 @@ impl Fixture {
     /// The tensors of one `[name, shape]` list, filled by the rule (indices
     /// restart at 0 per list, as `rule_fill` runs per module).
     fn rule_weights(&self, path: &[&str]) -> Vec<(String, Tensor)> {
-        let list = path.iter().fold(&self.meta, |v, k| &v[*k]);
-        list.as_array()
-            .unwrap()
-            .iter()
-            .enumerate()
-            .map(|(i, p)| {
-                let name = p[0].as_str().unwrap().to_string();
-                let shape: Vec<i64> = p[1]
-                    .as_array()
-                    .unwrap()
-                    .iter()
-                    .map(|d| d.as_i64().unwrap())
-                    .collect();
-                let t = rule_tensor(i, &name, &shape);
-                (name, t)
-            })
-            .collect()
+        rule_weights(path.iter().fold(&self.meta, |v, k| &v[*k]))
     }
 
     /// `vadf inspect forward` on the fixture's policy inputs; the relative

@@ -182,7 +182,7 @@ impl DpUnetConfig {
 pub struct DpUnet {
     vs: VarStore,
     net: ConditionalUnet1D,
-    image: Option<(ImageEncoder, bool)>,
+    image: Option<ImageEncoder>,
     cond_dim: i64,
     dims: PolicyDims,
 }
@@ -206,10 +206,9 @@ impl DpUnet {
         let vs = VarStore::new(device);
         let net = ConditionalUnet1D::new(&vs.root(), &ucfg)?;
         let image = match (&config.image_encoder, dims.image_size) {
-            (Some(e), Some([h, w])) => Some((
-                ImageEncoder::new(&vs.root(), e, [h as i64, w as i64])?,
-                e.state_first(),
-            )),
+            (Some(e), Some([h, w])) => {
+                Some(ImageEncoder::new(&vs.root(), e, [h as i64, w as i64])?)
+            }
             _ => None,
         };
         drop(guard);
@@ -262,7 +261,7 @@ impl Denoiser for DpUnet {
             ));
         }
         let state = obs.state.f_to_device(self.vs.device())?;
-        let Some((encoder, state_first)) = &self.image else {
+        let Some(encoder) = &self.image else {
             // DP: global_cond = nobs[:, :To].reshape(B, -1)
             return Ok(state.f_reshape([s[0], to * ds])?);
         };
@@ -289,7 +288,11 @@ impl Denoiser for DpUnet {
             .f_reshape([s[0] * to, 3, h, w])?;
         let f = encoder.forward(&x, train).map_err(DpUnetError::from)?;
         let f = f.f_reshape([s[0], to, encoder.feature_dim()])?;
-        let parts = if *state_first { [state, f] } else { [f, state] };
+        let parts = if encoder.state_first() {
+            [state, f]
+        } else {
+            [f, state]
+        };
         Ok(Tensor::f_cat(&parts, -1)?.f_reshape([s[0], self.cond_dim])?)
     }
 

@@ -100,6 +100,11 @@ impl ImageEncoderConfig {
         }
     }
 
+    /// DP's observation key of the camera (`camera`, default `image`).
+    pub fn camera_key(&self) -> &str {
+        self.camera.as_deref().unwrap_or("image")
+    }
+
     /// Whether the per-step condition is `[state, image]` (LeRobot) rather
     /// than `[image, state]` (DP: RGB keys before low-dim keys).
     pub fn state_first(&self) -> bool {
@@ -109,15 +114,7 @@ impl ImageEncoderConfig {
     /// Checks the values against an `[h, w]` frame.
     pub fn validate(&self, image_size: [i64; 2]) -> Result<(), VisionError> {
         let refuse = |key, message: String| Err(VisionError::Config { key, message });
-        if self.width < 16 || self.width % 16 != 0 {
-            return refuse(
-                "width",
-                format!(
-                    "{}: a positive multiple of 16 (GroupNorm groups of 16 channels); ResNet-18 has 64",
-                    self.width
-                ),
-            );
-        }
+        ResNet18::check_width(self.width)?;
         if let Some([h, w]) = self.crop {
             if h < 1 || w < 1 || h > image_size[0] || w > image_size[1] {
                 return refuse(
@@ -201,6 +198,7 @@ enum Head {
 /// An image encoder: `[N, 3, H, W]` in `[0, 1]` → `[N, feature_dim]`.
 #[derive(Debug)]
 pub struct ImageEncoder {
+    state_first: bool,
     signed_input: bool,
     crop: Option<Crop>,
     norm: Option<(Tensor, Tensor)>,
@@ -262,8 +260,7 @@ impl ImageEncoder {
         let crop = config.crop.map(|size| Crop { size, random });
         let (trunk, head) = match config.kind {
             EncoderKind::Dp => {
-                let camera = config.camera.as_deref().unwrap_or("image");
-                let p = vs / "obs_encoder" / "key_model_map" / camera;
+                let p = vs / "obs_encoder" / "key_model_map" / config.camera_key();
                 (
                     ResNet18::new(&p, config.width, Layout::Torchvision)?,
                     Head::AvgPool,
@@ -289,6 +286,7 @@ impl ImageEncoder {
             }
         };
         Ok(ImageEncoder {
+            state_first: config.state_first(),
             signed_input: config
                 .signed_input
                 .unwrap_or(config.kind == EncoderKind::Dp),
@@ -304,6 +302,12 @@ impl ImageEncoder {
     /// Features per image.
     pub fn feature_dim(&self) -> i64 {
         self.feature_dim
+    }
+
+    /// Whether a step's condition is `[state, image]` (LeRobot) rather than
+    /// `[image, state]` (DP).
+    pub fn state_first(&self) -> bool {
+        self.state_first
     }
 
     /// Encodes `images` `[N, 3, H, W]` float in `[0, 1]` (random crop when

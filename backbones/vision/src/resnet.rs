@@ -116,9 +116,9 @@ pub struct ResNet18 {
 }
 
 impl ResNet18 {
-    /// The trunk under `vs` with `width` channels in its first stage
-    /// (torchvision: 64; a multiple of 16 so every GroupNorm has whole groups).
-    pub fn new(vs: &nn::Path, width: i64, layout: Layout) -> Result<Self, VisionError> {
+    /// Checks a first-stage width: a positive multiple of 16, so every
+    /// GroupNorm has whole groups (torchvision: 64).
+    pub fn check_width(width: i64) -> Result<(), VisionError> {
         if width < CHANNELS_PER_GROUP || width % CHANNELS_PER_GROUP != 0 {
             return Err(VisionError::Config {
                 key: "width",
@@ -129,6 +129,12 @@ impl ResNet18 {
                 ),
             });
         }
+        Ok(())
+    }
+
+    /// The trunk under `vs` with `width` channels in its first stage ([`ResNet18::check_width`]).
+    pub fn new(vs: &nn::Path, width: i64, layout: Layout) -> Result<Self, VisionError> {
+        Self::check_width(width)?;
         let (c1, n1) = layout.stem();
         let mut layers = Vec::with_capacity(8);
         let mut cin = width;

@@ -3,22 +3,11 @@
 //! torchvision ResNet-18, LeRobot's real `DiffusionRgbEncoder`): the
 //! parameter names and shapes are exactly the references', and the
 //! eval-mode features agree to 1e-5.
-use std::path::PathBuf;
-
 use serde_json::Value;
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
-use vadf_vision::testing::rule_tensor;
+use vadf_vision::testing::{read_fixture as fixture, rule_weights};
 use vadf_vision::{keypoint_grid, EncoderKind, ImageEncoder, ImageEncoderConfig};
-
-fn fixture() -> (Value, Vec<(String, Tensor)>) {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/parity");
-    let meta: Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("vision_encoders.json")).unwrap())
-            .unwrap();
-    let tensors = Tensor::read_safetensors(dir.join("vision_encoders.safetensors")).unwrap();
-    (meta, tensors)
-}
 
 fn get<'a>(t: &'a [(String, Tensor)], name: &str) -> &'a Tensor {
     &t.iter().find(|(n, _)| n == name).unwrap().1
@@ -33,23 +22,16 @@ fn build(
 ) -> (VarStore, ImageEncoder) {
     let vs = VarStore::new(Device::Cpu);
     let enc = ImageEncoder::new(&vs.root(), config, [96, 96]).unwrap();
-    let reference = meta["params"].as_array().unwrap();
+    let reference = rule_weights(&meta["params"]);
     let mut vars = vs.variables();
     assert_eq!(vars.len(), reference.len(), "parameter count");
     tch::no_grad(|| {
-        for (i, p) in reference.iter().enumerate() {
-            let name = p[0].as_str().unwrap();
-            let shape: Vec<i64> = p[1]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|d| d.as_i64().unwrap())
-                .collect();
+        for (name, w) in &reference {
             let mut v = vars
                 .remove(&ours(name))
                 .unwrap_or_else(|| panic!("{name}: no variable {}", ours(name)));
-            assert_eq!(v.size(), shape, "{name}");
-            v.copy_(&rule_tensor(i, name, &shape));
+            assert_eq!(v.size(), w.size(), "{name}");
+            v.copy_(w);
         }
     });
     (vs, enc)

@@ -72,7 +72,7 @@ fn values(net: &Network, name: &str) -> Result<Option<Vec<f32>>> {
 /// DP normalises frames with `get_image_range_normalizer` (scale 2, offset
 /// −1) before its encoder: the `dp` encoder's `signed_input`.
 fn dp_range(net: &Network, enc: &ImageEncoderConfig) -> Result<Vec<String>> {
-    let camera = enc.camera.as_deref().unwrap_or("image");
+    let camera = enc.camera_key();
     let signed = enc.signed_input.unwrap_or(true);
     let mut used = Vec::new();
     for (what, want) in [("scale", 2.0), ("offset", -1.0)] {
