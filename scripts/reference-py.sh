@@ -9,6 +9,10 @@
 # The project venv keeps torch 2.13; CI does not need any of this (the
 # fixtures are committed). Prints the PYTHONPATH to use:
 #   PYTHONPATH=$(bash scripts/reference-py.sh) .venv/bin/python tools/make_vision_fixtures.py
+# `--datasets` adds, in front, what LeRobot needs to write a dataset
+# (tools/make_video_fixtures.py), at LeRobot's own pins (datasets < 5, av < 16,
+# huggingface_hub < 0.36: datasets 5 fails to fingerprint a table there):
+#   PYTHONPATH=$(bash scripts/reference-py.sh --datasets) .venv/bin/python tools/make_video_fixtures.py
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 source scripts/env.sh >/dev/null
@@ -28,4 +32,16 @@ if [ ! -e "$stamp" ]; then
     tqdm==4.70.2 >&2
   touch "$stamp"
 fi
-echo "$dir"
+if [ "${1:-}" = "--datasets" ]; then
+  extra="$dir-datasets"
+  if [ ! -e "$extra/.installed-1" ]; then
+    "$VIRTUAL_ENV/bin/pip" install --quiet --upgrade --no-deps --target "$extra" \
+      datasets==4.8.5 av==15.1.0 huggingface_hub==0.35.3 fsspec==2026.2.0 filelock==4.7.0 \
+      httpx==0.29.0 httpcore==1.0.9 anyio==4.16.0 sniffio==1.3.1 h11==0.16.0 packaging==26.4 \
+      pyyaml==6.0.5 jsonlines==4.0.0 attrs==26.1.0 hf_xet==1.8.2 >&2
+    touch "$extra/.installed-1"
+  fi
+  echo "$extra:$dir"
+else
+  echo "$dir"
+fi

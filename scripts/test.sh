@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The test command: set-up (idempotent, cached), then every test of the workspace,
-# the conformance suites and the example plugin's tests, the qwen-local
+# the conformance suites and the example plugin's tests, the video decoding
+# tests (scripts/video-deps.sh installs ffmpeg's libraries), the qwen-local
 # engine tests (scripts/qwen-engine.sh), and a 30 s smoke of every fuzz
 # target where the fuzz build is cached (scripts/fuzz.sh).
 # Extra arguments go to `cargo test` (e.g. `scripts/test.sh -p vadf-api`).
@@ -17,6 +18,9 @@ if [ $# -eq 0 ]; then
   # out-of-tree example plugin's own tests (its suite run).
   cargo test -p vadf-api --features testing --no-fail-fast || status=$?
   cargo test --manifest-path examples/plugin-mlp-denoiser/Cargo.toml || status=$?
+  # LeRobot's mp4 cameras (feature `video`): ffmpeg's libraries from Debian's
+  # packages, then the data crate's tests with the decoder built in.
+  { bash scripts/video-deps.sh && cargo test -p vadf-data --features video --no-fail-fast; } || status=$?
   # The qwen-local engine (mistral.rs, patched) in a target dir of its own:
   # the tiny-model tests, `vadf plugins` and `vadf hvts plan` with it.
   bash scripts/qwen-engine.sh || status=$?

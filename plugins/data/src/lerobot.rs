@@ -11,7 +11,14 @@
 //! episode are contiguous); they are checked against the lengths in the
 //! episode metadata. Features are LeRobot's `fixed_size_list<float32>` columns
 //! (`observation.state`, `observation.environment_state`, `action`, ...), read
-//! with the `parquet` crate's record API. Video features are not decoded.
+//! with the `parquet` crate's record API.
+//!
+//! A camera (`image_key`) stored as mp4 video (`dtype: "video"`) gives every
+//! row the frame at its `timestamp` (plus, in v3.0, its episode's
+//! `videos/<key>/from_timestamp` in the shared file), the video found through
+//! `video_path` (v2.1: `videos/chunk-XXX/<key>/episode_XXXXXX.mp4`; v3.0:
+//! `videos/<key>/chunk-XXX/file-XXX.mp4` from the episode metadata), decoded
+//! by [`crate::video`] (feature `video`).
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -21,14 +28,14 @@ use parquet::file::reader::{FileReader, SerializedFileReader};
 use parquet::record::Field;
 use parquet::schema::types::Type;
 use serde::Deserialize;
-use vadf_api::{BuildContext, Dataset, EpisodeBuffer};
+use vadf_api::{BuildContext, Dataset, EpisodeBuffer, RgbFrame};
 
 use crate::guard::{
     check_max_bytes, contained, default_max_bytes, inside, product, to_usize, Budget,
     MAX_TEMPLATE_WIDTH,
 };
 use crate::zarr::check_dims;
-use crate::{io_err, DataError, KeySpec, DEFAULT_MAX_BYTES};
+use crate::{io_err, video, DataError, KeySpec, DEFAULT_MAX_BYTES};
 
 /// Which features make up a step.
 #[derive(Debug, Clone, PartialEq)]
@@ -37,6 +44,9 @@ pub struct LerobotKeys {
     pub state: Vec<KeySpec>,
     /// The action feature.
     pub action: KeySpec,
+    /// A camera feature stored as mp4 video, e.g. `observation.images.top`: its frames
+    /// go to `EpisodeBuffer::frames`.
+    pub image: Option<String>,
 }
 
 impl Default for LerobotKeys {
@@ -44,6 +54,7 @@ impl Default for LerobotKeys {
         LerobotKeys {
             state: vec![KeySpec::all("observation.state")],
             action: KeySpec::all("action"),
+            image: None,
         }
     }
 }
@@ -66,7 +77,22 @@ pub struct LerobotParams {
     /// Memory cap in bytes on what the metadata and parquet files declare (default 8 GiB).
     #[serde(default = "default_max_bytes")]
     pub max_bytes: u64,
+    /// A camera feature stored as mp4 video (`dtype: "video"`), e.g.
+    /// `"observation.images.top"`: one frame per row (needs the `video` feature).
+    #[serde(default)]
+    pub image_key: Option<String>,
+    /// How far (seconds) the nearest video frame may be from a row's timestamp:
+    /// LeRobot's `tolerance_s`, default 1e-4.
+    #[serde(default = "default_tolerance")]
+    pub video_tolerance_s: f64,
 }
+
+fn default_tolerance() -> f64 {
+    DEFAULT_VIDEO_TOLERANCE_S
+}
+
+/// LeRobot's default `tolerance_s`.
+pub const DEFAULT_VIDEO_TOLERANCE_S: f64 = 1e-4;
 
 fn default_state() -> Vec<KeySpec> {
     vec![KeySpec::all("observation.state")]
@@ -85,6 +111,7 @@ pub struct LerobotDataset {
     keys: LerobotKeys,
     expect: Option<(usize, usize)>,
     max_bytes: u64,
+    tolerance_s: f64,
 }
 
 impl LerobotDataset {
@@ -99,7 +126,14 @@ impl LerobotDataset {
             keys,
             expect,
             max_bytes: DEFAULT_MAX_BYTES,
+            tolerance_s: DEFAULT_VIDEO_TOLERANCE_S,
         }
+    }
+
+    /// The same dataset accepting video frames up to `tolerance_s` seconds from a row's timestamp.
+    pub fn with_video_tolerance(mut self, tolerance_s: f64) -> Self {
+        self.tolerance_s = tolerance_s;
+        self
     }
 
     /// The same dataset with memory cap `max_bytes` (default [`DEFAULT_MAX_BYTES`]).
@@ -112,8 +146,12 @@ impl LerobotDataset {
 impl Dataset for LerobotDataset {
     fn describe(&self) -> String {
         let s: Vec<String> = self.keys.state.iter().map(|k| k.to_string()).collect();
+        let image = match &self.keys.image {
+            Some(k) => format!(", video {k}"),
+            None => String::new(),
+        };
         format!(
-            "LeRobot dataset {} (state [{}], action {})",
+            "LeRobot dataset {} (state [{}], action {}{image})",
             self.path.display(),
             s.join(", "),
             self.keys.action
@@ -121,7 +159,7 @@ impl Dataset for LerobotDataset {
     }
 
     fn load(&self) -> vadf_api::Result<EpisodeBuffer> {
-        let b = read_lerobot(&self.path, &self.keys, self.max_bytes)?;
+        let b = read_lerobot_with(&self.path, &self.keys, self.max_bytes, self.tolerance_s)?;
         check_dims(&self.path, &b, self.expect)?;
         Ok(b)
     }
@@ -138,9 +176,12 @@ fn build(ctx: &BuildContext, table: &toml::Table) -> vadf_api::Result<Box<dyn Da
     let keys = LerobotKeys {
         state: p.state_keys,
         action: p.action_key,
+        image: p.image_key,
     };
     Ok(Box::new(
-        LerobotDataset::new(ctx.resolve_path(&p.path), keys, expect).with_max_bytes(p.max_bytes),
+        LerobotDataset::new(ctx.resolve_path(&p.path), keys, expect)
+            .with_max_bytes(p.max_bytes)
+            .with_video_tolerance(p.video_tolerance_s),
     ))
 }
 
@@ -154,6 +195,15 @@ fn check_params(ctx: &BuildContext, p: &LerobotParams) -> vadf_api::Result<()> {
     if let Some(m) = check_max_bytes(p.max_bytes) {
         return Err(ctx.config_error("max_bytes", m));
     }
+    if !(p.video_tolerance_s > 0.0 && p.video_tolerance_s.is_finite()) {
+        return Err(ctx.config_error(
+            "video_tolerance_s",
+            format!(
+                "{}: expected a positive number of seconds (LeRobot's default is 1e-4)",
+                p.video_tolerance_s
+            ),
+        ));
+    }
     Ok(())
 }
 
@@ -165,7 +215,7 @@ fn validate(ctx: &BuildContext, table: &toml::Table) -> vadf_api::Result<()> {
 vadf_api::inventory::submit! {
     vadf_api::PluginEntry {
         name: "lerobot",
-        description: "LeRobot dataset v2.1 / v3.0 (parquet): state/action features, episodes from episode_index",
+        description: "LeRobot dataset v2.1 / v3.0 (parquet): state/action features, episodes from episode_index, a camera from its mp4 video",
         validate,
         build: vadf_api::Constructor::Dataset(build),
     }
@@ -183,6 +233,8 @@ struct Info {
     codebase_version: String,
     #[serde(default)]
     data_path: Option<String>,
+    #[serde(default)]
+    video_path: Option<String>,
     #[serde(default = "default_chunks")]
     chunks_size: u64,
     features: BTreeMap<String, Feature>,
@@ -261,22 +313,35 @@ struct Column {
     key: KeySpec,
     width: usize,
     cols: std::ops::Range<usize>,
-    values: Vec<f32>,
+    /// As read (f64: timestamps must keep their precision over an hour of video).
+    values: Vec<f64>,
 }
 
-fn num(f: &Field) -> Option<f32> {
+impl Column {
+    /// A column of one value per row.
+    fn scalar(key: &str) -> Self {
+        Column {
+            key: KeySpec::all(key),
+            width: 1,
+            cols: 0..1,
+            values: Vec::new(),
+        }
+    }
+}
+
+fn num(f: &Field) -> Option<f64> {
     Some(match *f {
-        Field::Float(v) => v,
-        Field::Double(v) => v as f32,
-        Field::Float16(v) => v.to_f32(),
-        Field::Byte(v) => v as f32,
-        Field::Short(v) => v as f32,
-        Field::Int(v) => v as f32,
-        Field::Long(v) => v as f32,
-        Field::UByte(v) => v as f32,
-        Field::UShort(v) => v as f32,
-        Field::UInt(v) => v as f32,
-        Field::ULong(v) => v as f32,
+        Field::Float(v) => f64::from(v),
+        Field::Double(v) => v,
+        Field::Float16(v) => v.to_f64(),
+        Field::Byte(v) => f64::from(v),
+        Field::Short(v) => f64::from(v),
+        Field::Int(v) => f64::from(v),
+        Field::Long(v) => v as f64,
+        Field::UByte(v) => f64::from(v),
+        Field::UShort(v) => f64::from(v),
+        Field::UInt(v) => f64::from(v),
+        Field::ULong(v) => v as f64,
         _ => return None,
     })
 }
@@ -355,7 +420,7 @@ fn check_parquet(
     let rows = u64::try_from(reader.metadata().file_metadata().num_rows())
         .map_err(|_| perr("negative row count in the footer (corrupt file)".into()))?;
     let kept = (row_values as u64)
-        .checked_mul(4)
+        .checked_mul(8)
         .and_then(|b| b.checked_add(8))
         .and_then(|b| b.checked_mul(rows))
         .unwrap_or(u64::MAX);
@@ -521,8 +586,22 @@ fn sorted_parquet_files(root: &Path, dir: &Path) -> Result<Vec<PathBuf>, DataErr
     Ok(out)
 }
 
-/// Episode lengths from the v3.0 episode metadata parquet files.
-fn v3_lengths(root: &Path, budget: &Budget) -> Result<BTreeMap<i64, i64>, DataError> {
+/// What the episode metadata says of one episode.
+struct EpisodeMeta {
+    length: i64,
+    /// The camera's video file and the episode's start time in it.
+    video: Option<(PathBuf, f64)>,
+}
+
+/// v3.0: the episodes from the episode metadata parquet files, with the
+/// camera's file (`videos/<key>/chunk_index`, `file_index` through `video_path`)
+/// and start time (`videos/<key>/from_timestamp`).
+fn v3_episodes(
+    root: &Path,
+    info: &Info,
+    camera: Option<&Camera>,
+    budget: &Budget,
+) -> Result<BTreeMap<i64, EpisodeMeta>, DataError> {
     let dir = root.join("meta/episodes");
     let files = sorted_parquet_files(root, &dir)?;
     if files.is_empty() {
@@ -532,18 +611,37 @@ fn v3_lengths(root: &Path, budget: &Budget) -> Result<BTreeMap<i64, i64>, DataEr
             "no parquet files under meta/episodes/chunk-*/",
         ));
     }
+    let template = info
+        .video_path
+        .as_deref()
+        .unwrap_or("videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4");
     let mut out = BTreeMap::new();
     for file in files {
-        let mut cols = vec![Column {
-            key: KeySpec::all("length"),
-            width: 1,
-            cols: 0..1,
-            values: Vec::new(),
-        }];
+        let mut cols = vec![Column::scalar("length")];
+        if let Some(c) = camera {
+            for what in ["chunk_index", "file_index", "from_timestamp"] {
+                cols.push(Column::scalar(&format!("videos/{}/{what}", c.key)));
+            }
+        }
         let mut eps = Vec::new();
         read_file(&file, &mut cols, &mut eps, budget)?;
-        for (e, l) in eps.into_iter().zip(&cols[0].values) {
-            out.insert(e, *l as i64);
+        for (r, e) in eps.into_iter().enumerate() {
+            let video = match camera {
+                Some(c) => {
+                    let rel = format_template(
+                        &template.replace("{video_key}", &c.key),
+                        &[
+                            ("chunk_index", cols[1].values[r] as i64),
+                            ("file_index", cols[2].values[r] as i64),
+                        ],
+                    )
+                    .map_err(|m| layout(&file, "video_path", m))?;
+                    Some((inside(root, &rel, "video_path")?, cols[3].values[r]))
+                }
+                None => None,
+            };
+            let length = cols[0].values[r] as i64;
+            out.insert(e, EpisodeMeta { length, video });
         }
     }
     Ok(out)
@@ -629,13 +727,15 @@ fn feature_columns(
     Ok(columns)
 }
 
-/// v2.x: the episode files from `data_path` and `meta/episodes.jsonl`, with the declared lengths.
+/// v2.x: the episode files from `data_path` and `meta/episodes.jsonl`, with the
+/// declared lengths and the camera's video file per episode (`video_path`).
 fn v2_files(
     root: &Path,
     info_path: &Path,
     info: &Info,
+    camera: Option<&Camera>,
     budget: &Budget,
-) -> Result<(Vec<PathBuf>, BTreeMap<i64, i64>), DataError> {
+) -> Result<(Vec<PathBuf>, BTreeMap<i64, EpisodeMeta>), DataError> {
     let chunks_size = i64::try_from(info.chunks_size)
         .ok()
         .filter(|&c| c > 0)
@@ -672,14 +772,31 @@ fn v2_files(
                 format!("episode_index {} is negative", e.episode_index),
             ));
         }
-        let chunk = e.episode_index / chunks_size;
-        let rel = format_template(
-            template,
-            &[("episode_chunk", chunk), ("episode_index", e.episode_index)],
-        )
-        .map_err(|m| layout(info_path, "data_path", m))?;
+        let vars = [
+            ("episode_chunk", e.episode_index / chunks_size),
+            ("episode_index", e.episode_index),
+        ];
+        let rel =
+            format_template(template, &vars).map_err(|m| layout(info_path, "data_path", m))?;
         files.push(inside(root, &rel, "data_path")?);
-        declared.insert(e.episode_index, e.length);
+        let video = match camera {
+            Some(c) => {
+                let t = info.video_path.as_deref().unwrap_or(
+                    "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+                );
+                let rel = format_template(&t.replace("{video_key}", &c.key), &vars)
+                    .map_err(|m| layout(info_path, "video_path", m))?;
+                Some((inside(root, &rel, "video_path")?, 0.0))
+            }
+            None => None,
+        };
+        declared.insert(
+            e.episode_index,
+            EpisodeMeta {
+                length: e.length,
+                video,
+            },
+        );
     }
     Ok((files, declared))
 }
@@ -688,7 +805,7 @@ fn v2_files(
 fn episode_ends(
     root: &Path,
     episode_index: &[i64],
-    declared: &BTreeMap<i64, i64>,
+    declared: &BTreeMap<i64, EpisodeMeta>,
 ) -> Result<Vec<usize>, DataError> {
     let bad = |m: String| layout(root, "episode_index", m);
     let mut ends = Vec::new();
@@ -713,9 +830,9 @@ fn episode_ends(
     for (i, &e) in order.iter().enumerate() {
         let start = if i == 0 { 0 } else { ends[i - 1] };
         let len = (ends[i] - start) as i64;
-        match declared.get(&e) {
-            Some(&d) if d == len => {}
-            Some(&d) => {
+        match declared.get(&e).map(|m| m.length) {
+            Some(d) if d == len => {}
+            Some(d) => {
                 return Err(bad(format!(
                 "episode {e} has {len} rows in the data files, the episode metadata says length {d}"
             )))
@@ -741,24 +858,144 @@ fn episode_ends(
     Ok(ends)
 }
 
-/// Reads a LeRobot dataset (v2.0, v2.1 or v3.0) into an [`EpisodeBuffer`].
-///
-/// What its files declare (metadata sizes, feature rows, parquet column chunks
-/// and rows kept) may not pass `max_bytes`; paths from the metadata must stay
-/// inside `root`.
+/// A camera feature stored as video.
+struct Camera {
+    key: String,
+    width: u32,
+    height: u32,
+}
+
+/// The camera feature `key` of `meta/info.json`: a `video` of shape `[H, W, 3]`.
+fn camera_feature(
+    info_path: &Path,
+    info: &Info,
+    key: &str,
+    budget: &Budget,
+) -> Result<Camera, DataError> {
+    let ft = info
+        .features
+        .get(key)
+        .ok_or_else(|| DataError::MissingKey {
+            path: info_path.to_path_buf(),
+            key: key.to_string(),
+            available: info.features.keys().cloned().collect::<Vec<_>>().join(", "),
+        })?;
+    if ft.dtype != "video" {
+        return Err(DataError::Dtype {
+            path: info_path.to_path_buf(),
+            key: key.to_string(),
+            found: ft.dtype.clone(),
+            expected: "video (a camera stored as mp4; frames stored as images in the parquet \
+                       files are not read: re-encode with LeRobot's video option)"
+                .into(),
+        });
+    }
+    let (&[h, w, 3], true) = (ft.shape.as_slice(), !ft.shape.contains(&0)) else {
+        return Err(layout(
+            info_path,
+            key,
+            format!(
+                "shape {:?}: expected [height, width, 3] as LeRobot declares a video",
+                ft.shape
+            ),
+        ));
+    };
+    let frame = product(info_path, key, &ft.shape, 1)?;
+    budget.check(info_path, &format!("one frame of `{key}`"), frame)?;
+    let (Ok(width), Ok(height)) = (u32::try_from(w), u32::try_from(h)) else {
+        return Err(layout(
+            info_path,
+            key,
+            format!("frame size {w}x{h} is too large"),
+        ));
+    };
+    Ok(Camera {
+        key: key.to_string(),
+        width,
+        height,
+    })
+}
+
+/// Every row's frame: the frame of its episode's video nearest its `timestamp`
+/// (+ the episode's start in the file), each file decoded once.
+fn camera_frames(
+    camera: &Camera,
+    episode_index: &[i64],
+    timestamps: &[f64],
+    episodes: &BTreeMap<i64, EpisodeMeta>,
+    tolerance_s: f64,
+    budget: &Budget,
+) -> Result<Vec<RgbFrame>, DataError> {
+    let mut by_file: BTreeMap<&Path, (Vec<usize>, Vec<f64>)> = BTreeMap::new();
+    for (row, (e, t)) in episode_index.iter().zip(timestamps).enumerate() {
+        let (file, start) = episodes[e]
+            .video
+            .as_ref()
+            .expect("videos read with a camera");
+        let entry = by_file.entry(file).or_default();
+        entry.0.push(row);
+        entry.1.push(start + t);
+    }
+    let frame = u64::from(camera.width) * u64::from(camera.height) * 3;
+    for file in by_file.keys() {
+        video::check_exists(file, &camera.key)?;
+    }
+    let mut out: Vec<Option<RgbFrame>> = vec![None; episode_index.len()];
+    for (file, (rows, queries)) in by_file {
+        let what = format!("{} frames of `{}`", rows.len(), camera.key);
+        budget.charge(file, &what, frame.saturating_mul(rows.len() as u64))?;
+        let frames = video::frames_at(
+            file,
+            &camera.key,
+            (camera.width, camera.height),
+            &queries,
+            tolerance_s,
+        )?;
+        for (row, f) in rows.into_iter().zip(frames) {
+            out[row] = Some(f);
+        }
+    }
+    Ok(out.into_iter().flatten().collect())
+}
+
+/// Reads a LeRobot dataset (v2.0, v2.1 or v3.0) into an [`EpisodeBuffer`],
+/// with LeRobot's default video tolerance.
 pub fn read_lerobot(
     root: &Path,
     keys: &LerobotKeys,
     max_bytes: u64,
 ) -> Result<EpisodeBuffer, DataError> {
+    read_lerobot_with(root, keys, max_bytes, DEFAULT_VIDEO_TOLERANCE_S)
+}
+
+/// Reads a LeRobot dataset (v2.0, v2.1 or v3.0) into an [`EpisodeBuffer`].
+///
+/// What its files declare (metadata sizes, feature rows, parquet column chunks
+/// and rows kept, decoded frames) may not pass `max_bytes`; paths from the
+/// metadata must stay inside `root`. A camera's frame is the video frame
+/// nearest the row's timestamp, at most `tolerance_s` away.
+pub fn read_lerobot_with(
+    root: &Path,
+    keys: &LerobotKeys,
+    max_bytes: u64,
+    tolerance_s: f64,
+) -> Result<EpisodeBuffer, DataError> {
     let budget = Budget::new(max_bytes);
     let (info_path, info, v3) = read_info(root, &budget)?;
+    let camera = keys
+        .image
+        .as_deref()
+        .map(|k| camera_feature(&info_path, &info, k, &budget))
+        .transpose()?;
     let mut columns = feature_columns(&info_path, &info, keys, &budget)?;
-    let (files, declared) = if v3 {
+    if camera.is_some() {
+        columns.push(Column::scalar("timestamp"));
+    }
+    let (files, episodes) = if v3 {
         let files = sorted_parquet_files(root, &root.join("data"))?;
-        (files, v3_lengths(root, &budget)?)
+        (files, v3_episodes(root, &info, camera.as_ref(), &budget)?)
     } else {
-        v2_files(root, &info_path, &info, &budget)?
+        v2_files(root, &info_path, &info, camera.as_ref(), &budget)?
     };
     if files.is_empty() {
         return Err(layout(root, "data", "no parquet data files found"));
@@ -767,7 +1004,21 @@ pub fn read_lerobot(
     for f in &files {
         read_file(f, &mut columns, &mut episode_index, &budget)?;
     }
-    let episode_ends = episode_ends(root, &episode_index, &declared)?;
+    let episode_ends = episode_ends(root, &episode_index, &episodes)?;
+    let frames = match &camera {
+        Some(c) => {
+            let ts = columns.pop().expect("timestamp column pushed last");
+            Some(camera_frames(
+                c,
+                &episode_index,
+                &ts.values,
+                &episodes,
+                tolerance_s,
+                &budget,
+            )?)
+        }
+        None => None,
+    };
 
     let n = episode_index.len();
     let action_col = columns.pop().expect("action column pushed last");
@@ -776,16 +1027,16 @@ pub fn read_lerobot(
     for t in 0..n {
         for c in &columns {
             let w = c.cols.len();
-            state.extend_from_slice(&c.values[t * w..(t + 1) * w]);
+            state.extend(c.values[t * w..(t + 1) * w].iter().map(|&v| v as f32));
         }
     }
     let b = EpisodeBuffer {
         state_dim,
         action_dim: action_col.cols.len(),
         state,
-        action: action_col.values,
+        action: action_col.values.iter().map(|&v| v as f32).collect(),
         episode_ends,
-        frames: None,
+        frames,
         points: None,
     };
     b.validate()

@@ -9,7 +9,9 @@
 //!   built from several keys and column slices ([`KeySpec`]).
 //! - `lerobot`: LeRobot datasets, codebase versions v2.1 (one parquet file per
 //!   episode, `meta/episodes.jsonl`) and v3.0 (many episodes per parquet file,
-//!   `meta/episodes/*/*.parquet`).
+//!   `meta/episodes/*/*.parquet`); a camera stored as mp4 video (`image_key`)
+//!   is decoded frame-exactly at the rows' timestamps with the crate feature
+//!   `video` (ffmpeg's libraries).
 //!
 //! [`write_replay_zarr`] writes an `EpisodeBuffer` in DP's layout so Diffusion
 //! Policy's Python code can train on our demonstrations; its output is read
@@ -27,12 +29,16 @@ use std::path::PathBuf;
 mod guard;
 mod keys;
 pub mod lerobot;
+mod video;
 pub mod zarr;
 mod zarr_check;
 
 pub use guard::DEFAULT_MAX_BYTES;
 pub use keys::KeySpec;
-pub use lerobot::{read_lerobot, LerobotDataset, LerobotKeys, LerobotParams};
+pub use lerobot::{
+    read_lerobot, read_lerobot_with, LerobotDataset, LerobotKeys, LerobotParams,
+    DEFAULT_VIDEO_TOLERANCE_S,
+};
 pub use zarr::{
     read_replay_zarr, write_replay_zarr, ReplayKeys, ZarrDataset, ZarrKeys, ZarrParams,
 };
@@ -110,6 +116,17 @@ pub enum DataError {
         /// Parquet file.
         path: PathBuf,
         /// The library's message.
+        message: String,
+    },
+    /// A camera video cannot be read at the data's timestamps (missing file,
+    /// codec without a decoder, timestamp outside the video, built without `video`).
+    #[error("{path}: video of `{key}`: {message}")]
+    Video {
+        /// Video file.
+        path: PathBuf,
+        /// The dataset feature it holds.
+        key: String,
+        /// What was wrong and how to fix it.
         message: String,
     },
     /// Reading or writing a file failed.

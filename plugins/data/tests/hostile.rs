@@ -235,6 +235,7 @@ fn lerobot_keys() -> LerobotKeys {
     LerobotKeys {
         state: vec![KeySpec::all("observation.state")],
         action: KeySpec::all("action"),
+        image: None,
     }
 }
 

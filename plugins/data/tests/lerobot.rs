@@ -14,6 +14,7 @@ fn keys() -> LerobotKeys {
             KeySpec::all("observation.state"),
         ],
         action: KeySpec::all("action"),
+        image: None,
     }
 }
 
@@ -66,6 +67,7 @@ fn slices_and_defaults() {
     let k = LerobotKeys {
         state: vec![KeySpec::parse("observation.environment_state[1:3]").unwrap()],
         action: KeySpec::parse("action[-1]").unwrap(),
+        image: None,
     };
     let b = read_lerobot(&fixtures().join("lerobot_v21"), &k, DEFAULT_MAX_BYTES).unwrap();
     let env = rows(&expected()["lerobot"]["observation.environment_state"]);
