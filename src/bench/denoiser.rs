@@ -77,23 +77,30 @@ pub fn time_encode(
     median_ms(3, iters, || denoiser.encode(&obs, false).map(|_| ()))
 }
 
-/// Latency of producing one chunk with `n_d` reverse steps (batch 1).
+/// Latency of producing one chunk with `n_d` reverse steps (batch 1): the
+/// denoiser's own [`Denoiser::prepare`] (what the policy runs) when
+/// `prepared`, else `predict` per step ([`vadf_api::prepare_plain`]).
 pub fn time_chunk(
     comp: &Composition,
     denoiser: &dyn Denoiser,
     noise: &dyn NoiseScheduler,
     n_d: usize,
     iters: usize,
+    prepared: bool,
 ) -> Result<f64> {
     let _guard = tch::no_grad_guard();
     let (obs, sample) = random_inputs(comp, 1);
     let steps = noise.timesteps(n_d)?;
     median_ms(1, iters, || {
         let cond = denoiser.encode(&obs, false)?;
+        let process = if prepared {
+            denoiser.prepare(&cond, &steps)?
+        } else {
+            vadf_api::prepare_plain(denoiser, &cond, &steps)?
+        };
         let mut x = sample.shallow_clone();
-        for &k in &steps {
-            let t = Tensor::full([1], k, (Kind::Int64, tch::Device::Cpu));
-            let out = denoiser.predict(&x, &t, &cond, false)?;
+        for (i, &k) in steps.iter().enumerate() {
+            let out = process.predict(&x, i)?;
             let z = noise.needs_variance_noise().then(|| Tensor::randn_like(&x));
             x = noise.step(&out, k, &x, n_d, z.as_ref())?;
         }
@@ -228,11 +235,18 @@ pub fn bench_denoiser(
         let noise = comp
             .registry
             .build_noise_scheduler(&comp.context("noise")?, &t)?;
-        timings.push(Timing {
-            case: case.into(),
-            rust_ms: time_chunk(comp, denoiser.as_ref(), noise.as_ref(), n_d, iters.chunk)?,
-            torch_ms: None,
-        });
+        for prepared in [true, false] {
+            let d = denoiser.as_ref();
+            timings.push(Timing {
+                case: if prepared {
+                    case.to_string()
+                } else {
+                    format!("{case} per step")
+                },
+                rust_ms: time_chunk(comp, d, noise.as_ref(), n_d, iters.chunk, prepared)?,
+                torch_ms: None,
+            });
+        }
         noise_tables.push(t);
     }
     let torch = if backbone != "dp-unet" {

@@ -16,9 +16,10 @@ use crate::error::panic_message;
 use crate::rng::Rng;
 use crate::{
     BudgetRanges, ChunkPlan, ComponentState, Dataset, DemoTrace, Denoiser, EpisodeBuffer,
-    EpisodeSampler, NoiseScheduler, ObsBatch, Observation, PredictionType, Result, RobotIo,
-    RobotSpec, Scheduler, StageBelief, StageBudget, StageOracle, StageQuery, StageTemplate,
-    StepOutcome, TaskContext, TimestepSampler, TrainProgress, VadfError, Vlm, VlmReply, VlmRequest,
+    EpisodeSampler, NoiseScheduler, ObsBatch, Observation, PredictionType, PreparedDenoiser,
+    Result, RobotIo, RobotSpec, Scheduler, StageBelief, StageBudget, StageOracle, StageQuery,
+    StageTemplate, StepOutcome, TaskContext, TimestepSampler, TrainProgress, VadfError, Vlm,
+    VlmReply, VlmRequest,
 };
 
 /// Runs `f`, turning a panic into [`VadfError::Panicked`] named `plugin`.
@@ -177,6 +178,13 @@ macro_rules! guard_impls {
         }
         guard_impls!(@methods $($rest)*);
     };
+    (@methods prepared fn $m:ident(&self $(, $a:ident: $t:ty)*) -> $ret:ty; $($rest:tt)*) => {
+        fn $m(&self $(, $a: $t)*) -> $ret {
+            let inner = fallible(&self.label, stringify!($m), &self.inner, |inner| inner.$m($($a),*))?;
+            Ok(Box::new(Guarded::new(self.label.clone(), inner)))
+        }
+        guard_impls!(@methods $($rest)*);
+    };
     (@methods $guard:ident fn $m:ident(&self $(, $a:ident: $t:ty)*) -> $ret:ty; $($rest:tt)*) => {
         fn $m(&self $(, $a: $t)*) -> $ret {
             $guard(&self.label, stringify!($m), &self.inner, |inner| inner.$m($($a),*))
@@ -190,6 +198,15 @@ macro_rules! guard_impls {
         }
         guard_impls!(@methods $($rest)*);
     };
+}
+
+/// What a plugin's [`Denoiser::prepare`] returns, guarded as the plugin.
+impl PreparedDenoiser for Guarded<dyn PreparedDenoiser + '_> {
+    fn predict(&self, sample: &Tensor, step: usize) -> Result<Tensor> {
+        fallible(&self.label, "prepare(..).predict", &self.inner, |inner| {
+            inner.predict(sample, step)
+        })
+    }
 }
 
 /// The same for the `#[async_trait]` traits, in one expansion (`async_trait`
@@ -219,6 +236,9 @@ guard_impls! {
         fallible fn predict(
             &self, sample: &Tensor, timesteps: &Tensor, cond: &Tensor, train: bool
         ) -> Result<Tensor>;
+        prepared fn prepare(
+            &self, cond: &Tensor, timesteps: &[i64]
+        ) -> Result<Box<dyn PreparedDenoiser + '_>>;
     }
     NoiseScheduler {
         infallible fn num_train_timesteps(&self) -> usize;

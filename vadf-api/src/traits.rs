@@ -29,6 +29,62 @@ pub trait Denoiser: Send {
         cond: &Tensor,
         train: bool,
     ) -> Result<Tensor>;
+    /// Prepares one reverse process under `cond` (what `encode` returned) at
+    /// `timesteps` (the scheduler's, in order): what does not change across
+    /// its steps is computed once (the timestep tensors; a backbone may also
+    /// precompute its conditioning, as DP-C its FiLM terms). The default
+    /// calls `predict` (not training) with timestep tensors made here.
+    fn prepare(&self, cond: &Tensor, timesteps: &[i64]) -> Result<Box<dyn PreparedDenoiser + '_>> {
+        prepare_plain(self, cond, timesteps)
+    }
+}
+
+/// [`Denoiser::prepare`]'s default, for implementations that prepare only
+/// some cases: `predict` with timestep tensors made once.
+pub fn prepare_plain<'a, D: Denoiser + ?Sized>(
+    denoiser: &'a D,
+    cond: &Tensor,
+    timesteps: &[i64],
+) -> Result<Box<dyn PreparedDenoiser + 'a>> {
+    let batch = cond.size().first().copied().unwrap_or(1);
+    let timesteps = timesteps
+        .iter()
+        .map(|&t| Tensor::f_full([batch], t, (tch::Kind::Int64, cond.device())))
+        .collect::<std::result::Result<_, _>>()?;
+    Ok(Box::new(PlainPrepared {
+        denoiser,
+        cond: cond.shallow_clone(),
+        timesteps,
+    }))
+}
+
+/// One reverse process of a [`Denoiser`] under one condition ([`Denoiser::prepare`]).
+pub trait PreparedDenoiser {
+    /// The model output for `sample` `[B, horizon, action_dim]` at step `step`
+    /// (an index into the prepared timesteps).
+    fn predict(&self, sample: &Tensor, step: usize) -> Result<Tensor>;
+}
+
+/// What [`prepare_plain`] returns: `predict` with the step's timestep tensor.
+struct PlainPrepared<'a, D: ?Sized> {
+    denoiser: &'a D,
+    cond: Tensor,
+    timesteps: Vec<Tensor>,
+}
+
+impl<D: Denoiser + ?Sized> PreparedDenoiser for PlainPrepared<'_, D> {
+    fn predict(&self, sample: &Tensor, step: usize) -> Result<Tensor> {
+        let t = self.timesteps.get(step).ok_or_else(|| {
+            crate::VadfError::invalid(
+                "step",
+                format!(
+                    "{step}: the process was prepared for {} steps",
+                    self.timesteps.len()
+                ),
+            )
+        })?;
+        self.denoiser.predict(sample, t, &self.cond, false)
+    }
 }
 
 /// Forward noising and one reverse step. Pure in the step count: every call

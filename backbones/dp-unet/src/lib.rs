@@ -20,8 +20,8 @@ pub mod names;
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
-use vadf_api::{BuildContext, Denoiser, ObsBatch, PolicyDims, Result, VadfError};
-use vadf_nn::{ConditionalUnet1D, LoadReport, UnetConfig};
+use vadf_api::{BuildContext, Denoiser, ObsBatch, PolicyDims, PreparedDenoiser, Result, VadfError};
+use vadf_nn::{ConditionalUnet1D, LoadReport, UnetConfig, UnetPlan};
 use vadf_vision::{ImageEncoder, ImageEncoderConfig};
 
 /// The crate's errors.
@@ -335,6 +335,51 @@ impl Denoiser for DpUnet {
             ));
         }
         Ok(self.net.forward(sample, timesteps, Some(cond))?)
+    }
+
+    /// The FiLM terms of every step computed at once ([`ConditionalUnet1D::plan`]),
+    /// unless they would take more than [`PLAN_MAX_BYTES`] (then per step).
+    fn prepare(&self, cond: &Tensor, timesteps: &[i64]) -> Result<Box<dyn PreparedDenoiser + '_>> {
+        let b = cond.size().first().copied().unwrap_or(0);
+        if cond.size() != [b, self.cond_dim] || b < 1 {
+            return Err(VadfError::shape(
+                "cond",
+                format!("[B, {}] (what `encode` returns)", self.cond_dim),
+                format!("{:?}", cond.size()),
+            ));
+        }
+        if self.net.plan_bytes(timesteps.len(), b) > PLAN_MAX_BYTES {
+            return vadf_api::prepare_plain(self, cond, timesteps);
+        }
+        let plan = self.net.plan(timesteps, Some(cond), b)?;
+        Ok(Box::new(Planned { unet: self, plan }))
+    }
+}
+
+/// The most memory [`DpUnet::prepare`] spends on precomputed FiLM terms (64 MiB).
+pub const PLAN_MAX_BYTES: u64 = 64 << 20;
+
+/// A reverse process of a [`DpUnet`] with its FiLM terms precomputed.
+struct Planned<'a> {
+    unet: &'a DpUnet,
+    plan: UnetPlan,
+}
+
+impl PreparedDenoiser for Planned<'_> {
+    fn predict(&self, sample: &Tensor, step: usize) -> Result<Tensor> {
+        let (h, da) = (
+            self.unet.dims.horizon as i64,
+            self.unet.dims.action_dim as i64,
+        );
+        let s = sample.size();
+        if s.len() != 3 || s[1] != h || s[2] != da {
+            return Err(VadfError::shape(
+                "sample",
+                format!("[B, {h}, {da}] (B as prepared, horizon, action_dim)"),
+                format!("{s:?}"),
+            ));
+        }
+        Ok(self.unet.net.forward_planned(sample, &self.plan, step)?)
     }
 }
 

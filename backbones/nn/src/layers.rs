@@ -196,22 +196,68 @@ impl ConditionalResidualBlock1D {
         }
     }
 
-    /// `x` `[B, in, T]`, `cond` `[B, cond_dim]` → `[B, out, T]`.
-    pub fn forward(&self, x: &Tensor, cond: &Tensor) -> Tensor {
-        let out = self.blocks[0].forward(x);
+    /// The FiLM terms of `cond` `[B, cond_dim]`: DP's `cond_encoder(cond)`
+    /// (Mish, Linear) as a per-channel scale and bias, each `[B, out, 1]`.
+    pub fn film(&self, cond: &Tensor) -> Film {
         let embed = self.cond_encoder.forward(&cond.mish()).unsqueeze(-1);
-        let out = if self.cond_predict_scale {
+        if self.cond_predict_scale {
             let embed = embed.reshape([embed.size()[0], 2, self.out_channels, 1]);
-            let scale = embed.select(1, 0);
-            let bias = embed.select(1, 1);
-            scale * out + bias
+            Film {
+                scale: Some(embed.select(1, 0)),
+                bias: embed.select(1, 1),
+            }
         } else {
-            out + embed
+            Film {
+                scale: None,
+                bias: embed,
+            }
+        }
+    }
+
+    /// `x` `[B, in, T]` under FiLM terms from [`Self::film`] → `[B, out, T]`.
+    pub fn forward_film(&self, x: &Tensor, film: &Film) -> Tensor {
+        let out = self.blocks[0].forward(x);
+        let out = match &film.scale {
+            Some(scale) => scale * out + &film.bias,
+            None => out + &film.bias,
         };
         let out = self.blocks[1].forward(&out);
         match &self.residual_conv {
             Some(c) => out + c.forward(x),
             None => out + x,
+        }
+    }
+
+    /// `x` `[B, in, T]`, `cond` `[B, cond_dim]` → `[B, out, T]`.
+    pub fn forward(&self, x: &Tensor, cond: &Tensor) -> Tensor {
+        self.forward_film(x, &self.film(cond))
+    }
+
+    /// Values per sample of this block's FiLM terms.
+    pub fn film_width(&self) -> i64 {
+        if self.cond_predict_scale {
+            2 * self.out_channels
+        } else {
+            self.out_channels
+        }
+    }
+}
+
+/// A residual block's FiLM terms: `scale · x + bias` (`x + bias` without a scale).
+#[derive(Debug)]
+pub struct Film {
+    /// Per-channel scale `[B, out, 1]`, with `cond_predict_scale`.
+    pub scale: Option<Tensor>,
+    /// Per-channel bias `[B, out, 1]`.
+    pub bias: Tensor,
+}
+
+impl Film {
+    /// Rows `start .. start + len` of the batch (views, no copy).
+    pub fn rows(&self, start: i64, len: i64) -> Film {
+        Film {
+            scale: self.scale.as_ref().map(|s| s.narrow(0, start, len)),
+            bias: self.bias.narrow(0, start, len),
         }
     }
 }

@@ -23,7 +23,7 @@ mod unet;
 pub use error::NnError;
 pub use layers::{
     conv1d, conv2d, conv_transpose1d, linear, ConditionalResidualBlock1D, Conv1dBlock,
-    Downsample1d, SinusoidalPosEmb, Upsample1d,
+    Downsample1d, Film, SinusoidalPosEmb, Upsample1d,
 };
 pub use load::{count_parameters, load_strict, load_tensors, strip_prefix, LoadReport};
-pub use unet::{ConditionalUnet1D, UnetConfig};
+pub use unet::{ConditionalUnet1D, UnetConfig, UnetPlan};

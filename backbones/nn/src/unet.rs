@@ -4,7 +4,7 @@ use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
 use crate::layers::{
-    conv1d, linear, ConditionalResidualBlock1D, Conv1dBlock, Downsample1d, SinusoidalPosEmb,
+    conv1d, linear, ConditionalResidualBlock1D, Conv1dBlock, Downsample1d, Film, SinusoidalPosEmb,
     Upsample1d,
 };
 use crate::NnError;
@@ -234,6 +234,7 @@ impl ConditionalUnet1D {
         timesteps: &Tensor,
         global_cond: Option<&Tensor>,
     ) -> Result<(), NnError> {
+        self.check_sample(sample)?;
         let c = &self.config;
         let shape_err = |tensor: &str, expected: String, found: String| {
             Err(NnError::Shape {
@@ -243,27 +244,6 @@ impl ConditionalUnet1D {
             })
         };
         let s = sample.size();
-        if s.len() != 3 || s[2] != c.input_dim || s[0] < 1 {
-            return shape_err(
-                "sample",
-                format!("[B, horizon, {}]", c.input_dim),
-                format!("{s:?}"),
-            );
-        }
-        let m = c.horizon_multiple();
-        if s[1] < 1 || s[1] % m != 0 {
-            return shape_err(
-                "sample",
-                format!(
-                    "a horizon that is a positive multiple of {m} ({} U-Net levels)",
-                    c.down_dims.len()
-                ),
-                format!("horizon {}", s[1]),
-            );
-        }
-        if sample.kind() != Kind::Float {
-            return shape_err("sample", "float32".into(), format!("{:?}", sample.kind()));
-        }
         let ts = timesteps.size();
         if !(ts.is_empty() || ts == [1] || ts == [s[0]]) {
             return shape_err(
@@ -304,14 +284,54 @@ impl ConditionalUnet1D {
             }
             (None, None) => {}
         }
-        for (name, t) in [("sample", sample), ("timesteps", timesteps)] {
-            if t.device() != self.device {
-                return shape_err(
-                    name,
-                    format!("on {:?}", self.device),
-                    format!("on {:?}", t.device()),
-                );
-            }
+        if timesteps.device() != self.device {
+            return shape_err(
+                "timesteps",
+                format!("on {:?}", self.device),
+                format!("on {:?}", timesteps.device()),
+            );
+        }
+        Ok(())
+    }
+
+    /// Checks a `sample` `[B, horizon, input_dim]`: shape, horizon multiple, dtype, device.
+    fn check_sample(&self, sample: &Tensor) -> Result<(), NnError> {
+        let c = &self.config;
+        let shape_err = |tensor: &str, expected: String, found: String| {
+            Err(NnError::Shape {
+                tensor: tensor.into(),
+                expected,
+                found,
+            })
+        };
+        let s = sample.size();
+        if s.len() != 3 || s[2] != c.input_dim || s[0] < 1 {
+            return shape_err(
+                "sample",
+                format!("[B, horizon, {}]", c.input_dim),
+                format!("{s:?}"),
+            );
+        }
+        let m = c.horizon_multiple();
+        if s[1] < 1 || s[1] % m != 0 {
+            return shape_err(
+                "sample",
+                format!(
+                    "a horizon that is a positive multiple of {m} ({} U-Net levels)",
+                    c.down_dims.len()
+                ),
+                format!("horizon {}", s[1]),
+            );
+        }
+        if sample.kind() != Kind::Float {
+            return shape_err("sample", "float32".into(), format!("{:?}", sample.kind()));
+        }
+        if sample.device() != self.device {
+            return shape_err(
+                "sample",
+                format!("on {:?}", self.device),
+                format!("on {:?}", sample.device()),
+            );
         }
         Ok(())
     }
@@ -326,36 +346,125 @@ impl ConditionalUnet1D {
     ) -> Result<Tensor, NnError> {
         self.check_inputs(sample, timesteps, global_cond)?;
         let b = sample.size()[0];
-        let x = sample.transpose(1, 2);
         let t = timesteps.reshape([-1]).expand([b], false);
-        let emb = self.pos_emb.forward(&t);
-        let mut cond = self.step_lin2.forward(&self.step_lin1.forward(&emb).mish());
-        if let Some(gc) = global_cond {
-            cond = Tensor::cat(&[cond, gc.shallow_clone()], -1);
+        let cond = self.condition(&t, global_cond);
+        let films: Vec<Film> = self.blocks().map(|r| r.film(&cond)).collect();
+        Ok(self.run(sample, &films))
+    }
+
+    /// The FiLM input `[timestep embedding, global_cond]` for timesteps `[n]`
+    /// and `global_cond` `[n, G]`.
+    fn condition(&self, t: &Tensor, global_cond: Option<&Tensor>) -> Tensor {
+        let emb = self.pos_emb.forward(t);
+        let cond = self.step_lin2.forward(&self.step_lin1.forward(&emb).mish());
+        match global_cond {
+            Some(gc) => Tensor::cat(&[cond, gc.shallow_clone()], -1),
+            None => cond,
         }
-        let mut x = x;
+    }
+
+    /// The residual blocks, in the order [`Self::run`] applies them.
+    fn blocks(&self) -> impl Iterator<Item = &ConditionalResidualBlock1D> {
+        let down = self.down.iter().flat_map(|l| l.res.iter());
+        let up = self.up.iter().flat_map(|l| l.res.iter());
+        down.chain(self.mid.iter()).chain(up)
+    }
+
+    /// The U-Net on `sample` `[B, T, input_dim]` with one FiLM term per block.
+    fn run(&self, sample: &Tensor, films: &[Film]) -> Tensor {
+        let mut films = films.iter();
+        let mut film = || films.next().expect("one FiLM term per residual block");
+        let mut x = sample.transpose(1, 2);
         let mut h = Vec::with_capacity(self.down.len());
         for level in &self.down {
-            x = level.res[0].forward(&x, &cond);
-            x = level.res[1].forward(&x, &cond);
+            x = level.res[0].forward_film(&x, film());
+            x = level.res[1].forward_film(&x, film());
             h.push(x.shallow_clone());
             if let Some(d) = &level.down {
                 x = d.forward(&x);
             }
         }
         for m in &self.mid {
-            x = m.forward(&x, &cond);
+            x = m.forward_film(&x, film());
         }
         for level in &self.up {
             let skip = h.pop().expect("one skip per up level");
             x = Tensor::cat(&[x, skip], 1);
-            x = level.res[0].forward(&x, &cond);
-            x = level.res[1].forward(&x, &cond);
+            x = level.res[0].forward_film(&x, film());
+            x = level.res[1].forward_film(&x, film());
             if let Some(u) = &level.up {
                 x = u.forward(&x);
             }
         }
         let x = self.final_conv.forward(&self.final_block.forward(&x));
-        Ok(x.transpose(1, 2))
+        x.transpose(1, 2)
     }
+
+    /// Bytes a [`UnetPlan`] of `steps` steps at batch `batch` holds.
+    pub fn plan_bytes(&self, steps: usize, batch: i64) -> u64 {
+        let width: i64 = self.blocks().map(|r| r.film_width()).sum();
+        (steps as u64) * (batch.max(0) as u64) * (width as u64) * 4
+    }
+
+    /// The FiLM terms of every block at each of `timesteps` under
+    /// `global_cond` `[B, global_cond_dim]` (none without global
+    /// conditioning), for [`Self::forward_planned`]: the timestep embedding and
+    /// one projection per block for all steps at once, instead of per step.
+    pub fn plan(
+        &self,
+        timesteps: &[i64],
+        global_cond: Option<&Tensor>,
+        batch: i64,
+    ) -> Result<UnetPlan, NnError> {
+        let probe = Tensor::zeros(
+            [batch, self.config.horizon_multiple(), self.config.input_dim],
+            (Kind::Float, self.device),
+        );
+        let t0 = Tensor::from(0i64).to_device(self.device);
+        self.check_inputs(&probe, &t0, global_cond)?;
+        let n = timesteps.len() as i64;
+        let t = Tensor::from_slice(timesteps)
+            .to_device(self.device)
+            .repeat_interleave_self_int(batch, 0, None);
+        let gc = global_cond.map(|g| g.repeat([n, 1]));
+        let cond = self.condition(&t, gc.as_ref());
+        let all: Vec<Film> = self.blocks().map(|r| r.film(&cond)).collect();
+        let steps = (0..n)
+            .map(|i| all.iter().map(|f| f.rows(i * batch, batch)).collect())
+            .collect();
+        Ok(UnetPlan { batch, steps })
+    }
+
+    /// [`Self::forward`] at step `step` of `plan`: the same output for the
+    /// plan's timestep and condition.
+    pub fn forward_planned(
+        &self,
+        sample: &Tensor,
+        plan: &UnetPlan,
+        step: usize,
+    ) -> Result<Tensor, NnError> {
+        self.check_sample(sample)?;
+        let b = sample.size()[0];
+        let films = plan.steps.get(step).filter(|_| b == plan.batch);
+        let Some(films) = films else {
+            return Err(NnError::Shape {
+                tensor: "sample".into(),
+                expected: format!(
+                    "batch {} at a step below {} (as planned)",
+                    plan.batch,
+                    plan.steps.len()
+                ),
+                found: format!("batch {b} at step {step}"),
+            });
+        };
+        Ok(self.run(sample, films))
+    }
+}
+
+/// The FiLM terms of a reverse process, per step and residual block
+/// ([`ConditionalUnet1D::plan`]).
+#[derive(Debug)]
+pub struct UnetPlan {
+    batch: i64,
+    steps: Vec<Vec<Film>>,
 }

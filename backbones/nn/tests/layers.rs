@@ -77,6 +77,10 @@ fn residual_block_film_and_shapes() {
 }
 
 fn tiny() -> (VarStore, ConditionalUnet1D) {
+    tiny_with(true)
+}
+
+fn tiny_with(cond_predict_scale: bool) -> (VarStore, ConditionalUnet1D) {
     let vs = VarStore::new(Device::Cpu);
     let cfg = UnetConfig {
         input_dim: 2,
@@ -85,10 +89,42 @@ fn tiny() -> (VarStore, ConditionalUnet1D) {
         down_dims: vec![16, 32],
         kernel_size: 5,
         n_groups: 8,
-        cond_predict_scale: true,
+        cond_predict_scale,
     };
     let net = ConditionalUnet1D::new(&vs.root(), &cfg).unwrap();
     (vs, net)
+}
+
+#[test]
+fn a_planned_process_predicts_what_forward_does_at_each_step() {
+    let f = (Kind::Float, Device::Cpu);
+    for scale in [true, false] {
+        let (_vs, net) = tiny_with(scale);
+        for b in [1, 3] {
+            let g = Tensor::randn([b, 6], f);
+            let steps = [99i64, 40, 7, 0];
+            let plan = net.plan(&steps, Some(&g), b).unwrap();
+            for (i, &t) in steps.iter().enumerate() {
+                let s = Tensor::randn([b, 8, 2], f);
+                let want = net.forward(
+                    &s,
+                    &Tensor::full([b], t, (Kind::Int64, Device::Cpu)),
+                    Some(&g),
+                );
+                let got = net.forward_planned(&s, &plan, i).unwrap();
+                let diff = (got - want.unwrap()).abs().max().double_value(&[]);
+                assert!(diff < 1e-5, "scale {scale}, batch {b}, step {i}: {diff}");
+            }
+            // another batch or a step past the plan is an error
+            assert!(net
+                .forward_planned(&Tensor::randn([b + 1, 8, 2], f), &plan, 0)
+                .is_err());
+            assert!(net
+                .forward_planned(&Tensor::randn([b, 8, 2], f), &plan, 4)
+                .is_err());
+        }
+        assert!(net.plan(&[1], Some(&Tensor::randn([2, 5], f)), 2).is_err());
+    }
 }
 
 #[test]

@@ -7,7 +7,7 @@ use vadf_api::tch::nn::{self, Module, VarStore};
 use vadf_api::tch::{Device, Kind, Tensor};
 use vadf_api::testing::conformance::denoiser::check;
 use vadf_api::testing::fixtures::{dims, tensor};
-use vadf_api::{Denoiser, ObsBatch, PolicyDims, Result, VadfError};
+use vadf_api::{Denoiser, ObsBatch, PolicyDims, PreparedDenoiser, Result, VadfError};
 
 use crate::fails_with;
 
@@ -19,6 +19,7 @@ enum Flaw {
     EvalDropout,
     StaysInTrainMode,
     NoGradInTrain,
+    StalePrepare,
 }
 
 struct Linear {
@@ -128,6 +129,15 @@ impl Denoiser for Linear {
             y.view([b, h, a])
         })
     }
+
+    fn prepare(&self, cond: &Tensor, timesteps: &[i64]) -> Result<Box<dyn PreparedDenoiser + '_>> {
+        if self.has(Flaw::StalePrepare) {
+            // every step at the first step's timestep
+            let first = vec![timesteps[0]; timesteps.len()];
+            return vadf_api::prepare_plain(self, cond, &first);
+        }
+        vadf_api::prepare_plain(self, cond, timesteps)
+    }
 }
 
 fn run(
@@ -151,6 +161,8 @@ suite_cases! {
     Flaw::StaysInTrainMode => "a train-mode call changed eval-mode results",
     // a train mode without gradients fails
     Flaw::NoGradInTrain => "without a gradient graph",
+    // a prepared process that ignores the step's timestep fails
+    Flaw::StalePrepare => "prepared process at step 1 (timestep 3) differs from predict",
 }
 
 #[test]

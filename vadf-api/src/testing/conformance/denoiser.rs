@@ -2,7 +2,8 @@
 //! weights; `encode` keeps the batch; `predict` returns a finite float
 //! tensor shaped like the sample; eval mode is deterministic and is not
 //! changed by a train-mode call; train mode back-propagates into the
-//! variables; wrong shapes are errors.
+//! variables; a prepared reverse process (`prepare`) predicts what `predict`
+//! does at each of its steps; wrong shapes are errors.
 use tch::{Kind, Tensor};
 
 use super::{or_panic, ConformanceFailure, Report};
@@ -89,6 +90,7 @@ fn behaviour(r: &mut Report, dims: &PolicyDims, d: &dyn Denoiser) {
             "predict in eval mode gave two different results for the same input".into()
         });
     }
+    prepared(r, d, &cond, &sample);
     train_step(r, d, &obs, &sample, &t);
     if let Some(y3) = eval(r, ", after a train-mode call") {
         r.expect(y3.equal(&y), || {
@@ -96,6 +98,46 @@ fn behaviour(r: &mut Report, dims: &PolicyDims, d: &dyn Denoiser) {
         });
     }
     bad_inputs(r, dims, d, &obs, &cond, &sample, &t);
+}
+
+/// `prepare(cond, steps).predict(x, i)` against `predict(x, steps[i], cond)`.
+fn prepared(r: &mut Report, d: &dyn Denoiser, cond: &Tensor, sample: &Tensor) {
+    let steps = [7i64, 3, 0];
+    let b = sample.size()[0];
+    tch::no_grad(|| {
+        let Some(p) = r.call("prepare", || d.prepare(cond, &steps)) else {
+            return;
+        };
+        for (i, &t) in steps.iter().enumerate() {
+            let tt = Tensor::full([b], t, (Kind::Int64, sample.device()));
+            let (Some(want), Some(got)) = (
+                r.call("predict (eval)", || d.predict(sample, &tt, cond, false)),
+                r.call(&format!("prepared predict at step {i}"), || {
+                    p.predict(sample, i)
+                }),
+            ) else {
+                return;
+            };
+            check_output(r, "prepared predict", &got, sample);
+            if got.size() != want.size() {
+                return;
+            }
+            let diff = (&got - &want).abs().max().double_value(&[]);
+            let scale = want.abs().max().double_value(&[]).max(1.0);
+            r.expect(diff <= 1e-5 * scale, || {
+                format!(
+                    "the prepared process at step {i} (timestep {t}) differs from predict by {diff:e}"
+                )
+            });
+        }
+        r.rejects("prepared predict at a step past the prepared ones", || {
+            p.predict(sample, steps.len())
+        });
+        let x3 = Tensor::cat(&[sample, &sample.narrow(0, 0, 1)], 0);
+        r.rejects("prepared predict of a sample of another batch", || {
+            p.predict(&x3, 0)
+        });
+    });
 }
 
 fn check_output(r: &mut Report, what: &str, y: &Tensor, sample: &Tensor) {
