@@ -1,5 +1,6 @@
-//! `vadf eval`'s episode workers: the records do not depend on how many
-//! workers ran the episodes, and a bad `workers` value is a config error.
+//! `vadf eval`'s episode workers and batches: the records do not depend on
+//! how many workers ran the episodes or how many were denoised together,
+//! and a bad `workers` or `batch` value is a config error.
 mod train_support;
 
 use vadf_runtime::rollout::EpisodeRecord;
@@ -79,12 +80,16 @@ fn episode_records_do_not_depend_on_the_number_of_workers() {
     let ck = s.last_checkpoint.unwrap();
 
     let mut runs = Vec::new();
-    for workers in [1, 2, 3] {
-        std::fs::write(
-            &file,
-            CONFIG.replace("WORKERS", &format!("workers = {workers}")),
-        )
-        .unwrap();
+    let settings = [
+        "workers = 1",
+        "workers = 2",
+        "workers = 3",
+        "batch = 2",
+        "batch = 5\ngrouping = \"longest\"",
+        "batch = 2\nworkers = 2",
+    ];
+    for setting in settings {
+        std::fs::write(&file, CONFIG.replace("WORKERS", setting)).unwrap();
         let comp = vadf::Composition::load(&file).unwrap();
         let mut seen = Vec::new();
         let res = vadf_runtime::eval::evaluate(&comp, &ck, |label, r| {
@@ -106,8 +111,9 @@ fn episode_records_do_not_depend_on_the_number_of_workers() {
         );
     }
     assert!(runs[0][0].iter().all(|r| !r.4.is_empty()));
-    assert_eq!(runs[0], runs[1], "1 vs 2 workers");
-    assert_eq!(runs[0], runs[2], "1 vs 3 workers");
+    for (setting, run) in settings.iter().zip(&runs).skip(1) {
+        assert_eq!(&runs[0], run, "1 worker vs {setting}");
+    }
     // libtorch's thread count is restored afterwards.
     assert_eq!(tch::get_num_threads(), 1);
 }
@@ -122,6 +128,17 @@ fn zero_workers_is_a_config_error() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("eval.workers") && e.contains("1 ..= 64"), "{e}");
+    for (bad, want) in [
+        ("batch = 0", "1 ..= 256"),
+        ("batch = 2\ngrouping = \"widest\"", "grouping"),
+    ] {
+        std::fs::write(&file, CONFIG.replace("WORKERS", bad)).unwrap();
+        let e = vadf::Composition::load(&file)
+            .and_then(|c| vadf_runtime::eval::eval_options(&c))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(want), "{bad}: {e}");
+    }
 }
 
 #[test]
@@ -168,4 +185,13 @@ scheduler = {{ kind = "fixed", n_action_steps = 4, n_denoise_steps = 25 }}
     use vadf::bench::hvts::Role;
     assert_eq!(vs.len(), 3);
     assert_eq!(roles, [Role::Baseline, Role::Hvts { twin: 2 }, Role::Twin]);
+    // batched episodes do not time one chunk: refused
+    let batched =
+        config(&variants("trailing")).replace("episodes = 5\n", "episodes = 5\nbatch = 2\n");
+    std::fs::write(&file, batched).unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let e = vadf::bench::hvts::variant_roles(&comp)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("eval.batch") && e.contains("batch = 1"), "{e}");
 }

@@ -5,7 +5,7 @@ use train_support::*;
 use vadf_aln::{UniformEpisodes, UniformTimesteps};
 use vadf_api::{rng::seeded, Budget, Observation};
 use vadf_runtime::checkpoint::Weights;
-use vadf_runtime::policy::Policy;
+use vadf_runtime::policy::{Grouping, Policy};
 use vadf_runtime::rollout::ChunkPolicy;
 use vadf_runtime::trainer::{train, RunSpec, TrainOptions, TrainParts};
 
@@ -224,6 +224,49 @@ kind = "aln-reweight"
         )
         .unwrap();
     assert_eq!(c.actions.len(), 8);
+
+    // chunks denoised together are each row's own chunk, whichever grouping
+    let rows: Vec<(Vec<Observation>, Budget)> = [(5, 0.5), (3, -1.0), (5, 2.0), (1, 0.0)]
+        .into_iter()
+        .map(|(n_d, x)| {
+            let o = Observation {
+                state: vec![x, 1.0 - x],
+                ..Default::default()
+            };
+            let b = Budget {
+                n_action_steps: 4,
+                n_denoise_steps: n_d,
+            };
+            (vec![o.clone(), o], b)
+        })
+        .collect();
+    let alone: Vec<_> = rows
+        .iter()
+        .enumerate()
+        .map(|(r, (h, b))| p.predict_chunk(h, *b, &mut seeded(10 + r as u64)).unwrap())
+        .collect();
+    let histories: Vec<&[Observation]> = rows.iter().map(|(h, _)| h.as_slice()).collect();
+    let budgets: Vec<Budget> = rows.iter().map(|(_, b)| *b).collect();
+    for grouping in [Grouping::ByDenoiseSteps, Grouping::Longest] {
+        let mut rngs: Vec<_> = (0..rows.len()).map(|r| seeded(10 + r as u64)).collect();
+        let mut refs: Vec<&mut _> = rngs.iter_mut().collect();
+        let together = p
+            .predict_chunks(&histories, &budgets, &mut refs, grouping)
+            .unwrap();
+        for (r, (a, b)) in alone.iter().zip(&together).enumerate() {
+            assert_eq!(a.budget, b.budget);
+            for (x, y) in a.actions.iter().flatten().zip(b.actions.iter().flatten()) {
+                assert!((x - y).abs() < 1e-4, "{grouping:?} row {r}: {x} vs {y}");
+            }
+        }
+    }
+    let mut one = [seeded(0)];
+    let mut refs: Vec<&mut _> = one.iter_mut().collect();
+    let e = p
+        .predict_chunks(&histories, &budgets, &mut refs, Grouping::Longest)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("one of each per row"), "{e}");
 
     // a misspelt [train] key names the file and the key
     let bad = cfg.replace("steps = 30", "stepz = 30");

@@ -123,7 +123,7 @@ pub fn run_episode(
 }
 
 /// Runs `f`, turning a panic into [`VadfError::Panicked`] naming `what`.
-fn caught<T, E: Into<RuntimeError>>(
+pub(crate) fn caught<T, E: Into<RuntimeError>>(
     what: &str,
     f: impl FnOnce() -> std::result::Result<T, E>,
 ) -> Result<T> {
@@ -144,43 +144,107 @@ fn episode_inner(
     seed: u64,
     max_steps: Option<usize>,
 ) -> Result<EpisodeRecord> {
-    let spec = robot.spec().clone();
-    let limit = max_steps
-        .unwrap_or(spec.max_steps)
-        .min(spec.max_steps.max(1));
-    let n_obs = policy.n_obs_steps();
-    let act_label = format!("robot `{}` in `act`", spec.name);
-    scheduler.reset(seed)?;
-    let first = caught(&format!("robot `{}` in `reset`", spec.name), || {
-        robot.reset(seed)
-    })?;
-    // Scheduler time not yet attributed to a chunk (the first observation's).
-    let t = Instant::now();
-    scheduler.observe(0, &first)?;
-    let mut scheduler_ms = elapsed_ms(t);
-    let mut history: VecDeque<Observation> = std::iter::repeat_n(first, n_obs).collect();
-    let mut rec = EpisodeRecord {
-        seed,
-        success: false,
-        early_success: false,
-        steps: 0,
-        max_reward: 0.0,
-        chunks: Vec::new(),
-    };
-    let mut true_stage = None;
-    let mut done = false;
-    while !done && rec.steps < limit {
-        let t = Instant::now();
-        let plan = scheduler.plan(rec.steps)?;
-        scheduler_ms += elapsed_ms(t);
-        let budget = plan.budget;
-        let window: Vec<Observation> = history.iter().cloned().collect();
+    let mut run = EpisodeRun::start(robot, scheduler, seed, max_steps, policy.n_obs_steps())?;
+    while let Some(budget) = run.plan(scheduler)? {
+        let window = run.window();
         let t0 = Instant::now();
         let chunk = caught("the policy in `predict`", || {
             policy.predict(&window, budget)
         })?;
-        let latency_ms = elapsed_ms(t0);
-        let start = n_obs - 1;
+        run.execute(robot, scheduler, &chunk, elapsed_ms(t0))?;
+    }
+    Ok(run.finish())
+}
+
+/// One episode in progress, advanced a chunk at a time by its caller: the
+/// sequential loop above, or a batched evaluation that denoises the chunks
+/// of several episodes together. The caller safe-stops the robot.
+pub struct EpisodeRun {
+    rec: EpisodeRecord,
+    history: VecDeque<Observation>,
+    limit: usize,
+    n_obs: usize,
+    act_label: String,
+    true_stage: Option<usize>,
+    /// Scheduler time not yet attributed to a chunk.
+    scheduler_ms: f64,
+    /// The plan of the chunk being predicted.
+    pending: Option<vadf_api::ChunkPlan>,
+    done: bool,
+}
+
+impl EpisodeRun {
+    /// Resets the scheduler and the robot (seed `seed`) and observes the
+    /// first observation; `max_steps` caps the robot's own step limit.
+    pub fn start(
+        robot: &mut dyn RobotIo,
+        scheduler: &mut dyn Scheduler,
+        seed: u64,
+        max_steps: Option<usize>,
+        n_obs: usize,
+    ) -> Result<Self> {
+        let spec = robot.spec().clone();
+        let limit = max_steps
+            .unwrap_or(spec.max_steps)
+            .min(spec.max_steps.max(1));
+        scheduler.reset(seed)?;
+        let first = caught(&format!("robot `{}` in `reset`", spec.name), || {
+            robot.reset(seed)
+        })?;
+        let t = Instant::now();
+        scheduler.observe(0, &first)?;
+        Ok(EpisodeRun {
+            rec: EpisodeRecord {
+                seed,
+                success: false,
+                early_success: false,
+                steps: 0,
+                max_reward: 0.0,
+                chunks: Vec::new(),
+            },
+            history: std::iter::repeat_n(first, n_obs).collect(),
+            limit,
+            n_obs,
+            act_label: format!("robot `{}` in `act`", spec.name),
+            true_stage: None,
+            scheduler_ms: elapsed_ms(t),
+            pending: None,
+            done: false,
+        })
+    }
+
+    /// The next chunk's budget from the scheduler, or `None` when the episode is over.
+    pub fn plan(&mut self, scheduler: &mut dyn Scheduler) -> Result<Option<Budget>> {
+        if self.done || self.rec.steps >= self.limit {
+            return Ok(None);
+        }
+        let t = Instant::now();
+        let plan = scheduler.plan(self.rec.steps)?;
+        self.scheduler_ms += elapsed_ms(t);
+        let budget = plan.budget;
+        self.pending = Some(plan);
+        Ok(Some(budget))
+    }
+
+    /// The last `n_obs_steps` observations, oldest first.
+    pub fn window(&self) -> Vec<Observation> {
+        self.history.iter().cloned().collect()
+    }
+
+    /// Executes the planned `n_action_steps` of `chunk` (predicted in
+    /// `latency_ms`), the scheduler observing every step.
+    pub fn execute(
+        &mut self,
+        robot: &mut dyn RobotIo,
+        scheduler: &mut dyn Scheduler,
+        chunk: &ActionChunk,
+        latency_ms: f64,
+    ) -> Result<()> {
+        let plan = self.pending.take().ok_or_else(|| {
+            RuntimeError::invalid("episode", "execute without a plan: call plan first")
+        })?;
+        let budget = plan.budget;
+        let start = self.n_obs - 1;
         if budget.n_action_steps == 0 || start + budget.n_action_steps > chunk.actions.len() {
             return Err(RuntimeError::invalid(
                 "budget",
@@ -192,38 +256,44 @@ fn episode_inner(
             ));
         }
         let mut record = ChunkRecord {
-            step: rec.steps,
+            step: self.rec.steps,
             stage: plan.stage,
-            true_stage,
+            true_stage: self.true_stage,
             n_action_steps: budget.n_action_steps,
             n_denoise_steps: budget.n_denoise_steps,
             latency_ms,
             scheduler_ms: 0.0,
             note: plan.note,
         };
+        let rec = &mut self.rec;
         for action in &chunk.actions[start..start + budget.n_action_steps] {
-            let out = caught(&act_label, || robot.act(action))?;
+            let out = caught(&self.act_label, || robot.act(action))?;
             rec.steps += 1;
             rec.max_reward = rec.max_reward.max(out.reward);
-            true_stage = out.true_stage;
+            self.true_stage = out.true_stage;
             let t = Instant::now();
             scheduler.observe(rec.steps, &out.observation)?;
-            scheduler_ms += elapsed_ms(t);
-            history.pop_front();
-            history.push_back(out.observation);
+            self.scheduler_ms += elapsed_ms(t);
+            self.history.pop_front();
+            self.history.push_back(out.observation);
             if out.success && !rec.success {
                 rec.success = true;
-                rec.early_success = rec.steps <= limit / 2;
+                rec.early_success = rec.steps <= self.limit / 2;
             }
-            if out.done || rec.steps >= limit {
-                done = true;
+            if out.done || rec.steps >= self.limit {
+                self.done = true;
                 break;
             }
         }
-        record.scheduler_ms = std::mem::take(&mut scheduler_ms);
+        record.scheduler_ms = std::mem::take(&mut self.scheduler_ms);
         rec.chunks.push(record);
+        Ok(())
     }
-    Ok(rec)
+
+    /// The episode's record.
+    pub fn finish(self) -> EpisodeRecord {
+        self.rec
+    }
 }
 
 fn elapsed_ms(since: Instant) -> f64 {

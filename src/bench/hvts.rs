@@ -350,6 +350,18 @@ pub fn roles(variants: &[ResolvedVariant]) -> std::result::Result<Vec<Role>, Str
 /// [`roles`] of a composed config's `[[eval.variants]]`.
 pub fn variant_roles(comp: &Composition) -> Result<(Vec<ResolvedVariant>, Vec<Role>)> {
     let opts = vadf_runtime::eval::eval_options(comp)?;
+    if opts.batch > 1 {
+        // the verdicts compare chunk latencies; batched calls' are not one chunk's
+        return Err(VadfError::Config {
+            file: comp.file.clone(),
+            key: "eval.batch".into(),
+            message: format!(
+                "{}: the benchmark compares the latency of one chunk, which batched \
+                 episodes do not measure; set `[eval] batch = 1` (workers are fine)",
+                opts.batch
+            ),
+        });
+    }
     let variants = if opts.variants.is_empty() {
         Vec::new()
     } else {

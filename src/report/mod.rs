@@ -69,8 +69,16 @@ pub fn evaluate_checkpoints_with(
     }
     bar.finish_and_clear();
     let report = build_report(dir, per_checkpoint)?;
+    let batched = match opts.batch {
+        1 => String::new(),
+        n => format!(
+            "Episodes ran {n} side by side per worker (`[eval] batch`): the latencies and \
+             speedups below are the batched calls', not one chunk's; measure latency with \
+             `batch = 1`.\n\n"
+        ),
+    };
     let md = format!(
-        "# Evaluation: {}\n\nCheckpoints: {}\n\nEpisodes per variant: {} (reset seeds {}..{}); robot `{}`.\n\n{}\n{}",
+        "# Evaluation: {}\n\nCheckpoints: {}\n\nEpisodes per variant: {} (reset seeds {}..{}); robot `{}`.\n\n{batched}{}\n{}",
         comp.config.name,
         checkpoints.iter().map(|c| format!("`{}`", c.display())).collect::<Vec<_>>().join(", "),
         opts.episodes,

@@ -8,8 +8,10 @@ use vadf_api::{rng::seeded, PluginKind, RobotSpec};
 use crate::checkpoint::{self, Weights};
 use crate::config::Composition;
 use crate::error::{Result, RuntimeError};
-use crate::policy::Policy;
+use crate::policy::{Grouping, Policy};
 use crate::rollout::{run_episode, EpisodeRecord};
+
+mod batched;
 
 pub mod interval;
 mod summary;
@@ -36,6 +38,18 @@ pub struct EvalOptions {
     /// built several times (simulators): more than 1 with a physical robot
     /// (`RobotSpec::physical`) is refused.
     pub workers: usize,
+    /// Episodes run side by side in one thread, their chunks denoised
+    /// together (one batched forward per denoising step), each episode with
+    /// its own robot and scheduler and the noise of its own seed: the
+    /// records equal those of `batch = 1`, up to the last bits of the
+    /// batched arithmetic. Rows whose budgets differ in N_d are batched as
+    /// `grouping` says. Latencies are then the batched call's. With
+    /// `workers`, each worker runs its episodes `batch` at a time
+    /// (`workers × batch` robots). For robots that can be built several times.
+    pub batch: usize,
+    /// With `batch`: `"by-denoise-steps"` (one batch per N_d) or `"longest"`
+    /// (every row in one batch for the longest schedule, each at its own timestep).
+    pub grouping: Grouping,
     /// The configurations compared; the first is the speedup baseline.
     /// Empty: one variant from the top-level `[noise]` and `[scheduler]`.
     pub variants: Vec<EvalVariant>,
@@ -49,6 +63,8 @@ impl Default for EvalOptions {
             max_steps: None,
             weights: Weights::Ema,
             workers: 1,
+            batch: 1,
+            grouping: Grouping::ByDenoiseSteps,
             variants: Vec::new(),
         }
     }
@@ -177,6 +193,13 @@ pub fn eval_options(comp: &Composition) -> Result<EvalOptions> {
             message: format!("{} is out of range; valid: 1 ..= 64", opts.workers),
         });
     }
+    if opts.batch == 0 || opts.batch > 256 {
+        return Err(RuntimeError::Config {
+            file: comp.file.clone(),
+            key: "eval.batch".into(),
+            message: format!("{} is out of range; valid: 1 ..= 256", opts.batch),
+        });
+    }
     if !opts.variants.is_empty() {
         for v in resolve(comp, &opts)? {
             let ctx = comp.context(&format!("{}noise", v.key))?;
@@ -191,16 +214,17 @@ pub fn eval_options(comp: &Composition) -> Result<EvalOptions> {
     Ok(opts)
 }
 
-/// Refuses more than one worker for a physical robot: each worker builds its
-/// own robot, and hardware may be moved by one controller at a time.
-pub fn check_workers(file: &Path, spec: &RobotSpec, workers: usize) -> Result<()> {
-    if spec.physical && workers > 1 {
+/// Refuses more than one robot for a physical one: `[eval] workers` and
+/// `[eval] batch` (`key`) build one robot each, and hardware may be moved by
+/// one controller at a time.
+pub fn check_copies(file: &Path, spec: &RobotSpec, key: &str, copies: usize) -> Result<()> {
+    if spec.physical && copies > 1 {
         return Err(RuntimeError::Config {
             file: file.to_path_buf(),
-            key: "eval.workers".into(),
+            key: format!("eval.{key}"),
             message: format!(
-                "{workers} workers would each build their own robot, but `{}` is physical \
-                 hardware that one controller at a time may move; set `[eval] workers = 1`",
+                "{key} = {copies} would build {copies} robots, but `{}` is physical \
+                 hardware that one controller at a time may move; set `[eval] {key} = 1`",
                 spec.name
             ),
         });
@@ -215,6 +239,8 @@ struct EvalRun<'a> {
     checkpoint: &'a Path,
     opts: EvalOptions,
     workers: usize,
+    /// Robots (episodes side by side) per worker.
+    batch: usize,
 }
 
 impl EvalRun<'_> {
@@ -224,33 +250,20 @@ impl EvalRun<'_> {
         &self,
         w: usize,
         v: &ResolvedVariant,
-        robot: &mut dyn vadf_api::RobotIo,
+        robots: &mut [Box<dyn vadf_api::RobotIo>],
         on_episode: &(dyn Fn(&EpisodeRecord) + Sync),
     ) -> Result<Vec<EpisodeRecord>> {
-        let (comp, ck) = (self.comp, &self.ckpt_comp);
-        let noise = comp
-            .registry
-            .build_noise_scheduler(&comp.context(&format!("{}noise", v.key))?, &v.noise)?;
-        let mut scheduler = comp
-            .registry
-            .build_scheduler(&comp.context(&format!("{}scheduler", v.key))?, &v.scheduler)?;
-        let denoiser = ck.registry.build_denoiser(
-            &ck.context("backbone")?,
-            ck.require("backbone", "the checkpoint")?,
-        )?;
-        let mut policy = Policy::from_checkpoint(
-            self.checkpoint,
-            denoiser,
-            noise,
-            self.opts.weights,
-            Some(&comp.config.policy),
-            comp.device()?,
-            comp.config.seed,
-        )?;
+        let episodes: Vec<usize> = (w..self.opts.episodes).step_by(self.workers).collect();
+        if self.batch > 1 {
+            return self.run_batched(v, robots, &episodes, on_episode);
+        }
+        let robot = robots[0].as_mut();
+        let mut scheduler = self.scheduler(v)?;
+        let mut policy = self.policy(v)?;
         let mut out = Vec::new();
-        for e in (w..self.opts.episodes).step_by(self.workers) {
+        for e in episodes {
             let seed = self.opts.first_seed + e as u64;
-            policy.rng = seeded(comp.config.seed ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            policy.rng = self.episode_rng(seed);
             let rec = run_episode(
                 robot,
                 &mut policy,
@@ -264,6 +277,40 @@ impl EvalRun<'_> {
         Ok(out)
     }
 
+    /// The variant's budget scheduler.
+    fn scheduler(&self, v: &ResolvedVariant) -> Result<Box<dyn vadf_api::Scheduler>> {
+        let comp = self.comp;
+        Ok(comp
+            .registry
+            .build_scheduler(&comp.context(&format!("{}scheduler", v.key))?, &v.scheduler)?)
+    }
+
+    /// The checkpoint's policy with the variant's noise scheduler.
+    fn policy(&self, v: &ResolvedVariant) -> Result<Policy> {
+        let (comp, ck) = (self.comp, &self.ckpt_comp);
+        let noise = comp
+            .registry
+            .build_noise_scheduler(&comp.context(&format!("{}noise", v.key))?, &v.noise)?;
+        let denoiser = ck.registry.build_denoiser(
+            &ck.context("backbone")?,
+            ck.require("backbone", "the checkpoint")?,
+        )?;
+        Policy::from_checkpoint(
+            self.checkpoint,
+            denoiser,
+            noise,
+            self.opts.weights,
+            Some(&comp.config.policy),
+            comp.device()?,
+            comp.config.seed,
+        )
+    }
+
+    /// The policy's noise for the episode of reset seed `seed`.
+    fn episode_rng(&self, seed: u64) -> vadf_api::rng::Rng {
+        seeded(self.comp.config.seed ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+    }
+
     /// Every episode of one variant, in seed order.
     fn run_variant(
         &self,
@@ -272,15 +319,13 @@ impl EvalRun<'_> {
         on_episode: &(dyn Fn(&EpisodeRecord) + Sync),
     ) -> Result<Vec<EpisodeRecord>> {
         let per_worker: Vec<Result<Vec<EpisodeRecord>>> = if self.workers == 1 {
-            vec![self.run_worker(0, v, robots[0].as_mut(), on_episode)]
+            vec![self.run_worker(0, v, robots, on_episode)]
         } else {
             std::thread::scope(|s| {
                 let handles: Vec<_> = robots
-                    .iter_mut()
+                    .chunks_mut(self.batch)
                     .enumerate()
-                    .map(|(w, robot)| {
-                        s.spawn(move || self.run_worker(w, v, robot.as_mut(), on_episode))
-                    })
+                    .map(|(w, robots)| s.spawn(move || self.run_worker(w, v, robots, on_episode)))
                     .collect();
                 handles
                     .into_iter()
@@ -345,6 +390,9 @@ pub fn evaluate_with(
         Composition::from_str(&checkpoint.join(checkpoint::files::CONFIG), &ckpt_text)?;
     ckpt_comp.load_plugins(&comp.allowed)?;
     let workers = opts.workers.min(opts.episodes);
+    // robots per worker: its episodes side by side, at most `batch`
+    let batch = opts.batch.min(opts.episodes.div_ceil(workers));
+    let robots_needed = workers * batch;
     let build = || -> Result<Box<dyn vadf_api::RobotIo>> {
         wrap(comp.registry.build_robot(
             &comp.context("robot")?,
@@ -353,8 +401,9 @@ pub fn evaluate_with(
     };
     // One robot first: a physical one must not be built a second time.
     let mut robots = vec![build()?];
-    check_workers(&comp.file, robots[0].spec(), opts.workers)?;
-    for _ in 1..workers {
+    check_copies(&comp.file, robots[0].spec(), "workers", opts.workers)?;
+    check_copies(&comp.file, robots[0].spec(), "batch", opts.batch)?;
+    for _ in 1..robots_needed {
         robots.push(build()?);
     }
     let _threads = ThreadCount((workers > 1).then(|| {
@@ -368,6 +417,7 @@ pub fn evaluate_with(
         checkpoint,
         opts,
         workers,
+        batch,
     };
     let on_episode = std::sync::Mutex::new(on_episode);
     let mut results: Vec<VariantResult> = Vec::new();
@@ -392,7 +442,7 @@ pub fn evaluate_with(
 
 #[cfg(test)]
 mod tests {
-    use super::{check_workers, inherit};
+    use super::{check_copies, inherit};
     use std::path::Path;
     use vadf_api::RobotSpec;
 
@@ -411,18 +461,22 @@ mod tests {
     }
 
     #[test]
-    fn a_physical_robot_gets_one_worker() {
+    fn a_physical_robot_gets_one_worker_and_no_batch() {
         let f = Path::new("run.toml");
-        let e = check_workers(f, &spec(true), 2).unwrap_err().to_string();
-        assert!(
-            e.contains("run.toml")
-                && e.contains("eval.workers")
-                && e.contains("`arm` is physical")
-                && e.contains("set `[eval] workers = 1`"),
-            "{e}"
-        );
-        check_workers(f, &spec(true), 1).unwrap();
-        check_workers(f, &spec(false), 8).unwrap();
+        for key in ["workers", "batch"] {
+            let e = check_copies(f, &spec(true), key, 2)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("run.toml")
+                    && e.contains(&format!("eval.{key}"))
+                    && e.contains("`arm` is physical")
+                    && e.contains(&format!("set `[eval] {key} = 1`")),
+                "{e}"
+            );
+            check_copies(f, &spec(true), key, 1).unwrap();
+            check_copies(f, &spec(false), key, 8).unwrap();
+        }
     }
 
     fn table(s: &str) -> toml::Table {
