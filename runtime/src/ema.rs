@@ -94,8 +94,8 @@ impl Ema {
                     RuntimeError::invalid("EMA", format!("the model lost variable `{name}`"))
                 })?;
                 if tr {
-                    let _ = ema.f_mul_scalar_(decay)?;
-                    let _ = ema.f_add_(&(p * (1.0 - decay)))?;
+                    // decay · ema + (1 − decay) · p, in place (DP's mul_ then add_)
+                    let _ = ema.f_lerp_(p, 1.0 - decay)?;
                 } else {
                     ema.copy_(p);
                 }

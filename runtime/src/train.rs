@@ -71,12 +71,22 @@ pub fn train(comp: &Composition, run_dir: &Path, resume: Option<PathBuf>) -> Res
 /// (e.g. `vadf bench aln` times the samplers).
 pub fn train_parts(comp: &Composition) -> Result<(TrainParts, TrainOptions)> {
     comp.validate()?;
-    let opts = train_options(comp)?;
     let dataset_ctx = comp.context("dataset")?;
     let dataset = comp
         .registry
         .build_dataset(&dataset_ctx, comp.require("dataset", "training")?)?;
     let data = dataset.load()?;
+    train_parts_on(comp, data, &dataset.describe())
+}
+
+/// [`train_parts`] on demonstrations already loaded (`what`: where they came
+/// from, for errors); the config's `[dataset]` is not used.
+pub fn train_parts_on(
+    comp: &Composition,
+    data: vadf_api::EpisodeBuffer,
+    what: &str,
+) -> Result<(TrainParts, TrainOptions)> {
+    let opts = train_options(comp)?;
     data.validate()?;
     let p = &comp.config.policy;
     if !p.takes_source_state(data.state_dim) || data.action_dim != p.action_dim {
@@ -84,8 +94,7 @@ pub fn train_parts(comp: &Composition) -> Result<(TrainParts, TrainOptions)> {
             file: comp.file.clone(),
             key: "policy".into(),
             message: format!(
-                "the dataset ({}) has state_dim {} and action_dim {}; the policy needs a state of {} and {} actions",
-                dataset.describe(),
+                "the dataset ({what}) has state_dim {} and action_dim {}; the policy needs a state of {} and {} actions",
                 data.state_dim,
                 data.action_dim,
                 p.source_state_needs(),

@@ -300,18 +300,25 @@ fn torch_side_times(
     }
     let bbc = crate::cli::import::dp_unet_config(comp).map_err(|e| format!("[backbone]: {e}"))?;
     let dir = tempfile_dir().map_err(|e| format!("temp dir: {e}"))?;
-    let script = match side.script {
-        Some(s) => s.to_path_buf(),
-        None => write_torch_scripts(&dir).map_err(|e| format!("writing the PyTorch side: {e}"))?,
+    let run = || {
+        let script = match side.script {
+            Some(s) => s.to_path_buf(),
+            None => {
+                write_torch_scripts(&dir).map_err(|e| format!("writing the PyTorch side: {e}"))?
+            }
+        };
+        let weights = dir.join("weights.safetensors");
+        Tensor::write_safetensors(&sorted_variables(denoiser), &weights)
+            .map_err(|e| format!("writing weights: {e}"))?;
+        let spec = torch_spec(comp, &bbc, &weights, noise_tables, side);
+        let spec_path = dir.join("spec.json");
+        std::fs::write(&spec_path, spec.to_string()).map_err(|e| format!("writing spec: {e}"))?;
+        let stdout = run_torch_side(side.python, &script, &spec_path)?;
+        parse_torch_output(&stdout, &script)
     };
-    let weights = dir.join("weights.safetensors");
-    Tensor::write_safetensors(&sorted_variables(denoiser), &weights)
-        .map_err(|e| format!("writing weights: {e}"))?;
-    let spec = torch_spec(comp, &bbc, &weights, noise_tables, side);
-    let spec_path = dir.join("spec.json");
-    std::fs::write(&spec_path, spec.to_string()).map_err(|e| format!("writing spec: {e}"))?;
-    let stdout = run_torch_side(side.python, &script, &spec_path, &dir)?;
-    parse_torch_output(&stdout, &script)
+    let out = run();
+    let _ = std::fs::remove_dir_all(&dir);
+    out
 }
 
 /// The spec the PyTorch side reads: the weights, DP's `ConditionalUnet1D`
@@ -367,21 +374,18 @@ fn torch_spec(
     })
 }
 
-/// Runs `python script spec`, removes the temporary folder `dir` whatever
-/// happened, and returns the script's stdout (a failed run: its last stderr line).
-fn run_torch_side(
+/// Runs `python script spec` and returns the script's stdout (a failed
+/// run: its last stderr line).
+pub(crate) fn run_torch_side(
     python: &Path,
     script: &Path,
     spec: &Path,
-    dir: &Path,
 ) -> std::result::Result<Vec<u8>, String> {
     let out = std::process::Command::new(python)
         .arg(script)
         .arg(spec)
         .output()
-        .map_err(|e| format!("cannot run {}: {e}", python.display()));
-    let _ = std::fs::remove_dir_all(dir);
-    let out = out?;
+        .map_err(|e| format!("cannot run {}: {e}", python.display()))?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
         let last = err.lines().last().unwrap_or("").to_string();
@@ -424,15 +428,29 @@ const VISION_REFERENCE: &str = include_str!("../../tools/vision_reference.py");
 
 /// Writes the built-in PyTorch side into `dir`; returns the script to run.
 fn write_torch_scripts(dir: &std::path::Path) -> std::io::Result<std::path::PathBuf> {
-    std::fs::write(dir.join("dp_reference.py"), DP_REFERENCE)?;
-    std::fs::write(dir.join("vision_reference.py"), VISION_REFERENCE)?;
-    let script = dir.join("bench_torch_denoiser.py");
-    std::fs::write(&script, TORCH_SCRIPT)?;
-    Ok(script)
+    write_torch_script(dir, "bench_torch_denoiser.py", TORCH_SCRIPT)
 }
 
-fn tempfile_dir() -> std::io::Result<std::path::PathBuf> {
-    let d = std::env::temp_dir().join(format!("vadf-bench-{}", std::process::id()));
+/// Writes the PyTorch `script` (named `name`) into `dir` beside the reference
+/// transcriptions it imports; returns its path.
+pub(crate) fn write_torch_script(
+    dir: &std::path::Path,
+    name: &str,
+    script: &str,
+) -> std::io::Result<std::path::PathBuf> {
+    std::fs::write(dir.join("dp_reference.py"), DP_REFERENCE)?;
+    std::fs::write(dir.join("vision_reference.py"), VISION_REFERENCE)?;
+    let path = dir.join(name);
+    std::fs::write(&path, script)?;
+    Ok(path)
+}
+
+/// A fresh temporary folder for one benchmark's PyTorch side (unique per
+/// process and call: benchmarks may run side by side in one test binary).
+pub(crate) fn tempfile_dir() -> std::io::Result<std::path::PathBuf> {
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let n = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let d = std::env::temp_dir().join(format!("vadf-bench-{}-{n}", std::process::id()));
     std::fs::create_dir_all(&d)?;
     Ok(d)
 }

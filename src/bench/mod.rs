@@ -6,3 +6,4 @@ pub mod hvts;
 pub mod hvts_vlm;
 pub mod stats;
 pub mod sweep;
+pub mod train;

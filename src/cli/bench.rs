@@ -40,6 +40,35 @@ pub enum Command {
         #[command(flatten)]
         plugins: super::AllowPlugins,
     },
+    /// One training step of the config (batch, optimiser, EMA, clipping as
+    /// configured; uniform timesteps and episodes) against Diffusion Policy's
+    /// training step in PyTorch eager on the same weights and data, same
+    /// threads: step time, samples/s, peak RSS.
+    Train {
+        /// The TOML config (its [dataset], else random episodes of its shapes).
+        config: PathBuf,
+        /// Timed steps per side.
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// Untimed steps first, per side.
+        #[arg(long, default_value_t = 3)]
+        warmup: usize,
+        /// Rounds, the sides alternating (per-round ratios show the machine's drift).
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// Python with torch (default: $VADF_VENV/bin/python3, else python3).
+        #[arg(long)]
+        python: Option<PathBuf>,
+        /// The PyTorch side (default: the built-in copy of tools/bench_torch_train.py).
+        #[arg(long)]
+        torch_script: Option<PathBuf>,
+        /// Also write the results as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        #[command(flatten)]
+        plugins: super::AllowPlugins,
+    },
     /// Task success vs training steps of each training-time sampler arm
     /// (uniform, importance, min-snr, kim, ALN mean / sum at the paper's λ,
     /// ALN at the swept λ; each with and without re-weighting), 3 seeds,
@@ -143,6 +172,43 @@ pub fn run(c: Command) -> Result<()> {
             let b =
                 bench::denoiser::bench_denoiser(&comp, iters, &python, torch_script.as_deref())?;
             print_denoiser(&shown, &b, iters);
+            if let Some(p) = json {
+                crate::report::write_json(&p, &b)?;
+            }
+        }
+        Command::Train {
+            config,
+            steps,
+            warmup,
+            rounds,
+            python,
+            torch_script,
+            json,
+            plugins,
+        } => {
+            let comp = plugins.compose(&config)?;
+            let python = python.unwrap_or_else(default_python);
+            let side = bench::train::TorchTrainSide {
+                python: &python,
+                script: torch_script.as_deref(),
+            };
+            let b = bench::train::bench_train(&comp, steps, warmup, rounds, &side)?;
+            println!(
+                "{} ({}), batch {}, {} threads, {} rounds of {} timed steps per side ({} warm-up); data: {}",
+                config.display(),
+                b.backbone,
+                b.batch,
+                b.threads,
+                b.rounds,
+                b.steps,
+                b.warmup,
+                b.data
+            );
+            print!("{}", b.table());
+            match &b.torch {
+                Ok((about, _)) => println!("ratio = vadf / torch; {about}"),
+                Err(why) => println!("PyTorch side skipped: {why}"),
+            }
             if let Some(p) = json {
                 crate::report::write_json(&p, &b)?;
             }

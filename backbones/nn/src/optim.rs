@@ -102,8 +102,10 @@ impl Adam {
 
     /// Global L2 norm of the gradients; when above `max_norm` every gradient
     /// is scaled by `max_norm / (norm + 1e-6)` (torch's `clip_grad_norm_`).
-    /// Returns the norm before clipping.
-    pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
+    /// Returns the norm before clipping as a 0-d tensor: nothing here waits
+    /// for the device (torch's way too: the scale is clamped on the device),
+    /// so a caller that does not read the norm keeps the step asynchronous.
+    pub fn clip_grad_norm(&mut self, max_norm: f64) -> Tensor {
         tch::no_grad(|| {
             let grads: Vec<Tensor> = self
                 .params
@@ -111,23 +113,19 @@ impl Adam {
                 .map(|p| p.grad())
                 .filter(|g| g.defined())
                 .collect();
-            if grads.is_empty() {
-                return 0.0;
-            }
-            let total: f64 = grads
+            let Some(first) = grads.first() else {
+                return Tensor::from(0.0);
+            };
+            let norms: Vec<Tensor> = grads
                 .iter()
-                .map(|g| {
-                    g.pow_tensor_scalar(2)
-                        .sum(tch::Kind::Double)
-                        .double_value(&[])
-                })
-                .sum::<f64>()
-                .sqrt();
-            let coef = max_norm / (total + 1e-6);
-            if coef < 1.0 {
-                for mut g in grads {
-                    let _ = g.f_mul_scalar_(coef);
-                }
+                .map(|g| g.to_kind(tch::Kind::Double).square().sum(tch::Kind::Double))
+                .collect();
+            let total = Tensor::stack(&norms, 0).sum(tch::Kind::Double).sqrt();
+            let coef = (max_norm / (&total + 1e-6))
+                .clamp_max(1.0)
+                .to_kind(first.kind());
+            for mut g in grads {
+                let _ = g.f_mul_(&coef);
             }
             total
         })
@@ -156,13 +154,15 @@ impl Adam {
                 if decay && c.weight_decay != 0.0 {
                     let _ = p.f_mul_scalar_(1.0 - c.lr * c.weight_decay);
                 }
-                let _ = m.f_mul_scalar_(c.beta1);
-                let _ = m.f_add_(&(&g * (1.0 - c.beta1)));
-                let _ = v.f_mul_scalar_(c.beta2);
-                let _ = v.f_add_(&(&g * &g * (1.0 - c.beta2)));
-                let denom = v.sqrt() / bc2_sqrt + c.eps;
-                let upd = &*m / &denom * step_size;
-                let _ = p.f_sub_(&upd);
+                // torch's single-tensor AdamW in 7 passes over the tensor:
+                // m ← lerp(m, g, 1 − β₁), v ← lerp(v, g², 1 − β₂) (= β₂ v + (1 − β₂) g²),
+                // p ← p + m / d with d = −(√v / √bc₂ + ε) / step_size
+                let _ = m.f_lerp_(&g, 1.0 - c.beta1);
+                let _ = v.f_lerp_(&g.square(), 1.0 - c.beta2);
+                let mut d = v.sqrt();
+                let _ = d.f_mul_scalar_(-1.0 / (bc2_sqrt * step_size));
+                let _ = d.f_add_scalar_(-c.eps / step_size);
+                let _ = p.f_addcdiv_(m, &d);
             }
         });
     }

@@ -78,7 +78,7 @@ fn decay_filter_and_clipping() {
         .map(|t| t.sum(Kind::Float) * 0.0)
         .sum();
     s.backward();
-    assert!(opt.clip_grad_norm(1.0) == 0.0);
+    assert!(opt.clip_grad_norm(1.0).double_value(&[]) == 0.0);
     opt.step();
     let after = vs.variables();
     for (name, old) in snapshot {
@@ -100,7 +100,7 @@ fn decay_filter_and_clipping() {
         .map(|t| t.sum(Kind::Float) * 100.0)
         .sum();
     s.backward();
-    let norm = opt.clip_grad_norm(1.0);
+    let norm = opt.clip_grad_norm(1.0).double_value(&[]);
     assert!(norm > 1.0);
     let after: f64 = vs
         .variables()
@@ -109,6 +109,28 @@ fn decay_filter_and_clipping() {
         .sum::<f64>()
         .sqrt();
     assert!((after - 1.0).abs() < 1e-4, "clipped norm {after}");
+    // a gradient under the norm is left as it is
+    opt.zero_grad();
+    let small: Tensor = vs
+        .variables()
+        .values()
+        .map(|t| t.sum(Kind::Float) * 1e-3)
+        .sum();
+    small.backward();
+    let grads: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .map(|(n, t)| (n, t.grad().copy()))
+        .collect();
+    let norm = opt.clip_grad_norm(1.0).double_value(&[]);
+    assert!(norm < 1.0);
+    let now = vs.variables();
+    for (name, g) in grads {
+        assert!(
+            g.equal(&now[&name].grad()),
+            "{name}: an unclipped gradient changed"
+        );
+    }
 }
 
 #[test]

@@ -37,7 +37,8 @@ pub use parts::{outputs, RunSpec, TrainParts};
 pub use summary::{MetricsLine, TrainSummary};
 
 /// One training step's outcome.
-pub(crate) struct StepResult {
+#[derive(Debug, Clone)]
+pub struct StepResult {
     /// Weighted mean loss.
     pub loss: f64,
     /// Unweighted per-sample losses.
@@ -232,8 +233,10 @@ impl Trainer {
         Ok(wins)
     }
 
-    /// One optimiser step.
-    fn train_step(&mut self) -> Result<StepResult> {
+    /// One optimiser step: draw a batch, loss, backward, clip, Adam, EMA,
+    /// the samplers' update (what [`Trainer::run`] does per step, without
+    /// logging or checkpoints; `vadf bench train` times it).
+    pub fn train_step(&mut self) -> Result<StepResult> {
         let b = self.opts.batch_size;
         let progress = TrainProgress {
             step: self.step,
@@ -270,7 +273,8 @@ impl Trainer {
         self.opt.zero_grad();
         loss.f_backward()?;
         if let Some(c) = self.opts.grad_clip {
-            self.opt.clip_grad_norm(c);
+            // not logged: reading the norm would wait for the device
+            let _ = self.opt.clip_grad_norm(c);
         }
         self.opt.step();
         if let Some(ema) = &mut self.ema {
