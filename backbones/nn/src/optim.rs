@@ -159,6 +159,10 @@ impl Adam {
                 // p ← p + m / d with d = −(√v / √bc₂ + ε) / step_size
                 let _ = m.f_lerp_(&g, 1.0 - c.beta1);
                 let _ = v.f_lerp_(&g.square(), 1.0 - c.beta2);
+                if step_size == 0.0 {
+                    // lr 0 (the schedule's first warm-up step): no move; d would be ±∞
+                    continue;
+                }
                 let mut d = v.sqrt();
                 let _ = d.f_mul_scalar_(-1.0 / (bc2_sqrt * step_size));
                 let _ = d.f_add_scalar_(-c.eps / step_size);

@@ -57,6 +57,33 @@ fn matches_torch_adamw() {
 }
 
 #[test]
+fn a_zero_learning_rate_moves_nothing_and_keeps_weights_finite() {
+    // the cosine schedule's first warm-up step has lr 0; a parameter with a
+    // zero gradient has v = 0 there
+    let (vs, net) = model(0);
+    let before: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .map(|(n, t)| (n, t.detach().copy()))
+        .collect();
+    let mut opt = Adam::new(
+        &vs,
+        AdamConfig {
+            lr: 0.0,
+            ..Default::default()
+        },
+    );
+    opt.zero_grad();
+    let x = Tensor::zeros([4, 4], (Kind::Float, Device::Cpu));
+    net.forward(&x).sum(Kind::Float).backward();
+    opt.step();
+    let after = vs.variables();
+    for (name, old) in before {
+        assert!(after[&name].equal(&old), "{name} moved with lr 0");
+    }
+}
+
+#[test]
 fn decay_filter_and_clipping() {
     let (vs, _) = model(0);
     let before = vs.variables();
