@@ -104,8 +104,14 @@ pub struct Composition {
 impl Composition {
     /// Reads and parses a config file; its plugin libraries are not loaded.
     pub fn load(file: &Path) -> Result<Self> {
+        Self::load_with(file, &[])
+    }
+
+    /// [`Composition::load`] with `--set KEY=VALUE` overrides applied to the
+    /// text first ([`crate::overrides`]).
+    pub fn load_with(file: &Path, sets: &[String]) -> Result<Self> {
         let source = std::fs::read_to_string(file).map_err(|e| RuntimeError::io(file, e))?;
-        Self::from_str(file, &source)
+        Self::from_str(file, &crate::overrides::apply(file, &source, sets)?)
     }
 
     /// Parses a config given as text (`file` is used for messages and relative paths).

@@ -17,6 +17,7 @@ pub mod ema;
 pub mod error;
 pub mod eval;
 pub mod observation;
+pub mod overrides;
 pub mod policy;
 pub mod rng;
 pub mod rollout;

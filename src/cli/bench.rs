@@ -36,9 +36,9 @@ pub enum Command {
         /// Also write the results as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
-        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
         #[command(flatten)]
-        plugins: super::AllowPlugins,
+        plugins: super::ConfigArgs,
     },
     /// One training step of the config (batch, optimiser, EMA, clipping as
     /// configured; uniform timesteps and episodes) against Diffusion Policy's
@@ -65,9 +65,9 @@ pub enum Command {
         /// Also write the results as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
-        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
         #[command(flatten)]
-        plugins: super::AllowPlugins,
+        plugins: super::ConfigArgs,
     },
     /// Task success vs training steps of each training-time sampler arm
     /// (uniform, importance, min-snr, kim, ALN mean / sum at the paper's λ,
@@ -111,9 +111,9 @@ pub enum Command {
         /// Output folder (default: runs/bench-aln, with --quick runs/bench-aln-quick).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
         #[command(flatten)]
-        plugins: super::AllowPlugins,
+        plugins: super::ConfigArgs,
     },
     /// Each HVTS variant against its twin (fixed DDPM-50 / DDIM-25, same noise
     /// table) on the same seeds: success with Wilson intervals, latency of the
@@ -137,9 +137,9 @@ pub enum Command {
         /// against the DDPM-50 twin (written under OUT/sweep).
         #[arg(long)]
         sweep: bool,
-        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
         #[command(flatten)]
-        plugins: super::AllowPlugins,
+        plugins: super::ConfigArgs,
     },
 }
 
@@ -299,7 +299,7 @@ pub fn run(c: Command) -> Result<()> {
 /// DP-C), composed, and how the output names it.
 fn denoiser_config(
     config: Option<&Path>,
-    plugins: &super::AllowPlugins,
+    plugins: &super::ConfigArgs,
 ) -> Result<(String, Composition)> {
     Ok(match config {
         Some(c) => (c.display().to_string(), plugins.compose(c)?),

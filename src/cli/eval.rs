@@ -19,9 +19,9 @@ pub struct Args {
     /// Where to write eval.json and report.md (default: runs/<name>).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// `--allow-plugin PATH`: the plugin libraries it may load.
+    /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
     #[command(flatten)]
-    plugins: super::AllowPlugins,
+    plugins: super::ConfigArgs,
 }
 
 /// Evaluates and prints the table.

@@ -18,9 +18,9 @@ pub enum Command {
         /// Demonstrations given to the oracle.
         #[arg(long, default_value_t = 10)]
         demos: usize,
-        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
         #[command(flatten)]
-        plugins: super::AllowPlugins,
+        plugins: super::ConfigArgs,
     },
     /// Print a schedule table file.
     Show {

@@ -15,9 +15,9 @@ pub enum Command {
     Params {
         /// The TOML config.
         config: PathBuf,
-        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
         #[command(flatten)]
-        plugins: super::AllowPlugins,
+        plugins: super::ConfigArgs,
     },
     /// Run a checkpoint's network on inputs from a safetensors file
     /// (`sample`, `timestep`, and `obs` or `cond`); writes `output`.
@@ -33,9 +33,9 @@ pub enum Command {
         /// Use the raw model weights instead of the EMA weights.
         #[arg(long)]
         model_weights: bool,
-        /// `--allow-plugin PATH`: the plugin libraries it may load.
+        /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
         #[command(flatten)]
-        plugins: super::AllowPlugins,
+        plugins: super::ConfigArgs,
     },
 }
 

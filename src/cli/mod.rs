@@ -29,27 +29,44 @@ pub fn init_logging() {
         .init();
 }
 
-/// `--allow-plugin PATH` of the subcommands that build plugins: a config's
+/// `--allow-plugin PATH` and `--set KEY=VALUE` of the subcommands that read a config: a config's
 /// `[plugins] load` library is loaded only when allowed here or in the
-/// user's allow-list file (`vadf plugins allow PATH`).
+/// user's allow-list file (`vadf plugins allow PATH`); and `--set` overrides.
 #[derive(clap::Args, Debug, Clone, Default)]
-pub struct AllowPlugins {
+pub struct ConfigArgs {
     /// Allow loading this plugin library that the config's `[plugins] load`
     /// names (repeatable); `vadf plugins allow PATH` allows one for good.
     #[arg(long = "allow-plugin", value_name = "PATH")]
     pub allow_plugin: Vec<PathBuf>,
+    /// Override a config key: `--set train.batch_size=64`, `--set
+    /// noise.kind=ddim`, `--set eval.variants.0.label="x"` (repeatable; a
+    /// TOML value, else a string; checked by the config's schema).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
 }
 
-impl AllowPlugins {
-    /// The user's allow-list file plus the `--allow-plugin` paths.
+impl ConfigArgs {
+    /// The user's allow-list file plus the `--allow-plugin` paths, for
+    /// commands that read their config themselves: they refuse `--set`.
     pub fn list(&self) -> Result<AllowList> {
+        if let Some(s) = self.set.first() {
+            return Err(vadf_api::VadfError::invalid(
+                "--set",
+                format!("`--set {s}`: this command does not apply overrides; edit the config file"),
+            ));
+        }
+        self.allow_list()
+    }
+
+    fn allow_list(&self) -> Result<AllowList> {
         AllowList::user_and(&self.allow_plugin)
     }
 
-    /// Reads the config `file` and loads its plugin libraries, each only if allowed.
+    /// Reads the config `file` with the `--set` overrides and loads its
+    /// plugin libraries, each only if allowed.
     pub fn compose(&self, file: &Path) -> Result<Composition> {
-        let mut comp = Composition::load(file)?;
-        comp.load_plugins(&self.list()?)?;
+        let mut comp = Composition::load_with(file, &self.set)?;
+        comp.load_plugins(&self.allow_list()?)?;
         Ok(comp)
     }
 }

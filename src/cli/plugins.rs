@@ -17,9 +17,9 @@ pub struct Args {
     /// Also load this plugin library (naming it here allows it).
     #[arg(long)]
     load: Vec<PathBuf>,
-    /// `--allow-plugin PATH`: the plugin libraries it may load.
+    /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
     #[command(flatten)]
-    plugins: super::AllowPlugins,
+    plugins: super::ConfigArgs,
 }
 
 /// `vadf plugins` subcommands.

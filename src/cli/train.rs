@@ -28,9 +28,9 @@ pub struct Args {
     /// Train once per seed (comma-separated) into <run_dir>/seed-<s>.
     #[arg(long, value_delimiter = ',')]
     seeds: Vec<u64>,
-    /// `--allow-plugin PATH`: the plugin libraries it may load.
+    /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
     #[command(flatten)]
-    plugins: super::AllowPlugins,
+    plugins: super::ConfigArgs,
 }
 
 /// Trains `comp` into `dir` and writes the training plots there (a plot

@@ -10,11 +10,14 @@ use vadf_runtime::{Composition, NOT_CHECKED};
 pub struct Args {
     /// The TOML config.
     config: PathBuf,
+    /// Override a config key (repeatable), as the other commands do: `--set train.lr=1e-4`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
 }
 
 /// Prints what was checked (`ok`) and what was not (`--`, with why).
 pub fn run(a: Args) -> Result<()> {
-    let comp = Composition::load(&a.config)?;
+    let comp = Composition::load_with(&a.config, &a.set)?;
     for line in comp.validate()? {
         match line.strip_prefix(NOT_CHECKED) {
             Some(rest) => println!("--  {rest}"),

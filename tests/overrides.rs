@@ -1,0 +1,90 @@
+//! `--set KEY=VALUE` on the command line: typed by the config's schema,
+//! errors naming the key, stored in the run's resolved config.
+use std::process::Command;
+
+const CONFIG: &str = r#"
+name = "set"
+seed = 1
+
+[policy]
+state_dim = 6
+action_dim = 2
+horizon = 8
+n_obs_steps = 2
+n_action_steps = 4
+
+[backbone]
+kind = "dp-unet"
+diffusion_step_embed_dim = 16
+down_dims = [16, 32]
+
+[noise]
+kind = "ddpm"
+num_train_timesteps = 20
+
+[dataset]
+kind = "sim-expert"
+task = "push"
+episodes = 2
+
+[train]
+steps = 50
+batch_size = 8
+warmup_steps = 1
+val_ratio = 0.0
+log_every = 1
+"#;
+
+fn vadf(args: &[&str]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_vadf"))
+        .args(args)
+        .env("OMP_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.success(), text)
+}
+
+#[test]
+fn overrides_are_checked_by_the_schema_and_stored_with_the_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("run.toml");
+    std::fs::write(&file, CONFIG).unwrap();
+    let f = file.to_str().unwrap();
+    // a wrong type and an unknown key name their paths
+    let (ok, text) = vadf(&["validate", f, "--set", "train.batch_size=many"]);
+    assert!(!ok && text.contains("batch_size"), "{text}");
+    let (ok, text) = vadf(&["validate", f, "--set", "train.batch_sise=8"]);
+    assert!(!ok && text.contains("batch_sise"), "{text}");
+    let (ok, text) = vadf(&["validate", f, "--set", "train.steps"]);
+    assert!(!ok && text.contains("expected KEY=VALUE"), "{text}");
+    // a run with two overrides: 2 steps instead of 50, and the stored config says so
+    let run = tmp.path().join("run");
+    let (ok, text) = vadf(&[
+        "train",
+        f,
+        "--run-dir",
+        run.to_str().unwrap(),
+        "--set",
+        "train.steps=2",
+        "--set",
+        "backbone.down_dims=[8, 16]",
+    ]);
+    assert!(ok, "{text}");
+    assert!(text.contains("trained 2 steps"), "{text}");
+    let stored: toml::Table =
+        toml::from_str(&std::fs::read_to_string(run.join("checkpoints/last/config.toml")).unwrap())
+            .unwrap();
+    assert_eq!(stored["train"]["steps"].as_integer(), Some(2));
+    let dims = stored["backbone"]["down_dims"].as_array().unwrap();
+    assert_eq!(
+        dims.iter()
+            .map(|d| d.as_integer().unwrap())
+            .collect::<Vec<_>>(),
+        [8, 16]
+    );
+}
