@@ -260,3 +260,53 @@ fn lerobot_settings_and_normalisers_are_checked() {
     let n = read_normalizers(&tmp.path().join("ck")).unwrap();
     assert_eq!(n.obs.scale, vec![1.0; 3]);
 }
+
+/// A DP-T policy `state_dict` as Diffusion Policy writes it: the
+/// `TransformerForDiffusion` under `model.` with its `mask`, `memory_mask`
+/// and `_dummy_variable` buffers (tools/make_dpt_fixture.py, from DP's module
+/// structure), plus its `LinearNormalizer` parameters.
+#[test]
+fn dp_t_state_dict_as_dp_writes_it_imports_and_matches_pytorch() {
+    let parity = fixtures().join("../parity");
+    let all = Tensor::read_safetensors(parity.join("dpt_tiny.safetensors")).unwrap();
+    let (io, mut sd): (Vec<_>, Vec<_>) = all.into_iter().partition(|(n, _)| n.starts_with("io."));
+    assert!(sd.iter().any(|(n, _)| n == "model.memory_mask"));
+    // identity normalisers, so the condition tokens reach the network as they are
+    for (key, dim) in [("obs", 3), ("action", 2)] {
+        let p = format!("normalizer.params_dict.{key}");
+        sd.push((
+            format!("{p}.scale"),
+            Tensor::ones([dim], tch::kind::FLOAT_CPU),
+        ));
+        sd.push((
+            format!("{p}.offset"),
+            Tensor::zeros([dim], tch::kind::FLOAT_CPU),
+        ));
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let src = tmp.path().join("dpt_policy.safetensors");
+    Tensor::write_safetensors(&sd, &src).unwrap();
+    let ckpt = tmp.path().join("ck");
+    let r = vadf::cli::import::import_dp(&src, &fixtures().join("dpt-tiny.toml"), &ckpt, "obs")
+        .unwrap();
+    // DP's mask buffers are not weights: left over, named
+    for b in ["model._dummy_variable", "model.mask", "model.memory_mask"] {
+        assert!(r.unused.iter().any(|u| u == b), "{b} not in {:?}", r.unused);
+    }
+    let policy =
+        vadf_runtime::policy::Policy::load(&ckpt, Weights::Ema, 0, &Default::default()).unwrap();
+    let map: std::collections::HashMap<_, _> = io.into_iter().collect();
+    let y = tch::no_grad(|| {
+        policy
+            .denoiser
+            .predict(
+                &map["io.sample"],
+                &map["io.timestep"],
+                &map["io.cond"],
+                false,
+            )
+            .unwrap()
+    });
+    let err = (y - &map["io.expected"]).abs().max().double_value(&[]);
+    assert!(err <= 1e-5, "max |vadf - PyTorch| = {err}");
+}

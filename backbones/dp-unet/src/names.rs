@@ -17,6 +17,9 @@ pub enum Format {
     /// encoder's `rgb_encoder.*`; its fixed `pool.pos_grid` buffer is not a
     /// weight), `Normalize` buffers beside it.
     LeRobot,
+    /// A DP policy `state_dict` whose network keeps DP's names whole,
+    /// `model.` included, as DP-T's variables do ([`NameMap::whole`]).
+    DpPolicyWhole,
 }
 
 /// A checkpoint's tensor names sorted into the backbone's and the rest.
@@ -61,6 +64,14 @@ impl NameMap {
                     }
                 }
             }
+            Format::DpPolicyWhole => {
+                // which `model.*` names are weights is the backbone's knowledge
+                return Err(DpUnetError::NoNetwork {
+                    expected: "the backbone's weight filter (NameMap::whole), not NameMap::new"
+                        .into(),
+                    top_level: String::new(),
+                });
+            }
             Format::LeRobot => {
                 for n in &names {
                     if let Some(rest) = n.strip_prefix("diffusion.") {
@@ -92,7 +103,7 @@ impl NameMap {
             top.sort_unstable();
             top.dedup();
             let expected = match format {
-                Format::DpPolicy => {
+                Format::DpPolicy | Format::DpPolicyWhole => {
                     "`model.*` tensors; expected a DP policy state_dict \
                      (tools/export_dp_ckpt.py writes one from a .ckpt)"
                 }
@@ -112,10 +123,46 @@ impl NameMap {
         })
     }
 
+    /// A DP policy `state_dict`'s names for a backbone whose variables are
+    /// DP's names unchanged: the weights are the names `is_weight` accepts
+    /// (e.g. `vadf_dp_transformer::is_weight_name`: `model.*` but DP's mask
+    /// buffers), the rest (buffers, normalisers) is other.
+    ///
+    /// # Errors
+    /// [`DpUnetError::NoNetwork`] when no name is a weight.
+    pub fn whole<'a>(
+        names: impl IntoIterator<Item = &'a str>,
+        is_weight: impl Fn(&str) -> bool,
+    ) -> Result<NameMap, DpUnetError> {
+        let names: Vec<&str> = names.into_iter().collect();
+        let (weights, other): (Vec<&str>, Vec<&str>) = names.iter().partition(|n| is_weight(n));
+        if weights.is_empty() {
+            let mut top: Vec<&str> = names
+                .iter()
+                .map(|n| n.split('.').next().unwrap_or(n))
+                .collect();
+            top.sort_unstable();
+            top.dedup();
+            return Err(DpUnetError::NoNetwork {
+                expected: "`model.*` tensors; expected a DP policy state_dict".into(),
+                top_level: top.join(", "),
+            });
+        }
+        Ok(NameMap {
+            format: Format::DpPolicyWhole,
+            weights: weights
+                .iter()
+                .map(|n| (n.to_string(), n.to_string()))
+                .collect(),
+            other: other.iter().map(|n| n.to_string()).collect(),
+        })
+    }
+
     /// The source's spelling of a dp-unet variable name (for error messages),
     /// whether or not the source has it.
     pub fn source_name(&self, dp: &str) -> String {
         match self.format {
+            Format::DpPolicyWhole => dp.to_string(),
             Format::DpPolicy if dp.starts_with(DP_IMAGES) => dp.to_string(),
             Format::DpPolicy => format!("{DP_PREFIX}{dp}"),
             Format::LeRobot if dp.starts_with("rgb_encoder.") => format!("diffusion.{dp}"),

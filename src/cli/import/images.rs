@@ -19,7 +19,7 @@ fn encoder(comp: &Composition) -> Option<ImageEncoderConfig> {
 /// the source tensors the image normalisation used.
 pub(super) fn check(comp: &Composition, net: &Network) -> Result<Vec<String>> {
     let (kind, hint) = match net.names.format {
-        Format::DpPolicy => (EncoderKind::Dp, "\"dp\""),
+        Format::DpPolicy | Format::DpPolicyWhole => (EncoderKind::Dp, "\"dp\""),
         Format::LeRobot => (EncoderKind::Lerobot, "\"lerobot\""),
     };
     let enc = match (net.names.image_tensor(), encoder(comp)) {

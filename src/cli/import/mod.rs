@@ -224,14 +224,23 @@ fn finish_import(
     })
 }
 
-/// The network's tensors of `all` under their dp-unet names, and the name map.
+/// The network's tensors of `all` under the backbone's names, and the name
+/// map: a DP-T (`dp-transformer`) keeps DP's names whole, the U-Net
+/// backbones take them as `format` spells them.
 fn network(
     format: Format,
+    backbone: &str,
     all: &[(String, Tensor)],
     file: &str,
 ) -> Result<(Vec<(String, Tensor)>, NameMap)> {
-    let names = NameMap::new(format, all.iter().map(|(n, _)| n.as_str()))
-        .map_err(|e| VadfError::invalid(file, e.to_string()))?;
+    let names = all.iter().map(|(n, _)| n.as_str());
+    let names = match (format, backbone) {
+        (Format::DpPolicy, "dp-transformer") => {
+            NameMap::whole(names, vadf_dp_transformer::is_weight_name)
+        }
+        _ => NameMap::new(format, names),
+    }
+    .map_err(|e| VadfError::invalid(file, e.to_string()))?;
     let map = tensor_map(all);
     let model = names
         .weights
@@ -242,10 +251,13 @@ fn network(
 }
 
 /// Reads a source file's tensors and picks the network's out of them ([`network`]).
-fn read_network(path: &Path, format: Format) -> Result<Network> {
+fn read_network(path: &Path, format: Format, comp: &Composition) -> Result<Network> {
     let file = path.display().to_string();
     let all = checkpoint::read_tensors(path)?;
-    let (model, names) = network(format, &all, &file)?;
+    let backbone = comp
+        .context("backbone")?
+        .kind_of(comp.require("backbone", "`vadf import`")?)?;
+    let (model, names) = network(format, &backbone, &all, &file)?;
     Ok(Network {
         file,
         all,
@@ -272,7 +284,7 @@ pub fn import_dp(
     obs_key: &str,
 ) -> Result<ImportReport> {
     let cfg = load_config(config)?;
-    let net = read_network(state_dict, Format::DpPolicy)?;
+    let net = read_network(state_dict, Format::DpPolicy, &cfg.comp)?;
     let norm = dp_normalisation(&net, &cfg.comp.config.policy, obs_key)?;
     finish_import(&cfg, net, norm, out)
 }
@@ -445,7 +457,7 @@ pub fn import_lerobot(
 ) -> Result<ImportReport> {
     let cfg = load_config(config)?;
     let lr = LeRobotConfig::read(dir.join("config.json"))?;
-    let net = read_network(&dir.join("model.safetensors"), Format::LeRobot)?;
+    let net = read_network(&dir.join("model.safetensors"), Format::LeRobot, &cfg.comp)?;
     check_lerobot_config(&cfg.comp, &lr, config)?;
     let p = &cfg.comp.config.policy;
     let norm = lerobot_normalisation(&net, &lr, p, identity_if_missing)?;
