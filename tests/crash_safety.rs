@@ -363,8 +363,19 @@ fn a_run_directory_with_a_run_in_it_is_refused_unless_resume_or_force() {
     assert!(e.contains("cannot be used with"), "{e}");
     // --force starts over: the same run again, nothing of the old one mixed in
     std::fs::create_dir_all(ck(&run, &step(99))).unwrap();
+    let events = |dir: &std::path::Path| {
+        std::fs::read_dir(dir)
+            .unwrap()
+            .filter(|e| {
+                let n = e.as_ref().unwrap().file_name();
+                n.to_string_lossy().starts_with("events.out.tfevents.")
+            })
+            .count()
+    };
+    assert_eq!(events(&run), 1, "the first run's TensorBoard events");
     ok(train(&r.cfg, &run, &["--force"]).output().unwrap());
     assert_like_reference(&run, "--force");
+    assert_eq!(events(&run), 1, "--force removes the old run's events too");
 }
 
 #[test]

@@ -21,6 +21,7 @@ pub mod overrides;
 pub mod policy;
 pub mod rng;
 pub mod rollout;
+pub mod tensorboard;
 pub mod train;
 pub mod trainer;
 mod validate;

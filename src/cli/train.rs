@@ -54,8 +54,20 @@ fn val(v: Option<f64>) -> String {
 
 /// Deletes what a run writes into `dir` (`--force`); other files stay.
 fn remove_outputs(dir: &Path) -> Result<()> {
-    for name in outputs::ALL.iter().chain(&plots::TRAIN_PLOTS) {
-        let p = dir.join(name);
+    let events = std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(vadf_runtime::tensorboard::FILE_PREFIX))
+                .collect::<Vec<_>>()
+        })
+        .unwrap_or_default();
+    let names = outputs::ALL
+        .iter()
+        .chain(&plots::TRAIN_PLOTS)
+        .map(|s| s.to_string());
+    for name in names.chain(events) {
+        let p = dir.join(&name);
         let r = if p.is_dir() {
             std::fs::remove_dir_all(&p)
         } else {

@@ -45,6 +45,9 @@ pub struct TrainOptions {
     pub seed: u64,
     /// Show a progress bar (hidden anyway when stderr is not a terminal).
     pub progress: bool,
+    /// Also write every metrics line as TensorBoard events
+    /// (`events.out.tfevents.*` in the run directory; default true).
+    pub tensorboard: bool,
     /// The timestep sampler's component table; built by the config
     /// composition, not read by the trainer.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -74,6 +77,7 @@ impl Default for TrainOptions {
             log_every: 10,
             seed: 42,
             progress: true,
+            tensorboard: true,
             timestep_sampler: None,
             episode_sampler: None,
         }

@@ -93,6 +93,8 @@ fn tail_mean(losses: &[f32], n: usize) -> f64 {
 /// What [`Trainer::run`] accumulates while it runs.
 struct Progress {
     metrics: fs::File,
+    /// TensorBoard's copy of the metrics lines (`[train] tensorboard`).
+    events: Option<crate::tensorboard::EventWriter>,
     metrics_path: std::path::PathBuf,
     bar: indicatif::ProgressBar,
     start: usize,
@@ -121,6 +123,12 @@ impl Trainer {
         let total = self.opts.steps;
         let mut p = Progress {
             metrics: open_metrics(&metrics_path, self.step)?,
+            events: match self.opts.tensorboard {
+                true => Some(crate::tensorboard::EventWriter::create(
+                    &run_dir, self.step,
+                )?),
+                false => None,
+            },
             metrics_path,
             bar: progress_bar(self.opts.progress, total, self.step),
             start: self.step,
@@ -180,6 +188,19 @@ impl Trainer {
         if s % self.opts.log_every == 0 || s == total || val.is_some() {
             let line = self.metrics_line(&p.window, val.as_ref().map(|v| v.0), r.lr);
             append_line(&mut p.metrics, &p.metrics_path, &line)?;
+            if let Some(ev) = &mut p.events {
+                let mut scalars = vec![
+                    ("train/loss", line.loss),
+                    ("train/lr", line.lr),
+                    ("train/step_time_ms", line.step_time_ms),
+                    ("aln/pi_entropy", line.sampler_entropy),
+                ];
+                if let Some(v) = line.val_loss {
+                    scalars.push(("val/loss", v));
+                }
+                ev.scalars(s, &scalars)?;
+                ev.distribution(s, "aln/pi", &self.parts.timestep_sampler.distribution())?;
+            }
             p.bar.set_message(format!(
                 "loss {:.4}{}",
                 line.loss,
