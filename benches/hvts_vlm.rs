@@ -44,7 +44,7 @@ struct Args {
 
 fn main() {
     let args = Args::parse();
-    vadf::cli::init_logging();
+    vadf::cli::init_logging("warn");
     let opts = VlmBenchOptions {
         episodes: args.episodes,
         blocking_episodes: args.blocking_episodes,

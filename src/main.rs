@@ -1,4 +1,4 @@
-//! The `vadf` command line. Errors and panics alike end in one `error:` line
+//! The `vadf` command line (`-v`/`-q`: log level). Errors and panics alike end in one `error:` line
 //! and exit status 1; `VADF_LOG=debug` adds a panic's location and backtrace.
 use std::panic::{catch_unwind, AssertUnwindSafe, PanicHookInfo};
 use std::process::ExitCode;
@@ -13,10 +13,10 @@ use vadf::error_chain;
 const TEST_PANIC: &str = "VADF_TEST_PANIC";
 
 fn main() -> ExitCode {
-    vadf::cli::init_logging();
+    let cli = Cli::parse();
+    vadf::cli::init_logging(cli.log_level());
     std::panic::set_hook(Box::new(debug_panic_hook));
     let run = || {
-        let cli = Cli::parse();
         if std::env::var_os(TEST_PANIC).is_some() {
             panic!("{TEST_PANIC} is set");
         }

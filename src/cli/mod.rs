@@ -17,13 +17,14 @@ pub mod sim;
 pub mod train;
 pub mod validate;
 
-/// Logs to stderr, filtered by `VADF_LOG` (default `warn`): the `vadf`
-/// binary's and the bench binaries' logging.
-pub fn init_logging() {
+/// Logs to stderr, filtered by `VADF_LOG` when set, else at `level`
+/// (`warn` unless `-v`/`-q` say otherwise): the `vadf` binary's and the
+/// bench binaries' logging.
+pub fn init_logging(level: &str) {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("VADF_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level)),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -81,6 +82,25 @@ impl ConfigArgs {
 pub struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// More log lines on stderr: -v info, -vv debug, -vvv trace (VADF_LOG overrides).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+    /// Errors only on stderr (no warnings).
+    #[arg(short, long, global = true, conflicts_with = "verbose")]
+    quiet: bool,
+}
+
+impl Cli {
+    /// The log level `-v`/`-q` ask for (`warn` without either).
+    pub fn log_level(&self) -> &'static str {
+        match (self.quiet, self.verbose) {
+            (true, _) => "error",
+            (false, 0) => "warn",
+            (false, 1) => "info",
+            (false, 2) => "debug",
+            (false, _) => "trace",
+        }
+    }
 }
 
 #[derive(Subcommand)]

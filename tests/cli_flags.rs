@@ -1,5 +1,6 @@
-//! `--set KEY=VALUE` on the command line: typed by the config's schema,
-//! errors naming the key, stored in the run's resolved config.
+//! The command line's common flags: `--set KEY=VALUE` (typed by the
+//! config's schema, errors naming the key, stored in the run's resolved
+//! config) and `-v` / `-q` (the log level).
 use std::process::Command;
 
 const CONFIG: &str = r#"
@@ -87,4 +88,34 @@ fn overrides_are_checked_by_the_schema_and_stored_with_the_run() {
             .collect::<Vec<_>>(),
         [8, 16]
     );
+}
+
+/// `-v` / `-q` set the log level of stderr (`VADF_LOG` unset): HVTS's note
+/// that it capped the default N_a range is an info line.
+#[test]
+fn verbosity_flags_set_the_log_level() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("run.toml");
+    let hvts = "[scheduler]\nkind = \"hvts\"\ntable = \"t.toml\"\ntask = \"push\"\nn_stages = 2\noracle = { kind = \"trajectory\" }\n";
+    std::fs::write(&file, format!("{CONFIG}{hvts}")).unwrap();
+    let f = file.to_str().unwrap();
+    let run = |flags: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_vadf"))
+            .args(flags)
+            .args(["validate", f])
+            .env_remove("VADF_LOG")
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    assert!(!run(&[]).contains("INFO"));
+    assert!(run(&["-v"]).contains("capped at"));
+    assert!(run(&["-q"]).is_empty());
+    let (ok, text) = vadf(&["-q", "-v", "validate", f]);
+    assert!(!ok && text.contains("cannot be used with"), "{text}");
 }
