@@ -22,6 +22,18 @@ pub enum Format {
     DpPolicyWhole,
 }
 
+/// The distinct first segments of `names`, sorted and comma-separated (what
+/// a checkpoint without the network's tensors holds instead).
+fn top_level(names: &[&str]) -> String {
+    let mut top: Vec<&str> = names
+        .iter()
+        .map(|n| n.split('.').next().unwrap_or(n))
+        .collect();
+    top.sort_unstable();
+    top.dedup();
+    top.join(", ")
+}
+
 /// A checkpoint's tensor names sorted into the backbone's and the rest.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct NameMap {
@@ -96,12 +108,6 @@ impl NameMap {
             }
         }
         if weights.is_empty() {
-            let mut top: Vec<&str> = names
-                .iter()
-                .map(|n| n.split('.').next().unwrap_or(n))
-                .collect();
-            top.sort_unstable();
-            top.dedup();
             let expected = match format {
                 Format::DpPolicy | Format::DpPolicyWhole => {
                     "`model.*` tensors; expected a DP policy state_dict \
@@ -113,7 +119,7 @@ impl NameMap {
             };
             return Err(DpUnetError::NoNetwork {
                 expected: expected.into(),
-                top_level: top.join(", "),
+                top_level: top_level(&names),
             });
         }
         Ok(NameMap {
@@ -137,15 +143,9 @@ impl NameMap {
         let names: Vec<&str> = names.into_iter().collect();
         let (weights, other): (Vec<&str>, Vec<&str>) = names.iter().partition(|n| is_weight(n));
         if weights.is_empty() {
-            let mut top: Vec<&str> = names
-                .iter()
-                .map(|n| n.split('.').next().unwrap_or(n))
-                .collect();
-            top.sort_unstable();
-            top.dedup();
             return Err(DpUnetError::NoNetwork {
                 expected: "`model.*` tensors; expected a DP policy state_dict".into(),
-                top_level: top.join(", "),
+                top_level: top_level(&names),
             });
         }
         Ok(NameMap {

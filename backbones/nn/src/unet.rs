@@ -9,6 +9,15 @@ use crate::layers::{
 };
 use crate::NnError;
 
+/// A shape error about `tensor`.
+fn shape_err(tensor: &str, expected: String, found: String) -> Result<(), NnError> {
+    Err(NnError::Shape {
+        tensor: tensor.into(),
+        expected,
+        found,
+    })
+}
+
 /// Shape of a [`ConditionalUnet1D`]; names and defaults follow DP's constructor.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -236,13 +245,6 @@ impl ConditionalUnet1D {
     ) -> Result<(), NnError> {
         self.check_sample(sample)?;
         let c = &self.config;
-        let shape_err = |tensor: &str, expected: String, found: String| {
-            Err(NnError::Shape {
-                tensor: tensor.into(),
-                expected,
-                found,
-            })
-        };
         let s = sample.size();
         let ts = timesteps.size();
         if !(ts.is_empty() || ts == [1] || ts == [s[0]]) {
@@ -297,13 +299,6 @@ impl ConditionalUnet1D {
     /// Checks a `sample` `[B, horizon, input_dim]`: shape, horizon multiple, dtype, device.
     fn check_sample(&self, sample: &Tensor) -> Result<(), NnError> {
         let c = &self.config;
-        let shape_err = |tensor: &str, expected: String, found: String| {
-            Err(NnError::Shape {
-                tensor: tensor.into(),
-                expected,
-                found,
-            })
-        };
         let s = sample.size();
         if s.len() != 3 || s[2] != c.input_dim || s[0] < 1 {
             return shape_err(
