@@ -1,10 +1,11 @@
 //! TensorBoard event files next to `metrics.jsonl`: the scalars of every
 //! metrics line and π(k) as a histogram over the timesteps, in TensorFlow's
 //! event format (TFRecord framing with masked CRC-32C, `Event` protobufs
-//! encoded by `prost`), readable by `tensorboard --logdir RUN` and by
-//! `wandb sync --sync-tensorboard`. A resumed run opens a new file that
-//! starts with a `SessionLog.START` at the resume step, so TensorBoard drops
-//! what the interrupted run logged after its checkpoint.
+//! encoded by `prost`), readable by `tensorboard --logdir RUN` (tested with
+//! its `EventAccumulator`; `wandb sync --sync-tensorboard` reads the same
+//! format, not tested here). A resumed run opens a new file that starts with
+//! a `SessionLog.START` at the step after the resume step, so TensorBoard
+//! drops what the interrupted run logged after its checkpoint.
 use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};

@@ -2,8 +2,10 @@
 //! training step in PyTorch eager (tools/bench_torch_train.py), measured
 //! side by side in one run: the same network and initial weights, the same
 //! demonstrations, batch, optimiser settings, LR schedule, EMA and gradient
-//! clipping, the same intra-op threads. Both sides draw timesteps and
-//! episodes uniformly, as DP does (the config's ALN samplers are replaced).
+//! clipping, the same intra-op threads. Timesteps are uniform on both sides
+//! (the config's ALN samplers are replaced by the uniform ones); windows are
+//! drawn as each side does it (vadf: an episode, then a window in it; DP:
+//! any window), the same work per step.
 //! The sides alternate for several rounds (vadf's steps, then a PyTorch
 //! run), so a machine whose speed drifts over minutes shows as a spread of
 //! per-round ratios rather than as one lucky or unlucky ratio.
