@@ -19,14 +19,7 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${VADF_QWEN_TARGET_DIR:-$HOME/.cache/vadf-rs/qwen-target}"
 source scripts/env.sh
 
-reqs=scripts/requirements-qwen.txt
-stamp="$VIRTUAL_ENV/.vadf-qwen-requirements.sha"
-want="$(sha256sum "$reqs" | cut -d' ' -f1)"
-if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-  echo "qwen-engine: installing $reqs" >&2
-  python3 -m pip install -q -r "$reqs" >&2
-  echo "$want" > "$stamp"
-fi
+bash scripts/pip-requirements.sh scripts/requirements-qwen.txt
 
 crate=mistralrs-core-0.8.1
 patch_file="$PWD/vlm-providers/qwen-local/patches/$crate.patch"

@@ -6,8 +6,9 @@
 #   requires torch < 2.11 but whose diffusion policy (what we use of it:
 #   DiffusionRgbEncoder, DiffusionPolicy) runs on 2.13; the fixture script
 #   exercises exactly that and fails if it does not.
-# The project venv keeps torch 2.13; CI does not need any of this (the
-# fixtures are committed). Prints the PYTHONPATH to use:
+# The project venv keeps torch 2.13. The fixtures are committed; the Python
+# package's LeRobot tests (python/tests/test_lerobot.py, test_examples.py) run
+# with this directory on their PYTHONPATH. Prints the PYTHONPATH to use:
 #   PYTHONPATH=$(bash scripts/reference-py.sh) .venv/bin/python tools/make_vision_fixtures.py
 # `--datasets` adds, in front, what LeRobot needs to write a dataset
 # (tools/make_video_fixtures.py), at LeRobot's own pins (datasets < 5, av < 16,
@@ -18,6 +19,8 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 source scripts/env.sh >/dev/null
 dir="${VADF_REFERENCE_PY:-$HOME/.cache/vadf-rs/reference-py}"
 stamp="$dir/.installed-2"
+# lerobot imports huggingface_hub: the venv's, at transformers' pins (the qwen fixtures')
+bash scripts/pip-requirements.sh scripts/requirements-qwen.txt
 if [ ! -e "$stamp" ]; then
   # lerobot and the modules its diffusion policy imports, each without dependencies
   "$VIRTUAL_ENV/bin/pip" install --quiet --upgrade --no-deps --target "$dir" \

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The test command: set-up (idempotent, cached), then every test of the workspace,
-# the conformance suites and the example plugin's tests, the video decoding
+# the conformance suites and the example plugin's tests, the Python package's
+# tests (scripts/python-package.sh builds it), the video decoding
 # tests (scripts/video-deps.sh installs ffmpeg's libraries), the qwen-local
 # engine tests (scripts/qwen-engine.sh), and a 30 s smoke of every fuzz
 # target where the fuzz build is cached (scripts/fuzz.sh).
@@ -18,6 +19,10 @@ if [ $# -eq 0 ]; then
   # out-of-tree example plugin's own tests (its suite run).
   cargo test -p vadf-api --features testing --no-fail-fast || status=$?
   cargo test --manifest-path examples/plugin-mlp-denoiser/Cargo.toml || status=$?
+  # The `vadf` Python package (python/): built into the venv by maturin,
+  # then its pytest suite (the bindings, the gymnasium envs, the examples
+  # under examples/python/, LeRobot's DiffusionPolicy with vadf.aln).
+  { bash scripts/python-package.sh && python3 -m pytest -q python/tests; } || status=$?
   # LeRobot's mp4 cameras (feature `video`): ffmpeg's libraries from Debian's
   # packages, then the data crate's tests with the decoder built in.
   { bash scripts/video-deps.sh && cargo test -p vadf-data --features video --no-fail-fast; } || status=$?
