@@ -38,3 +38,29 @@ def test_bad_input_is_an_exception(checkpoint, tmp_path):
         vadf.Policy(str(tmp_path / "missing"))
     with pytest.raises(vadf.InvalidError, match="weights"):
         vadf.Policy(str(checkpoint), weights="best")
+
+
+def test_native_calls_release_the_gil(checkpoint):
+    # a Python thread keeps running while a chunk is denoised natively
+    import threading
+    import time
+
+    p = vadf.Policy(str(checkpoint))
+    history = [{"state": torch.zeros(8)}]
+    p.predict(history, 1)  # warm
+    ticks, done = [0], threading.Event()
+
+    def count():
+        while not done.is_set():
+            ticks[0] += 1
+            time.sleep(0.001)
+
+    t = threading.Thread(target=count)
+    t.start()
+    t0 = time.perf_counter()
+    p.predict(history, 100)
+    elapsed = time.perf_counter() - t0
+    done.set()
+    t.join()
+    # at least a tenth of the 1 ms ticks the call's duration allows
+    assert ticks[0] >= max(3, int(0.1 * elapsed / 0.001)), (ticks[0], elapsed)
