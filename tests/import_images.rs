@@ -114,7 +114,11 @@ fn dp_image_policy_imports_and_matches_diffusion_policy() {
     let r = vadf::cli::import::import_dp(&sd, &config, &ckpt, "agent_pos").unwrap();
     assert!(r.unused.is_empty(), "{:?}", r.unused);
     let err = f.forward_error(&ckpt, tmp.path(), "dp_policy.expected");
-    assert!(err <= 1e-5, "relative max |vadf - DP| = {err}");
+    // The expected values were computed by PyTorch on the machine that made
+    // the fixture; libtorch's convolution kernels differ by CPU (AVX2 vs
+    // AVX-512), and through ResNet-18 + the U-Net the sums' order shows:
+    // below 1e-5 on the fixture's AVX2 EPYC, 3.4e-5 on an AVX-512 Xeon.
+    assert!(err <= 1e-4, "relative max |vadf - DP| = {err}");
 
     // an image normaliser other than DP's range normaliser is refused by name
     write(&sd, &dp_state_dict(&f, 1.0));
