@@ -1,6 +1,6 @@
 //! The command line's common flags: `--set KEY=VALUE` (typed by the
 //! config's schema, errors naming the key, stored in the run's resolved
-//! config) and `-v` / `-q` (the log level).
+//! config), `-v` / `-q` (the log level) and `vadf eval --json`.
 use std::process::Command;
 
 const CONFIG: &str = r#"
@@ -118,4 +118,54 @@ fn verbosity_flags_set_the_log_level() {
     assert!(run(&["-q"]).is_empty());
     let (ok, text) = vadf(&["-q", "-v", "validate", f]);
     assert!(!ok && text.contains("cannot be used with"), "{text}");
+}
+
+#[test]
+fn eval_json_prints_the_rows_it_wrote() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("run.toml");
+    let config = format!(
+        "{CONFIG}\n[robot]\nkind = \"sim\"\ntask = \"push\"\nmax_steps = 12\n\n[scheduler]\nkind = \"fixed\"\nn_action_steps = 4\nn_denoise_steps = 3\n\n[eval]\nepisodes = 2\nworkers = 1\n"
+    );
+    std::fs::write(&file, config).unwrap();
+    let f = file.to_str().unwrap();
+    let run = tmp.path().join("run");
+    let (ok, text) = vadf(&[
+        "train",
+        f,
+        "--run-dir",
+        run.to_str().unwrap(),
+        "--set",
+        "train.steps=2",
+    ]);
+    assert!(ok, "{text}");
+    let ckpt = run.join("checkpoints").join("last");
+    let out = tmp.path().join("eval");
+    let o = Command::new(env!("CARGO_BIN_EXE_vadf"))
+        .args([
+            "eval",
+            f,
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+            "-q",
+        ])
+        .env("OMP_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // stdout is one JSON document: the rows report.json holds, and where the report is
+    let printed: serde_json::Value = serde_json::from_str(&stdout).expect("stdout is JSON");
+    let written: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(printed["rows"], written["rows"]);
+    assert_eq!(printed["rows"].as_array().map(|r| r.len()), Some(1));
+    assert!(printed["report"].as_str().unwrap().ends_with("report.md"));
 }

@@ -19,12 +19,16 @@ pub struct Args {
     /// Where to write eval.json and report.md (default: runs/<name>).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Print the rows as JSON (report.json's `rows` and `plots`, and the
+    /// report's path) instead of the Markdown table.
+    #[arg(long)]
+    json: bool,
     /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
     #[command(flatten)]
     plugins: super::ConfigArgs,
 }
 
-/// Evaluates and prints the table.
+/// Evaluates and prints the table (or, with `--json`, the rows as JSON).
 pub fn run(a: Args) -> Result<()> {
     let mut comp = a.plugins.compose(&a.config)?;
     if let Some(n) = a.episodes {
@@ -35,7 +39,15 @@ pub fn run(a: Args) -> Result<()> {
         .out
         .unwrap_or_else(|| PathBuf::from("runs").join(&comp.config.name));
     let report = report::evaluate_checkpoints(&comp, &a.checkpoint, &dir)?;
-    print!("{}", report.table_markdown);
-    println!("report: {}", dir.join("report.md").display());
+    let md = dir.join("report.md");
+    if a.json {
+        let out = serde_json::json!({ "rows": report.rows, "plots": report.plots, "report": md });
+        let text = serde_json::to_string_pretty(&out)
+            .map_err(|e| vadf_api::VadfError::invalid("eval rows", e.to_string()))?;
+        println!("{text}");
+    } else {
+        print!("{}", report.table_markdown);
+        println!("report: {}", md.display());
+    }
     Ok(())
 }
