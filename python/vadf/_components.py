@@ -36,7 +36,6 @@ class Component:
         if root is not None:
             extra["root"] = str(Path(root))
         self._n = self._native_type(table={"kind": kind, **params}, **extra)
-        self._after_build()
 
     @classmethod
     def from_config(
@@ -54,7 +53,6 @@ class Component:
         self._n = cls._native_type(
             config=str(config), key=key or cls._key, overrides=list(overrides), **extra
         )
-        self._after_build()
         return self
 
     def _build_args(self, **given: Any) -> Dict[str, Any]:
@@ -66,9 +64,6 @@ class Component:
                 raise TypeError(f"{type(self).__name__} does not take `{name}`")
             out["seed" if name == "run_seed" else name] = value
         return out
-
-    def _after_build(self) -> None:
-        """Hook for wrappers that cache something of the built object."""
 
     @property
     def kind(self) -> str:

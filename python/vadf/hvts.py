@@ -29,10 +29,6 @@ class Budget(NamedTuple):
     note: Optional[str] = None
 
 
-def _tensor(x, dtype) -> torch.Tensor:
-    return torch.as_tensor(x, dtype=dtype)
-
-
 class Scheduler(Component):
     """``fixed`` (vanilla DP: one budget) or ``hvts`` (the stage table +
     online stage tracking with its oracle: ``trajectory``, or ``vlm`` over
@@ -51,8 +47,8 @@ class Scheduler(Component):
     def observe(self, step: int, state, image=None) -> None:
         """Sees one control step: ``state`` (1-D, float), ``image`` (uint8
         ``[H, W, 3]``, numpy or torch) when the robot has a camera."""
-        img = None if image is None else _tensor(image, torch.uint8)
-        self._n.observe(int(step), _tensor(state, torch.float32), img)
+        img = None if image is None else torch.as_tensor(image, dtype=torch.uint8)
+        self._n.observe(int(step), torch.as_tensor(state, dtype=torch.float32), img)
 
     def plan(self, step: int) -> Budget:
         """The budget of the chunk starting at ``step``."""
