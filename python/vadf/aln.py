@@ -114,7 +114,8 @@ class EpisodeWindowSampler(torch.utils.data.Sampler):
             raise ValueError("num_samples and batch_size must be at least 1")
         self.sampler = sampler
         self.windows = torch.as_tensor(list(windows_per_episode), dtype=torch.int64)
-        self.offsets = torch.cumsum(self.windows, 0) - self.windows
+        self.ends = torch.cumsum(self.windows, 0)
+        self.offsets = self.ends - self.windows
         self.num_samples = num_samples
         self.batch_size = batch_size
         self.generator = generator
@@ -135,6 +136,5 @@ class EpisodeWindowSampler(torch.utils.data.Sampler):
 
     def episode_of(self, window_indices: torch.Tensor) -> torch.Tensor:
         """The episode of each window index (int64)."""
-        ends = torch.cumsum(self.windows, 0)
-        return torch.searchsorted(ends, torch.as_tensor(window_indices, dtype=torch.int64), right=True)
+        return torch.searchsorted(self.ends, torch.as_tensor(window_indices, dtype=torch.int64), right=True)
 

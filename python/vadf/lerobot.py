@@ -11,8 +11,10 @@ draw vadf's and gives back the per-sample losses ALN learns from:
   timesteps, and a forward hook keeps its prediction;
 - ``loss(batch)`` runs the policy's own ``forward`` and recomputes from the
   kept prediction the per-sample losses (the same MSE, target and padding
-  mask as ``compute_loss``), checks that their mean is LeRobot's loss, and
-  returns the loss weighted by ``sampler.loss_weights`` (1 for ``aln``).
+  mask as ``compute_loss``; LeRobot only returns their mean), checks on the
+  first call that their mean is LeRobot's loss (once: the comparison would
+  sync a GPU every step), and returns the loss weighted by
+  ``sampler.loss_weights`` (1 for ``aln``).
 
 Tested against the PyPI ``lerobot`` (python/tests/test_lerobot.py)."""
 
@@ -70,6 +72,7 @@ class AlnHooks:
         self._t: Optional[torch.Tensor] = None
         self._eps: Optional[torch.Tensor] = None
         self._pred: Optional[torch.Tensor] = None
+        self._checked = False
 
     def _drawn_add_noise(self, trajectory: torch.Tensor, eps: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
         self._t = self.sampler.sample(trajectory.shape[0], self.generator, device=trajectory.device)
@@ -99,11 +102,12 @@ class AlnHooks:
             if cfg.do_mask_loss_for_padding:
                 elem = elem * (~batch["action_is_pad"]).unsqueeze(-1)
             per_sample = elem.mean(dim=(1, 2))
-            if not torch.allclose(per_sample.mean(), lerobot_loss, rtol=1e-5, atol=1e-7):
+            if not self._checked and not torch.allclose(per_sample.mean(), lerobot_loss, rtol=1e-5, atol=1e-7):
                 raise RuntimeError(
                     f"the per-sample losses (mean {float(per_sample.mean())}) do not reproduce LeRobot's loss "
                     f"({float(lerobot_loss)}): this LeRobot computes its loss differently"
                 )
+            self._checked = True
             w = self.sampler.loss_weights(self._t.cpu()).to(per_sample)
             return (per_sample * w).mean(), per_sample.detach(), self._t
         finally:
