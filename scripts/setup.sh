@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Idempotent, cached set-up: a project-local virtualenv with libtorch (torch from
-# PyPI) and the Python packages the tests and tools use, pinned. Prints the
+# PyPI) and what the binary's Python sides need (requirements.txt), pinned; the
+# test packages come on top in scripts/test.sh (requirements-test.txt). Prints the
 # environment to source on stdout when called as `scripts/setup.sh --print-env`.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"

@@ -9,6 +9,8 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 source scripts/env.sh
+# The test packages, on top of the demo's set-up (env.sh: torch, numpy, safetensors).
+bash scripts/pip-requirements.sh scripts/requirements-test.txt
 # Tests run in parallel threads; one libtorch thread each avoids oversubscribing the cores.
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 echo "test: rustc $(rustc --version | cut -d' ' -f2), torch $(python3 -c 'import torch; print(torch.__version__)'), target dir $CARGO_TARGET_DIR" >&2

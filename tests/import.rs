@@ -293,8 +293,14 @@ fn dp_t_state_dict_as_dp_writes_it_imports_and_matches_pytorch() {
     for b in ["model._dummy_variable", "model.mask", "model.memory_mask"] {
         assert!(r.unused.iter().any(|u| u == b), "{b} not in {:?}", r.unused);
     }
+    let err = dpt_forward_error(&ckpt, io);
+    assert!(err <= 1e-5, "max |vadf - PyTorch| = {err}");
+}
+
+/// max |ours − PyTorch| of an imported DP-T on the fixture's `io.*` tensors.
+fn dpt_forward_error(ckpt: &Path, io: Vec<(String, Tensor)>) -> f64 {
     let policy =
-        vadf_runtime::policy::Policy::load(&ckpt, Weights::Ema, 0, &Default::default()).unwrap();
+        vadf_runtime::policy::Policy::load(ckpt, Weights::Ema, 0, &Default::default()).unwrap();
     let map: std::collections::HashMap<_, _> = io.into_iter().collect();
     let y = tch::no_grad(|| {
         policy
@@ -307,6 +313,96 @@ fn dp_t_state_dict_as_dp_writes_it_imports_and_matches_pytorch() {
             )
             .unwrap()
     });
-    let err = (y - &map["io.expected"]).abs().max().double_value(&[]);
+    (y - &map["io.expected"]).abs().max().double_value(&[])
+}
+
+/// The DP-T workspace checkpoint of tools/make_dp_ckpt_fixture.py: its
+/// hydra config becomes dpt-tiny.toml's tables, the network PyTorch's.
+#[test]
+fn dp_t_workspace_ckpt_imports_in_one_step_with_its_hydra_config() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("dpt");
+    vadf::cli::import::import_dp_ckpt(&fixtures().join("dpt_workspace.ckpt"), None, &out, "obs")
+        .unwrap();
+    let cfg: toml::Table =
+        toml::from_str(&std::fs::read_to_string(tmp.path().join("dpt.toml")).unwrap()).unwrap();
+    let want: toml::Table =
+        toml::from_str(&std::fs::read_to_string(fixtures().join("dpt-tiny.toml")).unwrap())
+            .unwrap();
+    assert_eq!(cfg["policy"], want["policy"]);
+    for (k, v) in want["backbone"].as_table().unwrap() {
+        assert_eq!(&cfg["backbone"][k], v, "backbone.{k}");
+    }
+    let io: Vec<_> = Tensor::read_safetensors(fixtures().join("../parity/dpt_tiny.safetensors"))
+        .unwrap()
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("io."))
+        .collect();
+    let err = dpt_forward_error(&out, io);
     assert!(err <= 1e-5, "max |vadf - PyTorch| = {err}");
+}
+
+/// A Diffusion Policy workspace checkpoint as DP writes it (dill, OmegaConf
+/// cfg; tools/make_dp_ckpt_fixture.py): one step to a vadf checkpoint and
+/// config, the same weights as the exported state_dict's, PyTorch's output.
+#[test]
+fn dp_workspace_ckpt_imports_in_one_step_with_its_hydra_config() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("pusht-like");
+    vadf::cli::import::import_dp_ckpt(&fixtures().join("dp_workspace.ckpt"), None, &out, "obs")
+        .unwrap();
+    let cfg: toml::Table =
+        toml::from_str(&std::fs::read_to_string(tmp.path().join("pusht-like.toml")).unwrap())
+            .unwrap();
+    let want: toml::Table =
+        toml::from_str(&std::fs::read_to_string(fixtures().join("tiny.toml")).unwrap()).unwrap();
+    for table in ["policy", "backbone"] {
+        assert_eq!(cfg[table], want[table], "[{table}] from the hydra config");
+    }
+    assert_eq!(cfg["noise"]["kind"].as_str(), Some("ddpm"));
+    assert_eq!(cfg["noise"]["num_train_timesteps"].as_integer(), Some(100));
+    let err = forward_error(&out, tmp.path());
+    assert!(err <= 1e-5, "max |vadf - PyTorch| = {err}");
+    let by_sd = tmp.path().join("by-state-dict");
+    vadf::cli::import::import_dp(
+        &fixtures().join("dp_policy.safetensors"),
+        &fixtures().join("tiny.toml"),
+        &by_sd,
+        "obs",
+    )
+    .unwrap();
+    for f in ["model.safetensors", "ema.safetensors", "normalizer.json"] {
+        assert_eq!(
+            std::fs::read(out.join(f)).unwrap(),
+            std::fs::read(by_sd.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+}
+
+/// Opening a hostile pickle runs none of its code: its `os.system` call
+/// becomes an inert placeholder, and the import fails saying what the file is not.
+#[test]
+fn a_hostile_ckpt_runs_no_code_and_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let marker = tmp.path().join("pwned");
+    let ckpt = tmp.path().join("evil.ckpt");
+    let py = format!(
+        "import os, pickle\nclass E:\n    def __reduce__(self):\n        return (os.system, ('touch {}',))\n\
+         pickle.dump({{'state_dicts': E()}}, open('{}', 'wb'))\n",
+        marker.display(),
+        ckpt.display()
+    );
+    let venv = std::env::var("VIRTUAL_ENV").expect("VIRTUAL_ENV: run through scripts/test.sh");
+    let made = std::process::Command::new(format!("{venv}/bin/python3"))
+        .args(["-c", &py])
+        .status()
+        .unwrap();
+    assert!(made.success() && ckpt.is_file() && !marker.exists());
+    let e = vadf::cli::import::import_dp_ckpt(&ckpt, None, &tmp.path().join("out"), "obs")
+        .unwrap_err()
+        .to_string();
+    assert!(!marker.exists(), "the pickle's code ran");
+    assert!(e.contains("evil.ckpt"), "{e}");
+    assert!(!tmp.path().join("out").exists(), "nothing written");
 }

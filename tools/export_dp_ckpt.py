@@ -2,7 +2,10 @@
 """Writes the EMA state_dict of a Diffusion Policy checkpoint to safetensors,
 the input of `vadf import dp --state-dict FILE.safetensors`.
 
-    python3 tools/export_dp_ckpt.py latest.ckpt policy.safetensors [--weights ema|model]
+    python3 tools/export_dp_ckpt.py latest.ckpt policy.safetensors [--weights ema|model] [--cfg-json cfg.json]
+
+`vadf import dp --ckpt latest.ckpt` runs this script itself (the copy built
+into the binary) and turns the `--cfg-json` output into a vadf config.
 
 A DP workspace checkpoint (`torch.save` of {'cfg': OmegaConf config,
 'state_dicts': {'model', 'ema_model', 'optimizer'}, 'pickles': {...}}, written
@@ -20,11 +23,15 @@ Loading, without Diffusion Policy, hydra, omegaconf or dill installed:
    tensor-rebuild machinery, `collections` and plain builtin containers; any
    other class (OmegaConf's, DP's) becomes an inert placeholder whose state
    is kept as data and never executed. The tensors load exactly; `cfg`
-   does not survive (pass the run's config to `vadf import` instead).
+   (an OmegaConf DictConfig) survives as the placeholders' pickled state,
+   from which `--cfg-json` rebuilds the plain config: each node's
+   `_content` / `_val`, with whole-value interpolations (`${horizon}`)
+   resolved against the root; others (`${eval:...}`) stay strings.
    This narrows what unpickling can do but is no sandbox for hostile files:
    only export checkpoints you trust.
 """
 import argparse
+import json
 import pickle
 import sys
 import types
@@ -75,14 +82,59 @@ def load(path):
         sys.exit(f"cannot load {path}: weights_only load failed ({first}); restricted load failed ({e})")
 
 
+def plain(x):
+    """The data of an OmegaConf node kept by the restricted unpickler."""
+    if isinstance(x, Placeholder):
+        st = getattr(x, "_state", None)
+        if isinstance(st, tuple) and st and isinstance(st[0], dict):
+            st = st[0]
+        if isinstance(st, dict) and "_content" in st:
+            return plain(st["_content"])
+        if isinstance(st, dict) and "_val" in st:
+            return plain(st["_val"])
+        return None
+    if isinstance(x, dict):
+        return {str(k): plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [plain(v) for v in x]
+    if x is None or isinstance(x, (str, int, float, bool)):
+        return x
+    return repr(x)
+
+
+def resolve(node, root, depth=0):
+    """Resolves whole-value `${a.b}` interpolations against `root`."""
+    if isinstance(node, dict):
+        return {k: resolve(v, root, depth) for k, v in node.items()}
+    if isinstance(node, list):
+        return [resolve(v, root, depth) for v in node]
+    if isinstance(node, str) and node.startswith("${") and node.endswith("}") and depth < 16 \
+            and ":" not in node and node.count("${") == 1:
+        cur = root
+        for part in node[2:-1].split("."):
+            if not isinstance(cur, dict) or part not in cur:
+                return node
+            cur = cur[part]
+        return resolve(cur, root, depth + 1)
+    return node
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("ckpt")
     ap.add_argument("out")
     ap.add_argument("--weights", choices=["ema", "model"], default="ema",
                     help="which state_dict of a workspace checkpoint (default: ema, as DP evaluates)")
+    ap.add_argument("--cfg-json", help="also write the checkpoint's hydra config here, as plain JSON")
     a = ap.parse_args()
     obj, how = load(a.ckpt)
+    if a.cfg_json:
+        cfg = plain(obj.get("cfg")) if isinstance(obj, dict) else None
+        if not isinstance(cfg, dict):
+            sys.exit(f"{a.ckpt}: holds no hydra config ('cfg'); it is not a DP workspace checkpoint: "
+                     "export its state_dict and give `vadf import dp --state-dict` a vadf config")
+        with open(a.cfg_json, "w") as f:
+            json.dump(resolve(cfg, cfg), f, indent=1)
     if isinstance(obj, dict) and "state_dicts" in obj:
         sds = obj["state_dicts"]
         key = "ema_model" if a.weights == "ema" else "model"

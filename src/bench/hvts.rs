@@ -567,6 +567,8 @@ mod tests {
                             n_denoise_steps: 10,
                             latency_ms: chunk_ms * jitter,
                             scheduler_ms,
+                            stall_ms: chunk_ms * jitter,
+                            skipped_actions: 0,
                             note: None,
                         })
                         .collect(),

@@ -757,6 +757,8 @@ mod tests {
                 n_denoise_steps: 30,
                 latency_ms: 10.0,
                 scheduler_ms: 0.0,
+                stall_ms: 0.0,
+                skipped_actions: 0,
                 note: note.map(String::from),
             };
         let ep = EpisodeRecord {

@@ -153,8 +153,7 @@ fn synthetic(comp: &Composition) -> Result<EpisodeBuffer> {
         episode_ends: (1..=SYNTHETIC_EPISODES)
             .map(|e| e * SYNTHETIC_LEN)
             .collect(),
-        frames: None,
-        points: None,
+        ..Default::default()
     })
 }
 

@@ -27,15 +27,15 @@ pub enum Command {
         /// Timed chunks per scheduler.
         #[arg(long, default_value_t = bench::denoiser::BenchIters::default().chunk)]
         chunk_iters: usize,
-        /// Python with torch (default: $VADF_VENV/bin/python3, else python3).
+        /// Python with torch (default: $VADF_VENV/bin/python3, else $VIRTUAL_ENV's, else python3).
         #[arg(long)]
         python: Option<PathBuf>,
         /// The PyTorch side (default: the built-in copy of tools/bench_torch_denoiser.py).
         #[arg(long)]
         torch_script: Option<PathBuf>,
-        /// Also write the results as JSON here.
+        /// Print the results as JSON on stdout instead of the table.
         #[arg(long)]
-        json: Option<PathBuf>,
+        json: bool,
         /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
         #[command(flatten)]
         plugins: super::ConfigArgs,
@@ -56,15 +56,15 @@ pub enum Command {
         /// Rounds, the sides alternating (per-round ratios show the machine's drift).
         #[arg(long, default_value_t = 3)]
         rounds: usize,
-        /// Python with torch (default: $VADF_VENV/bin/python3, else python3).
+        /// Python with torch (default: $VADF_VENV/bin/python3, else $VIRTUAL_ENV's, else python3).
         #[arg(long)]
         python: Option<PathBuf>,
         /// The PyTorch side (default: the built-in copy of tools/bench_torch_train.py).
         #[arg(long)]
         torch_script: Option<PathBuf>,
-        /// Also write the results as JSON here.
+        /// Print the results as JSON on stdout instead of the table.
         #[arg(long)]
-        json: Option<PathBuf>,
+        json: bool,
         /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
         #[command(flatten)]
         plugins: super::ConfigArgs,
@@ -111,6 +111,9 @@ pub enum Command {
         /// Output folder (default: runs/bench-aln, with --quick runs/bench-aln-quick).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Print report.json's content on stdout instead of the tables.
+        #[arg(long)]
+        json: bool,
         /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
         #[command(flatten)]
         plugins: super::ConfigArgs,
@@ -137,6 +140,10 @@ pub enum Command {
         /// against the DDPM-50 twin (written under OUT/sweep).
         #[arg(long)]
         sweep: bool,
+        /// Print the results as JSON on stdout instead of the tables (what
+        /// the JSON file beside the Markdown holds).
+        #[arg(long)]
+        json: bool,
         /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
         #[command(flatten)]
         plugins: super::ConfigArgs,
@@ -164,17 +171,17 @@ pub fn run(c: Command) -> Result<()> {
             plugins,
         } => {
             let (shown, comp) = denoiser_config(config.as_deref(), &plugins)?;
-            let python = python.unwrap_or_else(default_python);
+            let python = python.unwrap_or_else(super::venv_python);
             let iters = bench::denoiser::BenchIters {
                 forward: iters,
                 chunk: chunk_iters,
             };
             let b =
                 bench::denoiser::bench_denoiser(&comp, iters, &python, torch_script.as_deref())?;
-            print_denoiser(&shown, &b, iters);
-            if let Some(p) = json {
-                crate::report::write_json(&p, &b)?;
+            if json {
+                return print_json(&b);
             }
+            print_denoiser(&shown, &b, iters);
         }
         Command::Train {
             config,
@@ -187,12 +194,15 @@ pub fn run(c: Command) -> Result<()> {
             plugins,
         } => {
             let comp = plugins.compose(&config)?;
-            let python = python.unwrap_or_else(default_python);
+            let python = python.unwrap_or_else(super::venv_python);
             let side = bench::train::TorchTrainSide {
                 python: &python,
                 script: torch_script.as_deref(),
             };
             let b = bench::train::bench_train(&comp, steps, warmup, rounds, &side)?;
+            if json {
+                return print_json(&b);
+            }
             println!(
                 "{} ({}), batch {}, {} threads, {} rounds of {} timed steps per side ({} warm-up); data: {}",
                 config.display(),
@@ -209,9 +219,6 @@ pub fn run(c: Command) -> Result<()> {
                 Ok((about, _)) => println!("ratio = vadf / torch; {about}"),
                 Err(why) => println!("PyTorch side skipped: {why}"),
             }
-            if let Some(p) = json {
-                crate::report::write_json(&p, &b)?;
-            }
         }
         Command::Aln {
             config,
@@ -226,6 +233,7 @@ pub fn run(c: Command) -> Result<()> {
             sweep_seed,
             threads,
             out,
+            json,
             plugins,
         } => {
             let mut plan = if quick {
@@ -260,6 +268,9 @@ pub fn run(c: Command) -> Result<()> {
                 verbose: true,
                 allow: plugins.list()?,
             })?;
+            if json {
+                return print_json(&r);
+            }
             print!("{}\n{}", r.notes(), r.tables(false));
             println!("report: {}", out.join("report.md").display());
         }
@@ -269,6 +280,7 @@ pub fn run(c: Command) -> Result<()> {
             episodes,
             out,
             sweep,
+            json,
             plugins,
         } => {
             let config = config.unwrap_or_else(|| PathBuf::from("runs/demo/config.toml"));
@@ -282,16 +294,30 @@ pub fn run(c: Command) -> Result<()> {
                     &out,
                     &plugins.list()?,
                 )?;
+                if json {
+                    return print_json(&s);
+                }
                 print!("{}", s.markdown());
                 println!("written: {}", out.join("sweep.md").display());
                 return Ok(());
             }
             let b =
                 bench::hvts::bench_hvts(&config, &checkpoints, episodes, &out, &plugins.list()?)?;
+            if json {
+                return print_json(&b);
+            }
             print!("{}", b.markdown());
             println!("written: {}", out.join("bench-hvts.md").display());
         }
     }
+    Ok(())
+}
+
+/// `--json`: the results, pretty-printed, on stdout.
+fn print_json<T: serde::Serialize>(value: &T) -> Result<()> {
+    let js = serde_json::to_string_pretty(value)
+        .map_err(|e| vadf_api::VadfError::invalid("bench results", e.to_string()))?;
+    println!("{js}");
     Ok(())
 }
 
@@ -311,14 +337,6 @@ fn denoiser_config(
             )
         }
     })
-}
-
-/// The Python of the PyTorch side: `$VADF_VENV/bin/python3`, else `python3`.
-fn default_python() -> PathBuf {
-    match std::env::var_os("VADF_VENV") {
-        Some(v) => PathBuf::from(v).join("bin/python3"),
-        None => PathBuf::from("python3"),
-    }
 }
 
 /// Prints the denoiser bench: a header line, the table, the PyTorch note.

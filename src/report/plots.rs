@@ -411,7 +411,9 @@ mod tests {
                 .collect(),
             trajectory_weights: vec![0.5, 1.5, 1.0],
             train_episodes: vec![0, 2, 3],
+            trajectory_labels: Vec::new(),
             val_episodes: vec![1],
+            world_size: 1,
             mean_step_ms: 1.0,
             last_checkpoint: None,
         };

@@ -22,6 +22,7 @@
 //! write `model.safetensors` and `ema.safetensors` (the same weights: DP's
 //! exported EMA policy, LeRobot's only weights), `normalizer.json` and
 //! `config.toml` (the given config's text).
+mod hydra;
 mod images;
 
 use std::collections::HashMap;
@@ -39,14 +40,22 @@ use vadf_runtime::Composition;
 /// `vadf import` sources.
 #[derive(clap::Subcommand)]
 pub enum Command {
-    /// A Diffusion Policy policy state_dict in safetensors (tools/export_dp_ckpt.py writes one).
+    /// A Diffusion Policy checkpoint: a workspace `.ckpt` as DP writes it
+    /// (`--ckpt`), or a policy state_dict in safetensors (`--state-dict`).
     Dp {
-        /// safetensors with `model.*` and `normalizer.params_dict.*`.
+        /// safetensors with `model.*` and `normalizer.params_dict.*` (tools/export_dp_ckpt.py writes one).
+        #[arg(long, required_unless_present = "ckpt", conflicts_with = "ckpt")]
+        state_dict: Option<PathBuf>,
+        /// A DP workspace checkpoint (`latest.ckpt`): its EMA policy is read
+        /// with a restricted unpickler (tools/export_dp_ckpt.py, run with the
+        /// project's Python) and, without --config, its hydra config becomes
+        /// a vadf config written as OUT.toml beside the output.
         #[arg(long)]
-        state_dict: PathBuf,
-        /// The vadf config the policy matches ([policy], [backbone] dp-unet, [noise]).
-        #[arg(long)]
-        config: PathBuf,
+        ckpt: Option<PathBuf>,
+        /// The vadf config the policy matches ([policy], [backbone] dp-unet, [noise]);
+        /// with --ckpt, instead of the checkpoint's own config.
+        #[arg(long, required_unless_present = "ckpt")]
+        config: Option<PathBuf>,
         /// Checkpoint directory to write.
         #[arg(long)]
         out: PathBuf,
@@ -73,23 +82,39 @@ pub enum Command {
 
 /// Runs the import and prints what it wrote.
 pub fn run(c: Command) -> Result<()> {
-    let (r, out) = match c {
-        Command::Dp {
-            state_dict,
-            config,
-            out,
-            obs_key,
-        } => (import_dp(&state_dict, &config, &out, &obs_key)?, out),
-        Command::Lerobot {
-            dir,
-            config,
-            out,
-            identity_normalizer,
-        } => (
-            import_lerobot(&dir, &config, &out, identity_normalizer)?,
-            out,
-        ),
-    };
+    let (r, out) =
+        match c {
+            Command::Dp {
+                state_dict: Some(state_dict),
+                config: Some(config),
+                out,
+                obs_key,
+                ..
+            } => (import_dp(&state_dict, &config, &out, &obs_key)?, out),
+            Command::Dp {
+                ckpt: Some(ckpt),
+                config,
+                out,
+                obs_key,
+                ..
+            } => (
+                import_dp_ckpt(&ckpt, config.as_deref(), &out, &obs_key)?,
+                out,
+            ),
+            Command::Dp { .. } => return Err(VadfError::invalid(
+                "vadf import dp",
+                "give --ckpt FILE.ckpt, or --state-dict FILE.safetensors with --config CONFIG.toml",
+            )),
+            Command::Lerobot {
+                dir,
+                config,
+                out,
+                identity_normalizer,
+            } => (
+                import_lerobot(&dir, &config, &out, identity_normalizer)?,
+                out,
+            ),
+        };
     println!(
         "{}: {} tensors, {} parameters; normalisers from {}; {} source tensors unused",
         out.display(),
@@ -287,6 +312,79 @@ pub fn import_dp(
     let net = read_network(state_dict, Format::DpPolicy, &cfg.comp)?;
     let norm = dp_normalisation(&net, &cfg.comp.config.policy, obs_key)?;
     finish_import(&cfg, net, norm, out)
+}
+
+/// The exporter `import_dp_ckpt` runs (tools/export_dp_ckpt.py, built in).
+const EXPORT_DP_CKPT: &str = include_str!("../../../tools/export_dp_ckpt.py");
+
+/// Imports a Diffusion Policy workspace checkpoint (`.ckpt`): the exporter
+/// writes its EMA policy state_dict and its hydra config (a temporary folder);
+/// without `config`, the hydra config becomes `OUT.toml` ([`hydra::vadf_config`]),
+/// then [`import_dp`] imports the state_dict against it.
+pub fn import_dp_ckpt(
+    ckpt: &Path,
+    config: Option<&Path>,
+    out: &Path,
+    obs_key: &str,
+) -> Result<ImportReport> {
+    if !ckpt.is_file() {
+        return Err(VadfError::invalid(
+            "--ckpt",
+            format!("{}: no such file", ckpt.display()),
+        ));
+    }
+    let tmp = tempfile::tempdir().map_err(|e| VadfError::io(std::env::temp_dir(), e))?;
+    let script = tmp.path().join("export_dp_ckpt.py");
+    std::fs::write(&script, EXPORT_DP_CKPT).map_err(|e| VadfError::io(&script, e))?;
+    let (sd, cfg) = (
+        tmp.path().join("policy.safetensors"),
+        tmp.path().join("cfg.json"),
+    );
+    let python = super::venv_python();
+    let run = std::process::Command::new(&python)
+        .arg(&script)
+        .arg(ckpt)
+        .arg(&sd)
+        .arg("--cfg-json")
+        .arg(&cfg)
+        .output()
+        .map_err(|e| {
+            VadfError::invalid(
+                "--ckpt",
+                format!("cannot run {} (the project's Python with torch: $VADF_VENV, else $VIRTUAL_ENV, which scripts/env.sh sets): {e}", python.display()),
+            )
+        })?;
+    if !run.status.success() {
+        return Err(VadfError::invalid(
+            "--ckpt",
+            format!(
+                "{}: {}",
+                ckpt.display(),
+                String::from_utf8_lossy(&run.stderr).trim()
+            ),
+        ));
+    }
+    let config = match config {
+        Some(c) => c.to_path_buf(),
+        None => {
+            let text = std::fs::read_to_string(&cfg).map_err(|e| VadfError::io(&cfg, e))?;
+            let json: serde_json::Value = serde_json::from_str(&text)
+                .map_err(|e| VadfError::invalid("checkpoint cfg", e.to_string()))?;
+            let name = out
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "imported".into());
+            let toml_path = out.with_file_name(format!("{name}.toml"));
+            let toml = hydra::vadf_config(&json, &name)?;
+            vadf_api::atomic::write_atomic(&toml_path, toml.as_bytes())?;
+            println!(
+                "{}: the checkpoint's hydra config as a vadf config",
+                toml_path.display()
+            );
+            toml_path
+        }
+    };
+    import_dp(&sd, &config, out, obs_key)
 }
 
 /// DP's `LinearNormalizer` of `key`: `normalizer.params_dict.<key>.{scale,offset}`,
