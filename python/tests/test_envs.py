@@ -1,5 +1,7 @@
 """The native sim as gymnasium environments."""
 
+import warnings
+
 import gymnasium
 import numpy as np
 import pytest
@@ -12,7 +14,10 @@ import vadf
 @pytest.mark.parametrize("obs_image", [False, True])
 def test_env_passes_gymnasiums_checker(env_id, obs_image):
     env = gymnasium.make(env_id, obs_image=obs_image, max_steps=40)
-    check_env(env.unwrapped, skip_render_check=True)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped, skip_render_check=True)
+    assert not [w for w in seen if "Box" in str(w.message)], [str(w.message) for w in seen]
     obs, _ = env.reset(seed=3)
     if obs_image:
         assert obs["image"].dtype == np.uint8 and obs["image"].shape[2] == 3
@@ -25,8 +30,9 @@ def test_env_passes_gymnasiums_checker(env_id, obs_image):
     assert np.array_equal(state, again["state"] if obs_image else again)
     steps = 0
     while True:
-        _, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
         steps += 1
+        assert env.observation_space.contains(obs), obs
         assert isinstance(reward, float) and set(info) == {"success", "true_stage"}
         if terminated or truncated:
             break

@@ -32,7 +32,9 @@ class SimEnv(gymnasium.Env):
         self.action_space = spaces.Box(
             np.asarray(spec["action_low"], dtype=np.float32), np.asarray(spec["action_high"], dtype=np.float32)
         )
-        state = spaces.Box(-np.inf, np.inf, (spec["state_dim"],), np.float32)
+        # Every sim state value is a position in the unit-square workspace, a
+        # gripper closure in [0, 1] or a 0/1 flag (plugins/sim/README.md).
+        state = spaces.Box(0.0, 1.0, (spec["state_dim"],), np.float32)
         if obs_image:
             h, w = spec["frame_size"]
             self.observation_space = spaces.Dict(

@@ -22,6 +22,11 @@ pub struct EpisodeBuffer {
     /// One cloud per step, when the data has point clouds.
     #[serde(default)]
     pub points: Option<Vec<PointCloud>>,
+    /// What is known about each episode (`"clean"`, `"noisy"`, ...), one per
+    /// episode, or empty when nothing is: a generator's ground truth that
+    /// reports group episode weights by (never an input of training).
+    #[serde(default)]
+    pub episode_labels: Vec<String>,
 }
 
 impl EpisodeBuffer {
@@ -117,6 +122,13 @@ impl EpisodeBuffer {
                 ));
             }
         }
+        if !self.episode_labels.is_empty() && self.episode_labels.len() != self.n_episodes() {
+            return Err(VadfError::shape(
+                "episode_labels",
+                format!("none or one per episode ({})", self.n_episodes()),
+                format!("{}", self.episode_labels.len()),
+            ));
+        }
         if let Some(p) = &self.points {
             if p.len() != n {
                 return Err(VadfError::shape(
@@ -139,5 +151,10 @@ mod tests {
         let mut b = buffer(&[3]);
         b.episode_ends = vec![4];
         assert!(b.validate().is_err());
+        let mut b = buffer(&[3, 2]);
+        b.episode_labels = vec!["clean".into()];
+        assert!(b.validate().is_err(), "one label for two episodes");
+        b.episode_labels.push("noisy".into());
+        b.validate().unwrap();
     }
 }

@@ -1038,6 +1038,8 @@ pub fn read_lerobot_with(
         episode_ends,
         frames,
         points: None,
+
+        episode_labels: Vec::new(),
     };
     b.validate()
         .map_err(|e| layout(root, "episode buffer", e.to_string()))?;

@@ -696,6 +696,8 @@ pub fn read_replay_zarr(
         episode_ends,
         frames,
         points,
+
+        episode_labels: Vec::new(),
     };
     b.validate().map_err(|e| DataError::Inconsistent {
         path: path.to_path_buf(),

@@ -4,6 +4,7 @@ use vadf_api::rng::{seeded, Rng};
 use vadf_api::{EpisodeBuffer, RgbFrame};
 
 use crate::env::{ImageSize, SimConfig, SimEnv};
+use crate::noisy::{Drift, NoisyExpert};
 use crate::task::TaskKind;
 use crate::SimError;
 
@@ -24,6 +25,13 @@ pub struct DemoOptions {
     /// its recovery (reopen, re-approach, grasp), so a learned policy has seen
     /// a closed-but-empty gripper. 0 (the default) = clean demos only.
     pub recovery: f32,
+    /// Fraction of demos (both tasks) whose commanded position drifts by
+    /// [`DemoOptions::drift`]: known suboptimal episodes for measuring
+    /// re-weighting. Drawn per seed apart from everything else, so the clean
+    /// demos are the same whatever the fraction. 0 (the default) = none.
+    pub noisy: f32,
+    /// The drift of the noisy demos.
+    pub drift: Drift,
 }
 
 impl DemoOptions {
@@ -35,6 +43,8 @@ impl DemoOptions {
             seed,
             with_frames: false,
             recovery: 0.0,
+            noisy: 0.0,
+            drift: Drift::default(),
         }
     }
 }
@@ -72,6 +82,16 @@ pub struct Episode {
 /// The seed of the expert's own choices (route, speed) for an episode seed.
 fn expert_seed(seed: u64) -> u64 {
     seed ^ 0x9E37_79B9_7F4A_7C15
+}
+
+/// The seed of a noisy demo's choices (whether it is noisy, its drift).
+fn noise_seed(seed: u64) -> u64 {
+    expert_seed(seed).rotate_left(31) ^ 0xD1B5_4A32_D192_ED03
+}
+
+/// Whether the demo of `seed` is noisy when a fraction `noisy` of them is.
+fn is_noisy(seed: u64, noisy: f32) -> bool {
+    noisy > 0.0 && seeded(noise_seed(seed)).random::<f32>() < noisy
 }
 
 /// Runs one episode from `seed` with `policy` (state → action) until success
@@ -113,20 +133,36 @@ pub fn run_episode(
 
 /// Runs the scripted expert of the env's task for one episode (clean demo).
 pub fn expert_episode(env: &mut SimEnv, seed: u64, with_frames: bool) -> Result<Episode, SimError> {
-    expert_episode_with(env, seed, with_frames, 0.0)
+    expert_episode_with(env, seed, with_frames, 0.0, None)
 }
 
 /// Runs the scripted expert for one episode; `recovery` is the chance that it
-/// demonstrates a missed grasp and its recovery (see [`DemoOptions::recovery`]).
+/// demonstrates a missed grasp and its recovery (see [`DemoOptions::recovery`]);
+/// with `drift` its commanded position drifts (see [`DemoOptions::noisy`]).
 pub fn expert_episode_with(
     env: &mut SimEnv,
     seed: u64,
     with_frames: bool,
     recovery: f32,
+    drift: Option<Drift>,
 ) -> Result<Episode, SimError> {
     let mut rng = seeded(expert_seed(seed));
     let mut expert = env.config().task.expert(&mut rng, recovery);
+    if let Some(d) = drift {
+        expert = Box::new(NoisyExpert::new(expert, d, noise_seed(seed)));
+    }
     run_episode(env, seed, with_frames, |s| expert.act(s))
+}
+
+/// What is known about the demo of `seed`: `"clean"`, `"recovery"`,
+/// `"noisy"` or `"noisy+recovery"` (the generator's ground truth).
+fn label(recovers: bool, noisy: bool) -> &'static str {
+    match (noisy, recovers) {
+        (false, false) => "clean",
+        (false, true) => "recovery",
+        (true, false) => "noisy",
+        (true, true) => "noisy+recovery",
+    }
 }
 
 /// Runs a policy drawing every action uniformly within the action limits.
@@ -144,11 +180,20 @@ pub fn random_episode(env: &mut SimEnv, seed: u64) -> Result<Episode, SimError> 
 /// Generates successful expert demonstrations (the `sim-expert` dataset and
 /// `vadf sim demos`). Deterministic in the options.
 pub fn generate_demos(opts: &DemoOptions) -> Result<Demos, SimError> {
-    if !(0.0..=1.0).contains(&opts.recovery) {
+    for (name, v) in [("recovery", opts.recovery), ("noisy", opts.noisy)] {
+        if !(0.0..=1.0).contains(&v) {
+            return Err(SimError::Param {
+                name,
+                value: v.to_string(),
+                valid: "0.0 ..= 1.0",
+            });
+        }
+    }
+    if !(0.0..=0.2).contains(&opts.drift.std) || !(0.0..1.0).contains(&opts.drift.correlation) {
         return Err(SimError::Param {
-            name: "recovery",
-            value: opts.recovery.to_string(),
-            valid: "0.0 ..= 1.0",
+            name: "drift",
+            value: format!("{:?}", opts.drift),
+            valid: "std in 0 ..= 0.2, correlation in 0 ..< 1",
         });
     }
     if opts.episodes == 0 {
@@ -179,7 +224,9 @@ pub fn generate_demos(opts: &DemoOptions) -> Result<Demos, SimError> {
             break;
         }
         let seed = opts.seed.wrapping_add(k as u64);
-        let ep = expert_episode_with(&mut env, seed, opts.with_frames, opts.recovery)?;
+        let noisy = is_noisy(seed, opts.noisy);
+        let drift = noisy.then_some(opts.drift);
+        let ep = expert_episode_with(&mut env, seed, opts.with_frames, opts.recovery, drift)?;
         if !ep.success {
             demos.skipped.push(seed);
             continue;
@@ -199,6 +246,10 @@ pub fn generate_demos(opts: &DemoOptions) -> Result<Demos, SimError> {
         }
         demos.stages.extend(ep.stages);
         demos.seeds.push(seed);
+        let recovers = task
+            .expert(&mut seeded(expert_seed(seed)), opts.recovery)
+            .demonstrates_recovery();
+        buffer.episode_labels.push(label(recovers, noisy).into());
     }
     if demos.seeds.len() < opts.episodes {
         return Err(SimError::ExpertFailed {

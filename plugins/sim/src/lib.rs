@@ -23,6 +23,7 @@ mod demos;
 mod env;
 mod error;
 pub mod geom;
+mod noisy;
 pub mod pick_place;
 mod plugin;
 pub mod push;
@@ -37,6 +38,7 @@ pub use demos::{
 };
 pub use env::{ImageSize, OnBadAction, SimConfig, SimEnv};
 pub use error::SimError;
+pub use noisy::{Drift, NoisyExpert};
 pub use plugin::SimExpertDataset;
 pub use task::TaskKind;
 pub use world::{Expert, CONTROL_DT, CONTROL_HZ, SUBSTEPS};

@@ -315,11 +315,6 @@ impl PickPlaceExpert {
         }
     }
 
-    /// Whether this episode will demonstrate a missed grasp and its recovery.
-    pub fn demonstrates_recovery(&self) -> bool {
-        self.fumble.is_some()
-    }
-
     /// Whether this episode's route goes left of the wall.
     pub fn goes_left(&self) -> bool {
         self.side_x < 0.5
@@ -331,6 +326,10 @@ fn toward(pos: V2, goal: V2, lead: f32) -> V2 {
 }
 
 impl Expert for PickPlaceExpert {
+    fn demonstrates_recovery(&self) -> bool {
+        self.fumble.is_some()
+    }
+
     fn act(&mut self, s: &[f32]) -> Vec<f32> {
         let g = V2::new(s[0], s[1]);
         let aperture = s[2];

@@ -71,12 +71,27 @@ struct SimExpertParams {
     tolerance_scale: f32,
     #[serde(default)]
     recovery: f32,
+    /// Fraction of demos whose commanded position drifts (known noisy episodes).
+    #[serde(default)]
+    noisy: f32,
+    #[serde(default)]
+    drift_std: Option<f32>,
+    #[serde(default)]
+    drift_correlation: Option<f32>,
 }
 
 fn parse_dataset(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<DemoOptions> {
     let p: SimExpertParams = ctx.parse(table)?;
     ctx.check_range("episodes", p.episodes, 1, 100_000)?;
     ctx.check_range("recovery", p.recovery, 0.0, 1.0)?;
+    ctx.check_range("noisy", p.noisy, 0.0, 1.0)?;
+    let d = crate::Drift::default();
+    let drift = crate::Drift {
+        std: p.drift_std.unwrap_or(d.std),
+        correlation: p.drift_correlation.unwrap_or(d.correlation),
+    };
+    ctx.check_range("drift_std", drift.std, 0.0, 0.2)?;
+    ctx.check_range("drift_correlation", drift.correlation, 0.0, 0.99)?;
     let sim = SimConfig {
         task: p.task,
         image_size: p.image_size,
@@ -92,6 +107,8 @@ fn parse_dataset(ctx: &BuildContext, table: &vadf_api::toml::Table) -> Result<De
         seed: p.seed.unwrap_or(ctx.seed),
         with_frames: p.with_frames,
         recovery: p.recovery,
+        noisy: p.noisy,
+        drift,
     })
 }
 

@@ -24,4 +24,8 @@ pub(crate) trait Task: Send {
 pub trait Expert: Send {
     /// The action for the current state.
     fn act(&mut self, state: &[f32]) -> Vec<f32>;
+    /// Whether this episode shows a deliberate miss and its recovery.
+    fn demonstrates_recovery(&self) -> bool {
+        false
+    }
 }

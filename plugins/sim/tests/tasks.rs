@@ -296,3 +296,67 @@ fn recovery_demos_show_a_missed_grasp_then_succeed() {
         .to_string()
         .contains("recovery"));
 }
+
+#[test]
+fn noisy_demos_are_labelled_drift_and_leave_the_clean_ones_alone() {
+    for task in [TaskKind::PickPlace, TaskKind::Push] {
+        let clean = generate_demos(&DemoOptions::new(task, 24, 60)).unwrap();
+        assert!(clean.buffer.episode_labels.iter().all(|l| l == "clean"));
+        let mixed = generate_demos(&DemoOptions {
+            noisy: 0.5,
+            ..DemoOptions::new(task, 24, 60)
+        })
+        .unwrap();
+        let b = &mixed.buffer;
+        assert_eq!(b.episode_labels.len(), b.n_episodes());
+        let noisy: Vec<usize> = (0..b.n_episodes())
+            .filter(|&e| b.episode_labels[e] == "noisy")
+            .collect();
+        assert!(
+            (6..=18).contains(&noisy.len()),
+            "{task:?}: {} of 24 noisy at a fraction of 0.5",
+            noisy.len()
+        );
+        let (mut longer, mut compared) = (0, 0);
+        for e in 0..b.n_episodes() {
+            let seed = mixed.seeds[e];
+            let Some(c) = clean.seeds.iter().position(|&s| s == seed) else {
+                continue;
+            };
+            let rows = |buf: &vadf_api::EpisodeBuffer, i: usize| -> Vec<f32> {
+                buf.episode_range(i)
+                    .flat_map(|t| buf.action_row(t).to_vec())
+                    .collect()
+            };
+            if noisy.contains(&e) {
+                assert_ne!(
+                    rows(b, e),
+                    rows(&clean.buffer, c),
+                    "{task:?} seed {seed} drifts"
+                );
+                compared += 1;
+                longer +=
+                    usize::from(b.episode_range(e).len() > clean.buffer.episode_range(c).len());
+            } else {
+                assert_eq!(
+                    rows(b, e),
+                    rows(&clean.buffer, c),
+                    "{task:?} seed {seed} is clean"
+                );
+            }
+        }
+        // Suboptimal: most drifting demos take longer than the clean one of their seed.
+        assert!(
+            2 * longer > compared,
+            "{task:?}: {longer} of {compared} longer"
+        );
+    }
+    let bad = DemoOptions {
+        noisy: 1.5,
+        ..DemoOptions::new(TaskKind::Push, 1, 0)
+    };
+    assert!(generate_demos(&bad)
+        .unwrap_err()
+        .to_string()
+        .contains("noisy"));
+}

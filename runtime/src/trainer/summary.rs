@@ -46,12 +46,65 @@ pub struct TrainSummary {
     pub trajectory_weights: Vec<f32>,
     /// Dataset episode index of each training episode (same order as the weights).
     pub train_episodes: Vec<usize>,
+    /// The dataset's label of each training episode (same order; empty when
+    /// the data has none, see `EpisodeBuffer::episode_labels`).
+    #[serde(default)]
+    pub trajectory_labels: Vec<String>,
     /// Held-out episodes.
     pub val_episodes: Vec<usize>,
+    /// Ranks that trained together (1: one process).
+    #[serde(default = "one")]
+    pub world_size: usize,
     /// Mean step wall time, milliseconds.
     pub mean_step_ms: f64,
     /// The last checkpoint written.
     pub last_checkpoint: Option<PathBuf>,
+}
+
+fn one() -> usize {
+    1
+}
+
+/// The end-of-training weights of the training episodes sharing a label.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LabelWeights {
+    /// The dataset's label (`"clean"`, `"noisy"`, ...).
+    pub label: String,
+    /// Each episode's weight, in training-episode order.
+    pub weights: Vec<f32>,
+}
+
+impl LabelWeights {
+    /// Mean weight.
+    pub fn mean(&self) -> f64 {
+        self.weights.iter().map(|&w| w as f64).sum::<f64>() / self.weights.len().max(1) as f64
+    }
+}
+
+impl TrainSummary {
+    /// The trajectory weights grouped by label, labels in order of first
+    /// appearance (empty without labels or weights).
+    pub fn weights_by_label(&self) -> Vec<LabelWeights> {
+        group_by_label(&self.trajectory_labels, &self.trajectory_weights)
+    }
+}
+
+/// `weights` grouped by `labels` (empty unless they pair up one to one).
+fn group_by_label(labels: &[String], weights: &[f32]) -> Vec<LabelWeights> {
+    let mut out: Vec<LabelWeights> = Vec::new();
+    if labels.len() != weights.len() {
+        return out;
+    }
+    for (l, &w) in labels.iter().zip(weights) {
+        match out.iter_mut().find(|g| &g.label == l) {
+            Some(g) => g.weights.push(w),
+            None => out.push(LabelWeights {
+                label: l.clone(),
+                weights: vec![w],
+            }),
+        }
+    }
+    out
 }
 
 /// Timestep buckets of [`TrainSummary::loss_per_bucket`].
@@ -114,6 +167,22 @@ mod tests {
         let mut b = LossBuckets::new(100);
         b.add(&[0, 9, 10, 99], &[1.0, 3.0, 5.0, 7.0]);
         assert_eq!(b.rows(), vec![(0, 9, 2.0), (10, 19, 5.0), (90, 99, 7.0)]);
+    }
+
+    #[test]
+    fn weights_group_by_label_in_order_of_appearance() {
+        let labels: Vec<String> = ["noisy", "clean", "noisy"].map(String::from).to_vec();
+        let g = group_by_label(&labels, &[2.0, 1.0, 4.0]);
+        assert_eq!(g.len(), 2);
+        assert_eq!((g[0].label.as_str(), g[0].mean()), ("noisy", 3.0));
+        assert_eq!(
+            (g[1].label.as_str(), g[1].weights.clone()),
+            ("clean", vec![1.0])
+        );
+        assert!(
+            group_by_label(&labels, &[1.0]).is_empty(),
+            "unpaired: no groups"
+        );
     }
 
     #[test]

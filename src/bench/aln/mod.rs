@@ -25,6 +25,7 @@ use vadf_api::{Result, VadfError};
 use vadf_runtime::Composition;
 
 pub mod arms;
+pub mod labels;
 pub mod plan;
 mod plot;
 pub mod probe;

@@ -48,6 +48,15 @@ fn pct(s: &Option<MeanStd>) -> String {
         .unwrap_or_else(|| "–".into())
 }
 
+/// A table's heading line, as text or a Markdown `##`.
+fn heading(h: &str, markdown: bool) -> String {
+    if markdown {
+        format!("## {h}\n\n")
+    } else {
+        format!("{h}\n")
+    }
+}
+
 /// Rows under headers, as aligned text or a Markdown table.
 fn render(headers: &[String], rows: &[Vec<String>], markdown: bool) -> String {
     if markdown {
@@ -176,6 +185,46 @@ impl AlnBenchReport {
         render(&headers, &rows, markdown)
     }
 
+    /// Per re-weighting run on labelled data: each labelled group's mean
+    /// weight against the clean episodes' (empty when no run has labels).
+    fn label_table(&self, markdown: bool) -> Option<String> {
+        let headers: Vec<String> = [
+            "arm",
+            "seed",
+            "label",
+            "episodes",
+            "mean weight",
+            "clean (episodes)",
+            "ratio",
+            "Δ [Welch 95 %]",
+            "direction",
+        ]
+        .map(String::from)
+        .to_vec();
+        let rows: Vec<Vec<String>> = self
+            .arms
+            .iter()
+            .filter(|a| a.same_as.is_none())
+            .flat_map(|a| a.runs.iter().map(move |r| (a, r)))
+            .flat_map(|(a, r)| {
+                r.label_weights.iter().map(move |c| {
+                    vec![
+                        a.name.clone(),
+                        r.seed.to_string(),
+                        c.label.clone(),
+                        c.episodes.to_string(),
+                        format!("{:.4}", c.mean),
+                        format!("{:.4} ({})", c.clean_mean, c.clean_episodes),
+                        format!("{:.3}", c.ratio),
+                        format!("[{:+.4}, {:+.4}]", c.diff_ci[0], c.diff_ci[1]),
+                        c.direction.to_string(),
+                    ]
+                })
+            })
+            .collect();
+        (!rows.is_empty()).then(|| render(&headers, &rows, markdown))
+    }
+
     /// What ran, the sweep and how to read the test.
     pub fn notes(&self) -> String {
         let sweep = match &self.sweep {
@@ -237,22 +286,26 @@ impl AlnBenchReport {
     pub fn tables(&self, markdown: bool) -> String {
         let mut s = String::new();
         for (i, name) in self.schedules.iter().enumerate() {
-            let h = format!("success vs steps, {name} (mean ± std over seeds)");
-            s.push_str(&if markdown {
-                format!("## {h}\n\n")
-            } else {
-                format!("{h}\n")
-            });
+            s.push_str(&heading(
+                &format!("success vs steps, {name} (mean ± std over seeds)"),
+                markdown,
+            ));
             s.push_str(&self.schedule_table(i, markdown));
             s.push('\n');
         }
-        let h = "training: validation loss, π(k), per-step cost";
-        s.push_str(&if markdown {
-            format!("## {h}\n\n")
-        } else {
-            format!("{h}\n")
-        });
+        s.push_str(&heading(
+            "training: validation loss, π(k), per-step cost",
+            markdown,
+        ));
         s.push_str(&self.training_table(markdown));
+        if let Some(t) = self.label_table(markdown) {
+            s.push('\n');
+            s.push_str(&heading(
+                "trajectory weights by data label (end of training; the paper's intent: hard ⇒ higher)",
+                markdown,
+            ));
+            s.push_str(&t);
+        }
         s
     }
 

@@ -11,6 +11,7 @@ use vadf_runtime::trainer::{self, outputs, RunSpec, TrainSummary};
 use vadf_runtime::Composition;
 
 use super::arms::Arm;
+use super::labels::{compare, LabelComparison};
 use super::probe::{Probe, TimedEpisodes, TimedTimesteps};
 use crate::bench::stats::median;
 
@@ -59,6 +60,10 @@ pub struct RunResult {
     pub final_pi_peak: f64,
     /// Min / max trajectory weight at the end (`None` for `uniform` episodes).
     pub trajectory_weight_range: Option<(f32, f32)>,
+    /// The data set's labelled episode groups against its clean ones, at the
+    /// end (re-weighting runs on labelled data only).
+    #[serde(default)]
+    pub label_weights: Vec<LabelComparison>,
     /// Held-out episodes (identical across arms for a seed).
     pub val_episodes: Vec<usize>,
     /// Training wall time, s.
@@ -206,6 +211,10 @@ pub fn train_and_evaluate(
         final_sampler_entropy: vadf_aln::timestep::distribution_entropy(&pi),
         final_pi_peak: pi.iter().fold(0f32, |a, &b| a.max(b)) as f64 * pi.len() as f64,
         trajectory_weight_range: weight_range(comp, &summary),
+        label_weights: match weight_range(comp, &summary) {
+            Some(_) => compare(&summary.weights_by_label()),
+            None => Vec::new(),
+        },
         val_episodes: summary.val_episodes.clone(),
         val_losses: summary.val_losses,
         train_s,

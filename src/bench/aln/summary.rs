@@ -355,6 +355,7 @@ pub(crate) mod tests {
             final_sampler_entropy: 0.0,
             final_pi_peak: 1.0,
             trajectory_weight_range: None,
+            label_weights: Vec::new(),
             val_episodes: vec![0],
             train_s: 0.0,
             eval_s: 0.0,
