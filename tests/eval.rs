@@ -131,6 +131,13 @@ fn zero_workers_is_a_config_error() {
     for (bad, want) in [
         ("batch = 0", "1 ..= 256"),
         ("batch = 2\ngrouping = \"widest\"", "grouping"),
+        ("pipeline = { lead_steps = 0 }", "eval.pipeline"),
+        ("pipeline = { lead_steps = 8 }", "1 ..< horizon (8)"),
+        (
+            "batch = 2\npipeline = { lead_steps = 2 }",
+            "not with batch = 2",
+        ),
+        ("pipeline = { lead_steps = 2, blend = 1 }", "blend"),
     ] {
         std::fs::write(&file, CONFIG.replace("WORKERS", bad)).unwrap();
         let e = vadf::Composition::load(&file)
@@ -138,6 +145,47 @@ fn zero_workers_is_a_config_error() {
             .unwrap_err()
             .to_string();
         assert!(e.contains(want), "{bad}: {e}");
+    }
+}
+
+/// `[eval] pipeline` on the sim: every chunk after the first was predicted
+/// two steps early and skips those two actions; the records say so.
+#[test]
+fn a_pipelined_evaluation_runs_on_the_sim_and_records_the_hand_overs() {
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("run.toml");
+    std::fs::write(&file, CONFIG.replace("WORKERS", "")).unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let ck = vadf_runtime::train::train(&comp, &tmp.path().join("run"), None)
+        .unwrap()
+        .last_checkpoint
+        .unwrap();
+    std::fs::write(
+        &file,
+        CONFIG.replace(
+            "WORKERS",
+            "workers = 2\npipeline = { lead_steps = 2, blend_steps = 1 }",
+        ),
+    )
+    .unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let res = vadf_runtime::eval::evaluate(&comp, &ck, |_, _| {}).unwrap();
+    for v in &res {
+        for r in &v.episodes {
+            assert!(r.chunks.iter().map(|c| c.n_action_steps).sum::<usize>() >= r.steps);
+            assert_eq!(r.chunks[0].skipped_actions, 0);
+            assert!(
+                r.chunks[1..].iter().all(|c| c.skipped_actions == 2),
+                "{:?}",
+                r.chunks
+            );
+            // horizon 8 from index 1 + 2 leaves 5 actions: the 4-step variant fits, none is capped.
+            assert!(r
+                .chunks
+                .iter()
+                .all(|c| c.note.as_deref().is_none_or(|n| !n.contains("capped"))));
+        }
     }
 }
 

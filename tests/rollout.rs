@@ -1,7 +1,10 @@
-//! The receding-horizon loop: chunk indexing, budgets, safe stop on every exit path.
+//! The receding-horizon loop: chunk indexing, budgets, safe stop on every
+//! exit path; pipelined (`[eval] pipeline`): which observation each chunk was
+//! predicted from, the actions skipped and blended at the hand-over.
 use vadf_api::{
     ActionChunk, Budget, ChunkPlan, Observation, Result, RobotIo, RobotSpec, Scheduler, StepOutcome,
 };
+use vadf_runtime::pipeline::{run_episode_pipelined, PipelineOptions};
 use vadf_runtime::rollout::{run_episode, ChunkPolicy};
 
 /// Test double of a robot: a 1-D integrator that records every action.
@@ -12,6 +15,8 @@ struct LineRobot {
     stops: usize,
     /// `act` panics from this step on (a built-in robot with a bug).
     panic_at: Option<usize>,
+    /// The state is the number of steps taken, not the integrated actions.
+    clock: bool,
 }
 
 impl LineRobot {
@@ -32,6 +37,7 @@ impl LineRobot {
             actions: vec![],
             stops: 0,
             panic_at: None,
+            clock: false,
         }
     }
 }
@@ -59,7 +65,7 @@ impl RobotIo for LineRobot {
             panic!("scripted robot panic");
         }
         self.actions.push(action[0]);
-        self.pos += action[0];
+        self.pos += if self.clock { 1.0 } else { action[0] };
         Ok(StepOutcome {
             observation: self.observation(),
             reward: (self.pos / 100.0).min(1.0),
@@ -273,4 +279,149 @@ fn a_panicking_robot_is_an_error_and_is_stopped() {
     );
     assert_eq!(robot.actions.len(), 3, "the steps before the panic ran");
     assert_eq!(robot.stops, 1, "safe_stop ran after the panic");
+}
+
+/// A policy whose chunk encodes what it was predicted from: action `i` of a
+/// chunk predicted from the state `t` (the last observation) is `100 t + i`.
+struct StampPolicy;
+
+impl ChunkPolicy for StampPolicy {
+    fn n_obs_steps(&self) -> usize {
+        2
+    }
+    fn predict(
+        &mut self,
+        history: &[Observation],
+        budget: Budget,
+    ) -> vadf_runtime::Result<ActionChunk> {
+        let t = history[1].state[0];
+        Ok(ActionChunk {
+            actions: (0..16).map(|i| vec![100.0 * t + i as f32]).collect(),
+            budget,
+        })
+    }
+}
+
+/// A fixed schedule of 8 actions per chunk (4 denoising steps).
+fn eight_steps() -> Fixed {
+    Fixed(
+        Budget {
+            n_action_steps: 8,
+            n_denoise_steps: 4,
+        },
+        0,
+    )
+}
+
+/// A robot whose state is the number of steps taken (the action is only recorded).
+fn clock_robot(max_steps: usize) -> LineRobot {
+    LineRobot {
+        clock: true,
+        ..LineRobot::new(max_steps)
+    }
+}
+
+fn pipelined(lead: usize, blend: usize) -> (LineRobot, vadf_runtime::rollout::EpisodeRecord) {
+    let mut robot = clock_robot(20);
+    let mut sched = eight_steps();
+    let rec = run_episode_pipelined(
+        &mut robot,
+        &mut StampPolicy,
+        &mut sched,
+        0,
+        None,
+        PipelineOptions {
+            lead_steps: lead,
+            blend_steps: blend,
+        },
+    )
+    .unwrap();
+    (robot, rec)
+}
+
+#[test]
+fn a_pipelined_chunk_is_predicted_lead_steps_early_and_skips_them() {
+    let (robot, rec) = pipelined(2, 0);
+    // Chunk 0 from state 0, indices 1..=8; chunk 1 launched after 6 of them
+    // (state 6), executed from index 1 + 2; chunk 2 from state 14, likewise.
+    let want: Vec<f32> = (1..=8)
+        .map(|i| i as f32)
+        .chain((3..=10).map(|i| 600.0 + i as f32))
+        .chain((3..=6).map(|i| 1400.0 + i as f32))
+        .collect();
+    assert_eq!(robot.actions, want);
+    assert_eq!(rec.steps, 20);
+    let skipped: Vec<usize> = rec.chunks.iter().map(|c| c.skipped_actions).collect();
+    assert_eq!(skipped, [0, 2, 2]);
+    assert_eq!(
+        rec.chunks.iter().map(|c| c.step).collect::<Vec<_>>(),
+        [0, 8, 16]
+    );
+    assert_eq!(robot.stops, 1);
+    // The sequential loop on the same doubles: every chunk from the state at its start.
+    let mut seq = clock_robot(20);
+    let mut sched = eight_steps();
+    let r = run_episode(&mut seq, &mut StampPolicy, &mut sched, 0, None).unwrap();
+    assert_eq!(&seq.actions[8..10], [801.0, 802.0]);
+    assert!(r
+        .chunks
+        .iter()
+        .all(|c| c.skipped_actions == 0 && c.stall_ms == c.latency_ms));
+}
+
+#[test]
+fn the_hand_over_blends_the_old_chunks_actions_into_the_new() {
+    let (robot, _) = pipelined(2, 2);
+    // Step 9 and 10: the old chunk's own actions for them (9, 10) blended
+    // into the new chunk's (603, 604) with weights 1/3 and 2/3.
+    let a = &robot.actions;
+    assert!(
+        (a[8] - (2.0 / 3.0 * 9.0 + 1.0 / 3.0 * 603.0)).abs() < 1e-3,
+        "{}",
+        a[8]
+    );
+    assert!(
+        (a[9] - (1.0 / 3.0 * 10.0 + 2.0 / 3.0 * 604.0)).abs() < 1e-3,
+        "{}",
+        a[9]
+    );
+    assert_eq!(a[10], 605.0, "after blend_steps: the new chunk alone");
+}
+
+/// [`StampPolicy`] that panics on its second call (the first one on the pipeline's worker).
+struct PanicsSecond(usize);
+
+impl ChunkPolicy for PanicsSecond {
+    fn n_obs_steps(&self) -> usize {
+        2
+    }
+    fn predict(
+        &mut self,
+        history: &[Observation],
+        budget: Budget,
+    ) -> vadf_runtime::Result<ActionChunk> {
+        self.0 += 1;
+        assert!(self.0 < 2, "scripted policy panic");
+        StampPolicy.predict(history, budget)
+    }
+}
+
+#[test]
+fn a_policy_panicking_on_the_pipeline_worker_is_an_error_and_the_robot_is_stopped() {
+    let mut robot = clock_robot(20);
+    let mut sched = eight_steps();
+    let e = run_episode_pipelined(
+        &mut robot,
+        &mut PanicsSecond(0),
+        &mut sched,
+        0,
+        None,
+        PipelineOptions {
+            lead_steps: 2,
+            blend_steps: 0,
+        },
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("scripted policy panic"), "{e}");
+    assert_eq!(robot.stops, 1);
 }

@@ -18,6 +18,7 @@ pub mod error;
 pub mod eval;
 pub mod observation;
 pub mod overrides;
+pub mod pipeline;
 pub mod policy;
 pub mod rng;
 pub mod rollout;

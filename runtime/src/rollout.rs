@@ -46,6 +46,16 @@ pub struct ChunkRecord {
     /// chunk executed (a blocking stage oracle's classification shows here).
     #[serde(default)]
     pub scheduler_ms: f64,
+    /// How long the robot stood still waiting for this chunk, milliseconds:
+    /// the whole policy call when chunks are predicted in turn, only what
+    /// the call took beyond the actions executed meanwhile when pipelined
+    /// (`[eval] pipeline`).
+    #[serde(default)]
+    pub stall_ms: f64,
+    /// Actions of the chunk skipped because they belonged to steps executed
+    /// while it was predicted (0 unless pipelined).
+    #[serde(default)]
+    pub skipped_actions: usize,
     /// Scheduler note (fallbacks, late oracle).
     pub note: Option<String>,
 }
@@ -104,10 +114,19 @@ pub fn run_episode(
     seed: u64,
     max_steps: Option<usize>,
 ) -> Result<EpisodeRecord> {
-    let name = robot.spec().name.clone();
-    let result = caught("the control loop", || {
+    stopped_after(robot, |robot| {
         episode_inner(robot, policy, scheduler, seed, max_steps)
-    });
+    })
+}
+
+/// Runs the control loop `body`, then safe-stops the robot whatever
+/// happened (an error or a panic of the loop included).
+pub(crate) fn stopped_after(
+    robot: &mut dyn RobotIo,
+    body: impl FnOnce(&mut dyn RobotIo) -> Result<EpisodeRecord>,
+) -> Result<EpisodeRecord> {
+    let name = robot.spec().name.clone();
+    let result = caught("the control loop", || body(&mut *robot));
     let stopped = caught(&format!("robot `{name}` in `safe_stop`"), || {
         robot.safe_stop()
     });
@@ -232,7 +251,8 @@ impl EpisodeRun {
     }
 
     /// Executes the planned `n_action_steps` of `chunk` (predicted in
-    /// `latency_ms`), the scheduler observing every step.
+    /// `latency_ms`, the robot standing still meanwhile), the scheduler
+    /// observing every step.
     pub fn execute(
         &mut self,
         robot: &mut dyn RobotIo,
@@ -240,54 +260,113 @@ impl EpisodeRun {
         chunk: &ActionChunk,
         latency_ms: f64,
     ) -> Result<()> {
+        let mut record = self.begin(chunk, 0, latency_ms)?;
+        record.stall_ms = latency_ms;
+        let start = self.n_obs - 1;
+        for action in &chunk.actions[start..start + record.n_action_steps] {
+            if self.step(robot, scheduler, action)? {
+                break;
+            }
+        }
+        self.end(record);
+        Ok(())
+    }
+
+    /// Starts the planned chunk: its record, N_a as planned, capped by the
+    /// actions `chunk` has from index `n_obs_steps − 1 + skip` (a pipelined
+    /// chunk's first `skip` actions are in the past); an error when none is left.
+    pub(crate) fn begin(
+        &mut self,
+        chunk: &ActionChunk,
+        skip: usize,
+        latency_ms: f64,
+    ) -> Result<ChunkRecord> {
         let plan = self.pending.take().ok_or_else(|| {
             RuntimeError::invalid("episode", "execute without a plan: call plan first")
         })?;
         let budget = plan.budget;
-        let start = self.n_obs - 1;
-        if budget.n_action_steps == 0 || start + budget.n_action_steps > chunk.actions.len() {
+        let first = self.n_obs - 1 + skip;
+        let left = chunk.actions.len().saturating_sub(first);
+        let n_a = match skip {
+            0 => budget.n_action_steps,
+            _ => budget.n_action_steps.min(left),
+        };
+        if n_a == 0 || n_a > left {
             return Err(RuntimeError::invalid(
                 "budget",
                 format!(
-                    "n_action_steps {} does not fit a chunk of {} actions from index {start}",
+                    "n_action_steps {} does not fit a chunk of {} actions from index {first}{}",
                     budget.n_action_steps,
-                    chunk.actions.len()
+                    chunk.actions.len(),
+                    if skip > 0 {
+                        " (after the pipeline's lead steps: lower [eval] pipeline.lead_steps)"
+                    } else {
+                        ""
+                    }
                 ),
             ));
         }
-        let mut record = ChunkRecord {
+        let note = match (plan.note, n_a < budget.n_action_steps) {
+            (n, false) => n,
+            (n, true) => Some(
+                n.map(|n| n + "; ").unwrap_or_default()
+                    + &format!(
+                        "N_a {} capped to {n_a} by the pipeline's lead",
+                        budget.n_action_steps
+                    ),
+            ),
+        };
+        Ok(ChunkRecord {
             step: self.rec.steps,
             stage: plan.stage,
             true_stage: self.true_stage,
-            n_action_steps: budget.n_action_steps,
+            n_action_steps: n_a,
             n_denoise_steps: budget.n_denoise_steps,
             latency_ms,
             scheduler_ms: 0.0,
-            note: plan.note,
-        };
+            stall_ms: 0.0,
+            skipped_actions: skip,
+            note,
+        })
+    }
+
+    /// Executes one action, the scheduler observing its outcome; true when
+    /// the episode is over.
+    pub(crate) fn step(
+        &mut self,
+        robot: &mut dyn RobotIo,
+        scheduler: &mut dyn Scheduler,
+        action: &[f32],
+    ) -> Result<bool> {
         let rec = &mut self.rec;
-        for action in &chunk.actions[start..start + budget.n_action_steps] {
-            let out = caught(&self.act_label, || robot.act(action))?;
-            rec.steps += 1;
-            rec.max_reward = rec.max_reward.max(out.reward);
-            self.true_stage = out.true_stage;
-            let t = Instant::now();
-            scheduler.observe(rec.steps, &out.observation)?;
-            self.scheduler_ms += elapsed_ms(t);
-            self.history.pop_front();
-            self.history.push_back(out.observation);
-            if out.success && !rec.success {
-                rec.success = true;
-                rec.early_success = rec.steps <= self.limit / 2;
-            }
-            if out.done || rec.steps >= self.limit {
-                self.done = true;
-                break;
-            }
+        let out = caught(&self.act_label, || robot.act(action))?;
+        rec.steps += 1;
+        rec.max_reward = rec.max_reward.max(out.reward);
+        self.true_stage = out.true_stage;
+        let t = Instant::now();
+        scheduler.observe(rec.steps, &out.observation)?;
+        self.scheduler_ms += elapsed_ms(t);
+        self.history.pop_front();
+        self.history.push_back(out.observation);
+        if out.success && !rec.success {
+            rec.success = true;
+            rec.early_success = rec.steps <= self.limit / 2;
         }
+        if out.done || rec.steps >= self.limit {
+            self.done = true;
+        }
+        Ok(self.done)
+    }
+
+    /// Books a chunk begun with [`EpisodeRun::begin`] (the scheduler time since the last one).
+    pub(crate) fn end(&mut self, mut record: ChunkRecord) {
         record.scheduler_ms = std::mem::take(&mut self.scheduler_ms);
-        rec.chunks.push(record);
-        Ok(())
+        self.rec.chunks.push(record);
+    }
+
+    /// Steps executed so far.
+    pub(crate) fn steps(&self) -> usize {
+        self.rec.steps
     }
 
     /// The episode's record.
@@ -296,6 +375,6 @@ impl EpisodeRun {
     }
 }
 
-fn elapsed_ms(since: Instant) -> f64 {
+pub(crate) fn elapsed_ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
 }

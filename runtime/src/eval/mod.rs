@@ -50,6 +50,11 @@ pub struct EvalOptions {
     /// With `batch`: `"by-denoise-steps"` (one batch per N_d) or `"longest"`
     /// (every row in one batch for the longest schedule, each at its own timestep).
     pub grouping: Grouping,
+    /// Pipelined inference: the next chunk predicted on a worker thread
+    /// while the robot executes the last `lead_steps` actions, its first
+    /// `blend_steps` actions blended with the current chunk's
+    /// (`{ lead_steps = 2, blend_steps = 2 }`; [`crate::pipeline`]). Not with `batch`.
+    pub pipeline: Option<crate::pipeline::PipelineOptions>,
     /// The configurations compared; the first is the speedup baseline.
     /// Empty: one variant from the top-level `[noise]` and `[scheduler]`.
     pub variants: Vec<EvalVariant>,
@@ -65,6 +70,7 @@ impl Default for EvalOptions {
             workers: 1,
             batch: 1,
             grouping: Grouping::ByDenoiseSteps,
+            pipeline: None,
             variants: Vec::new(),
         }
     }
@@ -200,6 +206,21 @@ pub fn eval_options(comp: &Composition) -> Result<EvalOptions> {
             message: format!("{} is out of range; valid: 1 ..= 256", opts.batch),
         });
     }
+    if let Some(p) = &opts.pipeline {
+        let bad = |message: String| RuntimeError::Config {
+            file: comp.file.clone(),
+            key: "eval.pipeline".into(),
+            message,
+        };
+        if opts.batch > 1 {
+            return Err(bad(format!(
+                "not with batch = {}: a batched evaluation steps its episodes together; set batch = 1",
+                opts.batch
+            )));
+        }
+        p.validate(comp.config.policy.horizon)
+            .map_err(|e| bad(e.to_string()))?;
+    }
     if !opts.variants.is_empty() {
         for v in resolve(comp, &opts)? {
             let ctx = comp.context(&format!("{}noise", v.key))?;
@@ -264,13 +285,23 @@ impl EvalRun<'_> {
         for e in episodes {
             let seed = self.opts.first_seed + e as u64;
             policy.rng = self.episode_rng(seed);
-            let rec = run_episode(
-                robot,
-                &mut policy,
-                scheduler.as_mut(),
-                seed,
-                self.opts.max_steps,
-            )?;
+            let rec = match self.opts.pipeline {
+                None => run_episode(
+                    robot,
+                    &mut policy,
+                    scheduler.as_mut(),
+                    seed,
+                    self.opts.max_steps,
+                )?,
+                Some(p) => crate::pipeline::run_episode_pipelined(
+                    robot,
+                    &mut policy,
+                    scheduler.as_mut(),
+                    seed,
+                    self.opts.max_steps,
+                    p,
+                )?,
+            };
             on_episode(&rec);
             out.push(rec);
         }

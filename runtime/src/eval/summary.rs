@@ -173,6 +173,8 @@ mod tests {
                     n_denoise_steps: nd,
                     latency_ms: ms,
                     scheduler_ms: 1.0,
+                    stall_ms: 0.0,
+                    skipped_actions: 0,
                     note: None,
                 })
                 .collect(),
