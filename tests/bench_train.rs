@@ -114,3 +114,43 @@ fn the_torch_side_is_skipped_or_named_when_it_cannot_run() {
         "{why}"
     );
 }
+
+/// `vadf bench train --json`: the results as JSON on stdout, nothing else.
+#[test]
+fn json_prints_the_results_instead_of_the_table() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("run.toml");
+    std::fs::write(&file, CONFIG).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_vadf"))
+        .args(["bench", "train"])
+        .arg(&file)
+        .args([
+            "--steps",
+            "1",
+            "--warmup",
+            "0",
+            "--rounds",
+            "1",
+            "--torch-script",
+            "/nonexistent/x.py",
+            "--json",
+        ])
+        .env("OMP_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let js: serde_json::Value =
+        serde_json::from_slice(&out.stdout).expect("stdout is one JSON document");
+    assert_eq!(js["backbone"], "dp-unet", "{js}");
+    assert_eq!(js["batch"], 8);
+    assert!(
+        js["torch"]["Err"]
+            .as_str()
+            .is_some_and(|w| w.contains("not found")),
+        "{js}"
+    );
+}

@@ -3,64 +3,9 @@
 mod train_support;
 
 use train_support::*;
-use vadf_aln::{
-    AlnParams, AlnReweight, AlnReweightParams, AlnSampler, UniformEpisodes, UniformTimesteps,
-};
+use vadf_aln::{AlnReweight, AlnReweightParams, UniformEpisodes, UniformTimesteps};
 use vadf_runtime::checkpoint::{self, Weights};
 use vadf_runtime::trainer::{train, RunSpec, TrainOptions, TrainParts, Trainer};
-
-const K: usize = 20;
-
-fn aln_parts(hidden: i64, init_seed: i64) -> TrainParts {
-    TrainParts {
-        denoiser: Box::new(MlpDenoiser::new(dims(), hidden, init_seed)),
-        noise: Box::new(ddpm(K)),
-        timestep_sampler: Box::new(
-            AlnSampler::new(
-                AlnParams {
-                    num_train_timesteps: K,
-                    hidden: 16,
-                    embed_dim: 8,
-                    warmup_steps: 3,
-                    entropy_coef: 1.0,
-                    debias: true,
-                    ..Default::default()
-                },
-                5,
-            )
-            .unwrap(),
-        ),
-        episode_sampler: Box::new(AlnReweight::new(AlnReweightParams::default())),
-        data: dataset(8, 24, &[]),
-        dims: dims(),
-        device: tch::Device::Cpu,
-    }
-}
-
-fn opts(steps: usize) -> TrainOptions {
-    TrainOptions {
-        steps,
-        batch_size: 8,
-        lr: 1e-3,
-        warmup_steps: 3,
-        grad_clip: Some(1.0),
-        val_ratio: 0.25,
-        val_every: 4,
-        checkpoint_every: 6,
-        log_every: 2,
-        seed: 9,
-        progress: false,
-        ..Default::default()
-    }
-}
-
-fn run_spec(dir: &std::path::Path, resume: Option<std::path::PathBuf>) -> RunSpec {
-    RunSpec {
-        run_dir: dir.to_path_buf(),
-        config_toml: "[train]\nsteps = 12\n".into(),
-        resume,
-    }
-}
 
 #[test]
 fn resume_continues_exactly_like_the_uninterrupted_run() {
@@ -279,7 +224,12 @@ fn aln_reweight_in_training_raises_the_weights_of_noisy_demos() {
         noise: Box::new(ddpm(K)),
         timestep_sampler: Box::new(UniformTimesteps::new(K)),
         episode_sampler: Box::new(AlnReweight::new(AlnReweightParams::default())),
-        data: dataset(10, 24, &noisy),
+        data: vadf_api::EpisodeBuffer {
+            episode_labels: (0..10)
+                .map(|e| if noisy.contains(&e) { "noisy" } else { "clean" }.into())
+                .collect(),
+            ..dataset(10, 24, &noisy)
+        },
         dims: dims(),
         device: tch::Device::Cpu,
     };
@@ -311,4 +261,15 @@ fn aln_reweight_in_training_raises_the_weights_of_noisy_demos() {
         .map(|p| p.1)
         .fold(0.0, f32::max);
     assert!(noisy_min > clean_max, "weights {w:?}");
+    // The same, as the bench's table by label reports it.
+    let by_label = vadf::bench::aln::labels::compare(&s.weights_by_label());
+    assert_eq!(by_label.len(), 1);
+    assert_eq!(by_label[0].label, "noisy");
+    assert_eq!(by_label[0].episodes, noisy.len());
+    // Two noisy episodes leave Welch one degree of freedom: the ratio decides here.
+    assert!(by_label[0].ratio > 1.2, "{by_label:?}");
+    assert_ne!(
+        by_label[0].direction,
+        vadf::bench::aln::labels::Direction::Lower
+    );
 }

@@ -212,7 +212,7 @@ fn arx5_demos(path: &Path) {
         action,
         episode_ends: vec![10, 20],
         frames: Some(frames),
-        points: None,
+        ..Default::default()
     };
     vadf_data::write_replay_zarr(&buffer, path, &vadf_data::ReplayKeys::default()).unwrap();
 }

@@ -97,7 +97,10 @@ pub fn runtime_error(e: RuntimeError) -> PyErr {
         RuntimeError::Api(e) => api_error(e),
         RuntimeError::Config { .. } => ConfigError::new_err(msg),
         RuntimeError::Shape { .. } => ShapeError::new_err(msg),
-        RuntimeError::Observation(_) | RuntimeError::Invalid { .. } => InvalidError::new_err(msg),
+        // (the Python package does not train data parallel; a rank error is invalid input there)
+        RuntimeError::Observation(_) | RuntimeError::Invalid { .. } | RuntimeError::Dist(_) => {
+            InvalidError::new_err(msg)
+        }
         RuntimeError::Resume { .. } => ResumeError::new_err(msg),
         RuntimeError::Io { .. } => IoError::new_err(msg),
     }

@@ -63,6 +63,9 @@ pub enum RuntimeError {
     /// An error from a plugin or from `vadf-api`.
     #[error(transparent)]
     Api(#[from] VadfError),
+    /// Ranks of a data-parallel run could not meet or lost one another.
+    #[error(transparent)]
+    Dist(#[from] vadf_dist::DistError),
 }
 
 impl RuntimeError {
@@ -126,6 +129,7 @@ impl From<RuntimeError> for VadfError {
             RuntimeError::Invalid { what, message } => VadfError::invalid(what, message),
             RuntimeError::Io { path, source } => VadfError::io(path, source),
             RuntimeError::Api(e) => e,
+            RuntimeError::Dist(e) => VadfError::invalid("distributed training", e.to_string()),
         }
     }
 }

@@ -61,8 +61,26 @@ pub fn train(comp: &Composition, run_dir: &Path, resume: Option<PathBuf>) -> Res
         config_toml: resolved_config(comp)?,
         resume,
     };
-    let (summary, _) = trainer::train(parts, opts, run)?;
+    let group = group_from_env(&opts)?;
+    let (summary, _) = trainer::train_in(parts, opts, run, group)?;
     Ok(summary)
+}
+
+/// This process's rank and the world size from torchrun's variables
+/// (`(0, 1)` when not launched by it): only rank 0 writes a run's files.
+pub fn launcher_rank() -> Result<(usize, usize)> {
+    Ok(vadf_dist::Rendezvous::from_env(std::time::Duration::ZERO)?
+        .map_or((0, 1), |r| (r.rank, r.world_size)))
+}
+
+/// The data-parallel group torchrun's variables describe (`WORLD_SIZE` > 1),
+/// joined with `train.dist_timeout_s`; none for a single process.
+pub fn group_from_env(opts: &TrainOptions) -> Result<Option<vadf_dist::ProcessGroup>> {
+    let timeout = std::time::Duration::from_secs_f64(opts.dist_timeout_s);
+    match vadf_dist::Rendezvous::from_env(timeout)? {
+        Some(r) if r.world_size > 1 => Ok(Some(vadf_dist::ProcessGroup::new(&r)?)),
+        _ => Ok(None),
+    }
 }
 
 /// Builds what [`train`] trains (dataset loaded and checked against the

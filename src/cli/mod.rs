@@ -12,10 +12,20 @@ pub mod eval;
 pub mod hvts;
 pub mod import;
 pub mod inspect;
+mod launch;
 pub mod plugins;
 pub mod sim;
 pub mod train;
 pub mod validate;
+
+/// The project's Python (with torch): `$VADF_VENV/bin/python3`, else the
+/// active virtualenv's (`$VIRTUAL_ENV`, as scripts/env.sh sets it), else `python3`.
+pub(crate) fn venv_python() -> PathBuf {
+    match std::env::var_os("VADF_VENV").or_else(|| std::env::var_os("VIRTUAL_ENV")) {
+        Some(v) => PathBuf::from(v).join("bin/python3"),
+        None => PathBuf::from("python3"),
+    }
+}
 
 /// Logs to stderr, filtered by `VADF_LOG` when set, else at `level`
 /// (`warn` unless `-v`/`-q` say otherwise): the `vadf` binary's and the

@@ -28,6 +28,11 @@ pub struct Args {
     /// Train once per seed (comma-separated) into <run_dir>/seed-<s>.
     #[arg(long, value_delimiter = ',')]
     seeds: Vec<u64>,
+    /// Train data parallel as this many local processes (what
+    /// `torchrun --nproc-per-node N --no-python vadf train` does; the global
+    /// batch `train.batch_size` is split between them).
+    #[arg(long, default_value_t = 1)]
+    nproc: usize,
     /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
     #[command(flatten)]
     plugins: super::ConfigArgs,
@@ -133,6 +138,36 @@ pub fn run(a: Args) -> Result<()> {
             .map(|s| dir.join(format!("seed-{s}")))
             .collect()
     };
+    let (rank, world) = train::launcher_rank()?;
+    if a.nproc == 0 || (world > 1 && a.nproc > 1 && a.nproc != world) {
+        return Err(VadfError::invalid(
+            "--nproc",
+            format!(
+                "{} with WORLD_SIZE={world}: give at least 1, and leave it out under torchrun",
+                a.nproc
+            ),
+        ));
+    }
+    if a.nproc > 1 && world == 1 {
+        if !a.seeds.is_empty() {
+            return Err(VadfError::invalid(
+                "--seeds",
+                "not with --nproc: run one per seed",
+            ));
+        }
+        return super::launch::local_ranks(a.nproc);
+    }
+    if world > 1 && !a.seeds.is_empty() {
+        return Err(VadfError::invalid(
+            "--seeds",
+            format!("not under torchrun ({world} ranks): launch one torchrun per seed"),
+        ));
+    }
+    if rank != 0 {
+        // Rank 0 prepares the run directory, writes it, plots and reports.
+        train::train(&comp, &dir, a.resume)?;
+        return Ok(());
+    }
     for d in &dirs {
         prepare_run_dir(d, a.resume.is_some(), a.force)?;
     }
@@ -145,6 +180,7 @@ pub fn run(a: Args) -> Result<()> {
             val(s.final_val_loss),
             dir.display()
         );
+        print_label_weights(&s);
         return Ok(());
     }
     for (seed, d) in a.seeds.into_iter().zip(dirs) {
@@ -157,6 +193,19 @@ pub fn run(a: Args) -> Result<()> {
             val(s.final_val_loss),
             d.display()
         );
+        print_label_weights(&s);
     }
     Ok(())
+}
+
+/// The mean trajectory weight per dataset label, when the data has labels.
+fn print_label_weights(s: &TrainSummary) {
+    let groups = s.weights_by_label();
+    if !groups.is_empty() {
+        let parts: Vec<String> = groups
+            .iter()
+            .map(|g| format!("{} {:.3} ({} episodes)", g.label, g.mean(), g.weights.len()))
+            .collect();
+        println!("  mean trajectory weight by label: {}", parts.join(", "));
+    }
 }

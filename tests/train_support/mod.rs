@@ -2,7 +2,12 @@
 //! noise scheduler is vadf-noise's `ddpm`).
 #![allow(dead_code)]
 use tch::{nn, nn::Module, Device, Kind, Tensor};
+use vadf_aln::{AlnParams, AlnReweight, AlnReweightParams, AlnSampler};
 use vadf_api::{Denoiser, EpisodeBuffer, ObsBatch, PolicyDims, Result};
+use vadf_runtime::trainer::{RunSpec, TrainOptions, TrainParts};
+
+/// Training timesteps of the test runs.
+pub const K: usize = 20;
 
 pub fn dims() -> PolicyDims {
     PolicyDims {
@@ -173,4 +178,58 @@ mod plugins {
     validate: ok, build: Constructor::Denoiser(build_mlp) } }
     vadf_api::inventory::submit! { PluginEntry { name: "test-circles", description: "test data",
     validate: ok, build: Constructor::Dataset(build_circles) } }
+}
+
+/// An MLP denoiser with ALN timesteps and re-weighting on 8 synthetic episodes.
+pub fn aln_parts(hidden: i64, init_seed: i64) -> TrainParts {
+    TrainParts {
+        denoiser: Box::new(MlpDenoiser::new(dims(), hidden, init_seed)),
+        noise: Box::new(ddpm(K)),
+        timestep_sampler: Box::new(
+            AlnSampler::new(
+                AlnParams {
+                    num_train_timesteps: K,
+                    hidden: 16,
+                    embed_dim: 8,
+                    warmup_steps: 3,
+                    entropy_coef: 1.0,
+                    debias: true,
+                    ..Default::default()
+                },
+                5,
+            )
+            .unwrap(),
+        ),
+        episode_sampler: Box::new(AlnReweight::new(AlnReweightParams::default())),
+        data: dataset(8, 24, &[]),
+        dims: dims(),
+        device: tch::Device::Cpu,
+    }
+}
+
+/// Batch 8, warm-up 3, clipping, validation every 4, checkpoints every 6.
+pub fn opts(steps: usize) -> TrainOptions {
+    TrainOptions {
+        steps,
+        batch_size: 8,
+        lr: 1e-3,
+        warmup_steps: 3,
+        grad_clip: Some(1.0),
+        val_ratio: 0.25,
+        val_every: 4,
+        checkpoint_every: 6,
+        log_every: 2,
+        seed: 9,
+        progress: false,
+        ..Default::default()
+    }
+}
+
+/// Writes into `dir` (resuming from `resume`).
+pub fn run_spec(dir: &std::path::Path, resume: Option<std::path::PathBuf>) -> RunSpec {
+    RunSpec {
+        run_dir: dir.to_path_buf(),
+        config_toml: "[train]\nsteps = 12\n".into(),
+        resume,
+    }
 }

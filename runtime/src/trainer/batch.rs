@@ -76,19 +76,27 @@ impl<'a> LossModel<'a> {
         }
     }
 
+    /// Gaussian noise `[n, H, A]` for `n` samples, drawn from `rng`.
+    pub(crate) fn noise(&self, n: usize, rng: &mut Rng) -> Tensor {
+        let d = self.dims;
+        randn(
+            rng,
+            &[n as i64, d.horizon as i64, d.action_dim as i64],
+            self.device,
+        )
+    }
+
     /// Per-sample MSE `[B]` (mean over horizon × action_dim) at timesteps
-    /// `ts`, noise drawn from `rng`, target ε or x₀ per the scheduler.
+    /// `ts` with `noise` (`[B, H, A]`, [`LossModel::noise`]), target ε or x₀
+    /// per the scheduler.
     pub(crate) fn per_sample_loss(
         &self,
         obs: &vadf_api::ObsBatch,
         action: Tensor,
         ts: &[i64],
-        rng: &mut Rng,
+        noise: Tensor,
         train: bool,
     ) -> Result<Tensor> {
-        let d = self.dims;
-        let shape = [ts.len() as i64, d.horizon as i64, d.action_dim as i64];
-        let noise = randn(rng, &shape, self.device);
         let t = Tensor::from_slice(ts).to_device(self.device);
         let noisy = self.noise.add_noise(&action, &noise, &t)?;
         let cond = self.denoiser.encode(obs, train)?;

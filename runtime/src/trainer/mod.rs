@@ -11,6 +11,15 @@
 //! DP's defaults) with a cosine schedule with linear warm-up takes a step,
 //! EMA follows, and the unweighted per-sample losses go back to both samplers.
 //!
+//! Data parallel ([`Trainer::in_group`], a c10d Gloo group, e.g. under
+//! torchrun): every rank draws the same global batch from the same seeded
+//! RNG (timesteps, episodes, windows, noise), assembles and runs only its
+//! equal share of it, and gradients are averaged across ranks before
+//! clipping and the optimiser step; the per-sample losses of all ranks are
+//! gathered before the samplers' update, so every rank holds the same π and
+//! episode weights, and a run with global batch B on W ranks takes the same
+//! steps as one process with batch B. Rank 0 alone writes files.
+//!
 //! Files: [`options`] (`[train]`), `batch` (batch assembly and the loss),
 //! `state` (checkpoint save and resume), `run_loop` (the loop, logs,
 //! summary), [`summary`] (what a run reports).
@@ -18,6 +27,7 @@ use rand::Rng as _;
 use tch::{Device, Kind, Tensor};
 use vadf_api::rng::{seeded, Rng};
 use vadf_api::{EpisodeBuffer, PolicyDims, TrainProgress};
+use vadf_dist::{ProcessGroup, ReduceOp};
 use vadf_nn::optim::{Adam, AdamConfig};
 
 use crate::checkpoint::Normalizers;
@@ -34,7 +44,7 @@ pub mod summary;
 
 pub use options::{lr_factor, DecayOn, TrainOptions};
 pub use parts::{outputs, RunSpec, TrainParts};
-pub use summary::{MetricsLine, TrainSummary};
+pub use summary::{LabelWeights, MetricsLine, TrainSummary};
 
 /// One training step's outcome.
 #[derive(Debug, Clone)]
@@ -63,6 +73,8 @@ pub struct Trainer {
     ema: Option<Ema>,
     rng: Rng,
     step: usize,
+    /// The data-parallel group (none: one process).
+    group: Option<ProcessGroup>,
 }
 
 /// Training episodes, held-out episodes, windows per training episode and
@@ -190,11 +202,51 @@ impl Trainer {
             opt,
             ema,
             step: 0,
+            group: None,
         };
         if let Some(dir) = tr.run.resume.clone() {
             tr.restore(&dir)?;
         }
         Ok(tr)
+    }
+
+    /// Joins a data-parallel group: checks that the global batch splits
+    /// evenly, then gives every rank rank 0's parameters (and, training from
+    /// scratch, an EMA of them).
+    pub fn in_group(mut self, group: ProcessGroup) -> Result<Self> {
+        let (b, w) = (self.opts.batch_size, group.world_size());
+        if b % w != 0 {
+            return Err(RuntimeError::invalid(
+                "train.batch_size",
+                format!(
+                    "{b} is not a multiple of the world size {w}: each rank takes an equal \
+                     share of the global batch; set it to a multiple of {w}"
+                ),
+            ));
+        }
+        let mut params = named_variables(self.parts.denoiser.var_store());
+        tch::no_grad(|| group.broadcast(&mut params, 0))?;
+        if self.run.resume.is_none() && self.opts.ema.enabled {
+            self.ema = Some(Ema::new(self.parts.denoiser.var_store(), self.opts.ema));
+        }
+        self.group = Some(group);
+        Ok(self)
+    }
+
+    /// This process's rank (0 without a group).
+    pub fn rank(&self) -> usize {
+        self.group.as_ref().map_or(0, |g| g.rank())
+    }
+
+    /// Ranks training together (1 without a group).
+    pub fn world_size(&self) -> usize {
+        self.group.as_ref().map_or(1, |g| g.world_size())
+    }
+
+    /// This rank's share `[lo, hi)` of a global batch of `b`.
+    fn share(&self, b: usize) -> (usize, usize) {
+        let (r, w) = (self.rank(), self.world_size());
+        (r * b / w, (r + 1) * b / w)
     }
 
     /// The fitted normalisers.
@@ -242,23 +294,39 @@ impl Trainer {
             step: self.step,
             total_steps: self.opts.steps,
         };
+        // The global batch, drawn alike on every rank; this rank runs [lo, hi).
         let ts = self.parts.timestep_sampler.sample(b, &mut self.rng)?;
         let eps = self.parts.episode_sampler.sample(b, &mut self.rng)?;
         let wins = self.draw_windows(&eps)?;
         let dev = self.parts.device;
-        let (obs, action) =
-            batch::batch_tensors(&self.parts.data, &wins, &self.parts.dims, &self.norms, dev)?;
-        let per = batch::LossModel::of(&self.parts).per_sample_loss(
-            &obs,
-            action,
-            &ts,
-            &mut self.rng,
-            true,
+        let model = batch::LossModel::of(&self.parts);
+        let noise = model.noise(b, &mut self.rng);
+        let (lo, hi) = self.share(b);
+        let (obs, action) = batch::batch_tensors(
+            &self.parts.data,
+            &wins[lo..hi],
+            &self.parts.dims,
+            &self.norms,
+            dev,
         )?;
-        let weights = self.parts.timestep_sampler.loss_weights(&ts);
+        let noise = noise.narrow(0, lo as i64, (hi - lo) as i64);
+        let per = model.per_sample_loss(&obs, action, &ts[lo..hi], noise, true)?;
+        let weights = self.parts.timestep_sampler.loss_weights(&ts[lo..hi]);
         let w = Tensor::from_slice(&weights).to_device(dev);
         let loss = (&per * w).mean(Kind::Float);
-        let lv = loss.double_value(&[]);
+        self.opt.zero_grad();
+        loss.f_backward()?;
+        let lv = match &self.group {
+            None => loss.double_value(&[]),
+            // Equal shares: the mean of the ranks' means is the global mean,
+            // and of their gradients the global batch's gradient.
+            Some(g) => {
+                let mut ts = grads(self.parts.denoiser.var_store());
+                ts.push(loss.detach().reshape([1]));
+                g.all_reduce(&mut ts, ReduceOp::Avg)?;
+                ts[ts.len() - 1].double_value(&[0])
+            }
+        };
         if !lv.is_finite() {
             return Err(RuntimeError::invalid(
                 "training loss",
@@ -270,8 +338,6 @@ impl Trainer {
         }
         let lr = self.opts.lr * lr_factor(self.step, self.opts.warmup_steps, self.opts.steps);
         self.opt.set_lr(lr);
-        self.opt.zero_grad();
-        loss.f_backward()?;
         if let Some(c) = self.opts.grad_clip {
             // not logged: reading the norm would wait for the device
             let _ = self.opt.clip_grad_norm(c);
@@ -280,7 +346,13 @@ impl Trainer {
         if let Some(ema) = &mut self.ema {
             ema.update(self.parts.denoiser.var_store())?;
         }
-        let per_v: Vec<f32> = Vec::<f32>::try_from(&per.detach().to_device(Device::Cpu))?;
+        let per = per.detach().to_device(Device::Cpu);
+        // Every rank's share, in rank order: the global batch's losses.
+        let per = match &self.group {
+            None => per,
+            Some(g) => Tensor::cat(&g.all_gather(&per)?, 0),
+        };
+        let per_v: Vec<f32> = Vec::<f32>::try_from(&per)?;
         self.parts.timestep_sampler.update(&ts, &per_v, progress)?;
         self.parts
             .episode_sampler
@@ -318,7 +390,8 @@ impl Trainer {
                     &self.norms,
                     dev,
                 )?;
-                let per = model.per_sample_loss(&obs, action, &ts, &mut rng, false)?;
+                let noise = model.noise(ts.len(), &mut rng);
+                let per = model.per_sample_loss(&obs, action, &ts, noise, false)?;
                 let v: Vec<f32> = Vec::<f32>::try_from(&per.to_device(Device::Cpu))?;
                 pairs.extend(ts.into_iter().zip(v));
             }
@@ -329,6 +402,23 @@ impl Trainer {
     }
 }
 
+/// The variables by name, in name order (the same on every rank).
+fn named_variables(vs: &tch::nn::VarStore) -> Vec<Tensor> {
+    let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v.into_iter().map(|p| p.1).collect()
+}
+
+/// The gradients of the trainable variables that have one, in name order.
+fn grads(vs: &tch::nn::VarStore) -> Vec<Tensor> {
+    named_variables(vs)
+        .iter()
+        .filter(|t| t.requires_grad())
+        .map(|t| t.grad())
+        .filter(|g| g.defined())
+        .collect()
+}
+
 /// Trains `parts` with `opts`, writing into `run.run_dir`; returns the summary
 /// and the trained components (the denoiser holds the final raw weights).
 pub fn train(
@@ -336,7 +426,20 @@ pub fn train(
     opts: TrainOptions,
     run: RunSpec,
 ) -> Result<(TrainSummary, TrainParts)> {
+    train_in(parts, opts, run, None)
+}
+
+/// [`train`], data parallel in `group` when given (rank 0 writes the files).
+pub fn train_in(
+    parts: TrainParts,
+    opts: TrainOptions,
+    run: RunSpec,
+    group: Option<ProcessGroup>,
+) -> Result<(TrainSummary, TrainParts)> {
     let mut t = Trainer::new(parts, opts, run)?;
+    if let Some(g) = group {
+        t = t.in_group(g)?;
+    }
     let s = t.run()?;
     Ok((s, t.into_parts()))
 }

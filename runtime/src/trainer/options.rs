@@ -48,6 +48,9 @@ pub struct TrainOptions {
     /// Also write every metrics line as TensorBoard events
     /// (`events.out.tfevents.*` in the run directory; default true).
     pub tensorboard: bool,
+    /// Data parallel (under torchrun): how long a rank waits for the others,
+    /// at the start and in every collective, before failing (seconds).
+    pub dist_timeout_s: f64,
     /// The timestep sampler's component table; built by the config
     /// composition, not read by the trainer.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -78,6 +81,7 @@ impl Default for TrainOptions {
             seed: 42,
             progress: true,
             tensorboard: true,
+            dist_timeout_s: 300.0,
             timestep_sampler: None,
             episode_sampler: None,
         }
@@ -129,6 +133,15 @@ impl TrainOptions {
             if !(0.0..1.0).contains(b) {
                 return Err(bad("betas", format!("betas[{i}] = {b} must lie in [0, 1)")));
             }
+        }
+        if !(self.dist_timeout_s > 0.0 && self.dist_timeout_s.is_finite()) {
+            return Err(bad(
+                "dist_timeout_s",
+                format!(
+                    "{} must be a positive number of seconds",
+                    self.dist_timeout_s
+                ),
+            ));
         }
         if !(0.0..1.0).contains(&self.val_ratio) {
             return Err(bad(

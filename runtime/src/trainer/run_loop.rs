@@ -115,6 +115,9 @@ impl Trainer {
     /// dropped and the new ones appended) and `summary.json`. Checkpoints
     /// left half-saved by a killed run are recovered first.
     pub fn run(&mut self) -> Result<TrainSummary> {
+        if self.rank() != 0 {
+            return self.follow();
+        }
         let run_dir = self.run.run_dir.clone();
         fs::create_dir_all(&run_dir).map_err(|e| RuntimeError::io(&run_dir, e))?;
         let ck_root = run_dir.join(outputs::CHECKPOINTS);
@@ -163,6 +166,43 @@ impl Trainer {
         let summary = self.summary(p)?;
         write_json(&run_dir.join(outputs::SUMMARY), &summary)?;
         Ok(summary)
+    }
+
+    /// A rank other than 0 of a data-parallel run: the same steps (so the
+    /// same collectives in the same order), no validation, no files; its
+    /// summary has the losses and the samplers' end state.
+    fn follow(&mut self) -> Result<TrainSummary> {
+        let start = self.step;
+        let mut losses = Vec::with_capacity(self.opts.steps.saturating_sub(start));
+        let t0 = Instant::now();
+        while self.step < self.opts.steps {
+            losses.push(self.train_step()?.loss as f32);
+        }
+        Ok(TrainSummary {
+            steps: self.step,
+            start_step: start,
+            final_loss: tail_mean(&losses, self.opts.log_every),
+            mean_step_ms: t0.elapsed().as_secs_f64() * 1e3 / losses.len().max(1) as f64,
+            losses,
+            val_losses: Vec::new(),
+            final_val_loss: None,
+            pi_history: vec![(self.step, self.parts.timestep_sampler.distribution())],
+            loss_per_bucket: Vec::new(),
+            trajectory_weights: self.parts.episode_sampler.weights(),
+            train_episodes: self.train_eps.clone(),
+            trajectory_labels: self.trajectory_labels(),
+            val_episodes: self.val_eps.clone(),
+            world_size: self.world_size(),
+            last_checkpoint: None,
+        })
+    }
+
+    /// The dataset's label of each training episode (empty without labels).
+    fn trajectory_labels(&self) -> Vec<String> {
+        match self.parts.data.episode_labels.as_slice() {
+            [] => Vec::new(),
+            labels => self.train_eps.iter().map(|&e| labels[e].clone()).collect(),
+        }
     }
 
     /// Books one finished step: losses, validation, π snapshot, metrics line.
@@ -233,7 +273,9 @@ impl Trainer {
             pi_history: p.pi_history,
             trajectory_weights: self.parts.episode_sampler.weights(),
             train_episodes: self.train_eps.clone(),
+            trajectory_labels: self.trajectory_labels(),
             val_episodes: self.val_eps.clone(),
+            world_size: self.world_size(),
             last_checkpoint: p.last_checkpoint,
         })
     }
