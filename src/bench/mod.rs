@@ -4,6 +4,7 @@ pub mod aln;
 pub mod denoiser;
 pub mod hvts;
 pub mod hvts_vlm;
+pub mod pipeline;
 pub mod stats;
 pub mod sweep;
 pub mod train;

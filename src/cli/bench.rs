@@ -148,6 +148,43 @@ pub enum Command {
         #[command(flatten)]
         plugins: super::ConfigArgs,
     },
+    /// Pipelined inference (`[eval] pipeline`) against the sequential rollout
+    /// on the same seeds, the robot paced to its control period of wall time:
+    /// the robot's wait per hand-over, success with intervals, episode time,
+    /// the action jump at hand-overs.
+    Pipeline {
+        /// The TOML config (default: runs/demo/config.toml, what `vadf demo` ran).
+        config: Option<PathBuf>,
+        /// Checkpoint directory (default: runs/demo/train/checkpoints/last).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// Episodes per variant and rollout (each in real time: a 300-step
+        /// episode at 10 Hz takes 30 s).
+        #[arg(long, default_value_t = 20)]
+        episodes: usize,
+        /// A variant to run, by label; repeat it (default: every variant of the config).
+        #[arg(long)]
+        variant: Vec<String>,
+        /// Steps before the current chunk's end at which the next one is
+        /// predicted (default: the config's [eval] pipeline, else 2).
+        #[arg(long)]
+        lead_steps: Option<usize>,
+        /// Actions blended at the hand-over (default: the config's, else 2).
+        #[arg(long)]
+        blend_steps: Option<usize>,
+        /// Wall time per robot step, ms (default: the robot's control period).
+        #[arg(long)]
+        period_ms: Option<f64>,
+        /// Output folder.
+        #[arg(long, default_value = "runs/bench-pipeline")]
+        out: PathBuf,
+        /// Print the results as JSON on stdout instead of the table.
+        #[arg(long)]
+        json: bool,
+        /// `--allow-plugin PATH` (plugin libraries it may load), `--set KEY=VALUE` (overrides).
+        #[command(flatten)]
+        plugins: super::ConfigArgs,
+    },
 }
 
 /// Writes a built-in config into `out` (so the run records what it ran) and returns its path.
@@ -308,6 +345,40 @@ pub fn run(c: Command) -> Result<()> {
             }
             print!("{}", b.markdown());
             println!("written: {}", out.join("bench-hvts.md").display());
+        }
+        Command::Pipeline {
+            config,
+            checkpoint,
+            episodes,
+            variant,
+            lead_steps,
+            blend_steps,
+            period_ms,
+            out,
+            json,
+            plugins,
+        } => {
+            let config = config.unwrap_or_else(|| PathBuf::from("runs/demo/config.toml"));
+            let checkpoint = hvts_checkpoints(checkpoint.into_iter().collect())?.remove(0);
+            let opts = bench::pipeline::PipelineBenchOptions {
+                episodes,
+                variants: variant,
+                lead_steps,
+                blend_steps,
+                period_ms,
+            };
+            let b = bench::pipeline::bench_pipeline(
+                &config,
+                &checkpoint,
+                &opts,
+                &out,
+                &plugins.list()?,
+            )?;
+            if json {
+                return print_json(&b);
+            }
+            print!("{}", b.markdown());
+            println!("written: {}", out.join("bench-pipeline.md").display());
         }
     }
     Ok(())
