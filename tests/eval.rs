@@ -138,6 +138,7 @@ fn zero_workers_is_a_config_error() {
             "not with batch = 2",
         ),
         ("pipeline = { lead_steps = 2, blend = 1 }", "blend"),
+        ("videos = 101", "eval.videos"),
     ] {
         std::fs::write(&file, CONFIG.replace("WORKERS", bad)).unwrap();
         let e = vadf::Composition::load(&file)
@@ -242,4 +243,67 @@ scheduler = {{ kind = "fixed", n_action_steps = 4, n_denoise_steps = 25 }}
         .unwrap_err()
         .to_string();
     assert!(e.contains("eval.batch") && e.contains("batch = 1"), "{e}");
+}
+
+/// `[eval] videos`: the first seeds of every variant filmed as GIFs with one
+/// frame per step (and the reset's), linked from report.md; a robot showing
+/// no frames is a clear error.
+#[test]
+fn episode_videos_hold_every_step_and_are_linked_from_the_report() {
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("run.toml");
+    std::fs::write(&file, CONFIG.replace("WORKERS", "")).unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let ck = vadf_runtime::train::train(&comp, &tmp.path().join("run"), None)
+        .unwrap()
+        .last_checkpoint
+        .unwrap();
+    let filmed = CONFIG
+        .replace("WORKERS", "workers = 2\nvideos = 2")
+        .replace("max_steps = 24\n", "max_steps = 24\nobs_image = true\n");
+    std::fs::write(&file, &filmed).unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let out = tmp.path().join("eval");
+    let report =
+        vadf::report::evaluate_checkpoints(&comp, std::slice::from_ref(&ck), &out).unwrap();
+    assert_eq!(
+        report.videos.len(),
+        4,
+        "2 seeds x 2 variants: {:?}",
+        report.videos
+    );
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("## Episode videos"), "{md}");
+    for v in &report.videos {
+        assert!(md.contains(&format!("]({})", v.path)), "{md}");
+        let rec = report.per_checkpoint[0]
+            .1
+            .iter()
+            .find(|r| r.summary.label == v.variant)
+            .and_then(|r| r.episodes.iter().find(|e| e.seed == v.seed))
+            .unwrap();
+        let mut d = gif::DecodeOptions::new()
+            .read_info(std::fs::File::open(out.join(&v.path)).unwrap())
+            .unwrap();
+        let mut frames = 0;
+        while d.read_next_frame().unwrap().is_some() {
+            frames += 1;
+        }
+        assert_eq!(frames, rec.steps + 1, "{v:?}");
+    }
+    assert!(report
+        .videos
+        .iter()
+        .any(|v| v.path == "videos/ddpm-20-seed100001.gif"));
+
+    std::fs::write(&file, CONFIG.replace("WORKERS", "videos = 1")).unwrap();
+    let comp = vadf::Composition::load(&file).unwrap();
+    let e = vadf::report::evaluate_checkpoints(&comp, std::slice::from_ref(&ck), &out)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("no camera frames") && e.contains("obs_image = true"),
+        "{e}"
+    );
 }

@@ -207,13 +207,14 @@ fn write_demo_report(
     for p in &eval.plots {
         md.push_str(&format!("![{p}]({p})\n"));
     }
+    md.push_str(&report::videos_markdown(&eval.videos));
     crate::report::write_text(&out.join("report.md"), &md)?;
     let json = serde_json::json!({
         "name": comp.config.name,
         "seed": comp.config.seed,
         "training": { "aln": aln, "uniform": uniform },
         "schedules": plans.iter().map(|(f, s)| serde_json::json!({"file": rel(out, f), "table": s})).collect::<Vec<_>>(),
-        "eval": { "rows": eval.rows, "plots": eval.plots },
+        "eval": { "rows": eval.rows, "plots": eval.plots, "videos": eval.videos },
         "plots": plots,
     });
     crate::report::write_json(&out.join("report.json"), &json)

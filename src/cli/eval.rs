@@ -16,6 +16,11 @@ pub struct Args {
     /// Episodes per variant (overrides `[eval] episodes`).
     #[arg(long)]
     episodes: Option<usize>,
+    /// Episodes to film per variant (overrides `[eval] videos`): GIFs under
+    /// OUT/videos, linked from report.md. The robot must show frames (the
+    /// sim: `--set robot.obs_image=true`).
+    #[arg(long)]
+    video: Option<usize>,
     /// Where to write eval.json and report.md (default: runs/<name>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -34,6 +39,10 @@ pub fn run(a: Args) -> Result<()> {
     if let Some(n) = a.episodes {
         let eval = comp.config.eval.get_or_insert_with(toml::Table::new);
         eval.insert("episodes".into(), toml::Value::Integer(n as i64));
+    }
+    if let Some(n) = a.video {
+        let eval = comp.config.eval.get_or_insert_with(toml::Table::new);
+        eval.insert("videos".into(), toml::Value::Integer(n as i64));
     }
     let dir = a
         .out

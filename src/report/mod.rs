@@ -9,6 +9,7 @@ use vadf_runtime::Composition;
 
 pub mod plots;
 pub mod tables;
+pub mod video;
 mod write;
 
 pub use tables::{rows_markdown, ReportRow};
@@ -25,6 +26,48 @@ pub struct EvalReport {
     pub table_markdown: String,
     /// Plots written (relative to the output folder).
     pub plots: Vec<String>,
+    /// Episode videos written (`[eval] videos`; relative to the output folder).
+    #[serde(default)]
+    pub videos: Vec<Video>,
+}
+
+/// One episode video of the report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Video {
+    /// The variant.
+    pub variant: String,
+    /// The episode's reset seed.
+    pub seed: u64,
+    /// The GIF, relative to the output folder.
+    pub path: String,
+}
+
+/// `Episode videos` of report.md: each video under its variant and seed.
+pub fn videos_markdown(videos: &[Video]) -> String {
+    if videos.is_empty() {
+        return String::new();
+    }
+    let mut s = String::from("\n## Episode videos\n\n");
+    for v in videos {
+        s.push_str(&format!(
+            "{} (seed {}):\n\n![{}, seed {}]({})\n\n",
+            v.variant, v.seed, v.variant, v.seed, v.path
+        ));
+    }
+    s
+}
+
+/// `label` as a file name: lowercase ASCII letters and digits, `-` between words.
+fn slug(label: &str) -> String {
+    let mut s = String::new();
+    for c in label.chars() {
+        if c.is_ascii_alphanumeric() {
+            s.push(c.to_ascii_lowercase());
+        } else if !s.ends_with('-') && !s.is_empty() {
+            s.push('-');
+        }
+    }
+    s.trim_end_matches('-').to_string()
 }
 
 /// Evaluates each checkpoint with every variant and writes `eval.json`,
@@ -55,20 +98,57 @@ pub fn evaluate_checkpoints_with(
         )
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
+    // `[eval] videos`: the first seeds of every variant, on the first checkpoint.
+    let film = video::Film::new(opts.first_seed..opts.first_seed + opts.videos as u64);
+    let mut videos: Vec<Video> = Vec::new();
+    let mut video_error: Option<VadfError> = None;
     let mut per_checkpoint = Vec::new();
-    for ckpt in checkpoints {
+    for (k, ckpt) in checkpoints.iter().enumerate() {
         let mut ok = 0usize;
         let mut n = 0usize;
-        let results = eval::evaluate_with(comp, ckpt, wrap, |label, rec| {
+        let filming = k == 0 && opts.videos > 0;
+        let hz = std::sync::OnceLock::new();
+        let film_wrap = |robot: Box<dyn vadf_api::RobotIo>| -> vadf_runtime::Result<Box<dyn vadf_api::RobotIo>> {
+            let robot = wrap(robot)?;
+            hz.get_or_init(|| robot.spec().control_hz);
+            Ok(if filming {
+                Box::new(video::Filming::new(robot, film.clone()))
+            } else {
+                robot
+            })
+        };
+        let results = eval::evaluate_with(comp, ckpt, &film_wrap, |label, rec| {
             n += 1;
             ok += rec.success as usize;
             bar.set_message(format!("{label}: {ok}/{n} success"));
             bar.inc(1);
+            let Some(frames) = film.take(rec.seed) else {
+                return;
+            };
+            let path = format!("videos/{}-seed{}.gif", slug(label), rec.seed);
+            let hz = hz.get().copied().unwrap_or(10.0);
+            let written = std::fs::create_dir_all(dir.join("videos"))
+                .map_err(|e| VadfError::io(dir.join("videos"), e))
+                .and_then(|()| video::write_gif(&dir.join(&path), label, rec, &frames, hz));
+            match written {
+                Ok(()) => videos.push(Video {
+                    variant: label.to_string(),
+                    seed: rec.seed,
+                    path,
+                }),
+                Err(e) => {
+                    video_error.get_or_insert(e);
+                }
+            }
         })?;
         per_checkpoint.push((ckpt.clone(), results));
     }
     bar.finish_and_clear();
-    let report = build_report(dir, per_checkpoint)?;
+    if let Some(e) = video_error {
+        return Err(e);
+    }
+    let mut report = build_report(dir, per_checkpoint)?;
+    report.videos = videos;
     let batched = match opts.batch {
         1 => String::new(),
         n => format!(
@@ -87,11 +167,11 @@ pub fn evaluate_checkpoints_with(
         comp.table("robot").and_then(|t| t.get("kind")).and_then(|k| k.as_str()).unwrap_or("?"),
         report.table_markdown,
         report.plots.iter().map(|p| format!("![{p}]({p})\n")).collect::<String>(),
-    );
+    ) + &videos_markdown(&report.videos);
     write_text(&dir.join("report.md"), &md)?;
     write_json(
         &dir.join("report.json"),
-        &serde_json::json!({ "rows": report.rows, "plots": report.plots }),
+        &serde_json::json!({ "rows": report.rows, "plots": report.plots, "videos": report.videos }),
     )?;
     Ok(report)
 }
@@ -140,6 +220,7 @@ pub fn build_report(
         rows,
         per_checkpoint,
         plots,
+        videos: Vec::new(),
     };
     write_json(&dir.join("eval.json"), &report)?;
     Ok(report)

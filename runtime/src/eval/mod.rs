@@ -55,6 +55,12 @@ pub struct EvalOptions {
     /// `blend_steps` actions blended with the current chunk's
     /// (`{ lead_steps = 2, blend_steps = 2 }`; [`crate::pipeline`]). Not with `batch`.
     pub pipeline: Option<crate::pipeline::PipelineOptions>,
+    /// Episodes filmed per variant (the first seeds, on the first
+    /// checkpoint): GIFs of the frames the robot showed, captioned with the
+    /// stage, N_a and N_d of each chunk, linked from the report (`vadf
+    /// eval --video N`). Needs a robot that shows frames (the sim: `[robot]
+    /// obs_image = true`). 0: none; at most 100.
+    pub videos: usize,
     /// The configurations compared; the first is the speedup baseline.
     /// Empty: one variant from the top-level `[noise]` and `[scheduler]`.
     pub variants: Vec<EvalVariant>,
@@ -71,6 +77,7 @@ impl Default for EvalOptions {
             batch: 1,
             grouping: Grouping::ByDenoiseSteps,
             pipeline: None,
+            videos: 0,
             variants: Vec::new(),
         }
     }
@@ -204,6 +211,16 @@ pub fn eval_options(comp: &Composition) -> Result<EvalOptions> {
             file: comp.file.clone(),
             key: "eval.batch".into(),
             message: format!("{} is out of range; valid: 1 ..= 256", opts.batch),
+        });
+    }
+    if opts.videos > 100 {
+        return Err(RuntimeError::Config {
+            file: comp.file.clone(),
+            key: "eval.videos".into(),
+            message: format!(
+                "{} is out of range; valid: 0 ..= 100 (each video holds every frame of its episode)",
+                opts.videos
+            ),
         });
     }
     if let Some(p) = &opts.pipeline {
