@@ -542,7 +542,7 @@ pub fn bench_pipeline(
     );
     let mut verdicts = Vec::new();
     for (i, label) in labels.iter().enumerate() {
-        let mut run = |p: Option<PipelineOptions>, name: &str| -> Result<Vec<PairedEpisode>> {
+        let run = |p: Option<PipelineOptions>, name: &str| -> Result<Vec<PairedEpisode>> {
             let dir = out.join(format!("variant-{i}-{name}"));
             let comp = compose(config, opts.episodes, &dir, allow, |t| {
                 set_eval(t, p, label.as_deref())
