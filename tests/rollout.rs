@@ -425,3 +425,82 @@ fn a_policy_panicking_on_the_pipeline_worker_is_an_error_and_the_robot_is_stoppe
     assert!(e.to_string().contains("scripted policy panic"), "{e}");
     assert_eq!(robot.stops, 1);
 }
+
+/// A scheduler whose N_a cycles through its list chunk by chunk (HVTS moving
+/// between stages).
+struct Cycling(Vec<usize>, usize);
+
+impl Scheduler for Cycling {
+    fn reset(&mut self, _seed: u64) -> Result<()> {
+        self.1 = 0;
+        Ok(())
+    }
+    fn observe(&mut self, _step: usize, _obs: &Observation) -> Result<()> {
+        Ok(())
+    }
+    fn plan(&mut self, _step: usize) -> Result<ChunkPlan> {
+        let n = self.0[self.1 % self.0.len()];
+        self.1 += 1;
+        Ok(ChunkPlan {
+            budget: Budget {
+                n_action_steps: n,
+                n_denoise_steps: 4,
+            },
+            stage: Some(format!("N_a {n}")),
+            note: None,
+        })
+    }
+}
+
+/// On the clock robot (state = steps taken), a chunk predicted from state
+/// `t` holds, at index `i`, the action for step `t + i - 1`: the value
+/// `t + i - 1`. A rollout that indexes every chunk right executes 0, 1, 2, ...
+struct ClockPolicy;
+
+impl ChunkPolicy for ClockPolicy {
+    fn n_obs_steps(&self) -> usize {
+        2
+    }
+    fn predict(
+        &mut self,
+        history: &[Observation],
+        budget: Budget,
+    ) -> vadf_runtime::Result<ActionChunk> {
+        let t = history[1].state[0];
+        Ok(ActionChunk {
+            actions: (0..16).map(|i| vec![t + i as f32 - 1.0]).collect(),
+            budget,
+        })
+    }
+}
+
+#[test]
+fn pipelined_hand_overs_continue_the_trajectory_when_n_a_changes_every_chunk() {
+    for (lead, blend) in [(1, 0), (2, 2), (3, 1)] {
+        let mut robot = clock_robot(40);
+        let mut sched = Cycling(vec![8, 3, 12, 5, 4], 0);
+        let rec = run_episode_pipelined(
+            &mut robot,
+            &mut ClockPolicy,
+            &mut sched,
+            0,
+            None,
+            PipelineOptions {
+                lead_steps: lead,
+                blend_steps: blend,
+            },
+        )
+        .unwrap();
+        let want: Vec<f32> = (0..40).map(|s| s as f32).collect();
+        assert_eq!(
+            robot.actions, want,
+            "lead {lead}, blend {blend}: no jump at any hand-over"
+        );
+        let n_a: Vec<usize> = rec.chunks.iter().map(|c| c.n_action_steps).collect();
+        assert!(n_a.windows(2).any(|w| w[0] != w[1]), "{n_a:?}");
+        // A chunk shorter than the lead is predicted from its own start.
+        for c in &rec.chunks[1..] {
+            assert!(c.skipped_actions <= lead, "{c:?}");
+        }
+    }
+}

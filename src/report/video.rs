@@ -1,6 +1,6 @@
 //! Episode videos (`[eval] videos`): the frames the robot showed in an
 //! episode, as an animated GIF (the `gif` crate) at the robot's control
-//! rate, each frame scaled ×2 under a caption band — the variant and seed,
+//! rate, each frame scaled up (to at least [`MIN_WIDTH`] pixels) under a caption band — the variant and seed,
 //! then the chunk's stage, N_a and N_d and the step (8×8 glyphs of the
 //! `font8x8` crate) — and the last frame held with the outcome.
 use std::collections::HashMap;
@@ -12,8 +12,11 @@ use font8x8::UnicodeFonts;
 use vadf_api::{Observation, Result, RgbFrame, RobotIo, RobotSpec, StepOutcome, VadfError};
 use vadf_runtime::rollout::EpisodeRecord;
 
-/// Frame scale in the video.
-const SCALE: usize = 2;
+/// Width the frames are scaled up to at least (nearest neighbour, at most
+/// ×[`MAX_SCALE`]): 36 caption glyphs.
+const MIN_WIDTH: usize = 36 * 8;
+/// Largest frame scale.
+const MAX_SCALE: usize = 6;
 /// Caption band height, pixels: two lines of 8×8 glyphs with margins.
 const BAND: usize = 2 * 8 + 6;
 /// The last frame is held this many control periods.
@@ -146,18 +149,23 @@ impl Canvas {
         }
     }
 
-    /// `frame` scaled by [`SCALE`] with its top-left corner at (0, top).
-    fn frame(&mut self, f: &RgbFrame, top: usize) {
+    /// `frame` scaled by `scale` with its top-left corner at (0, top).
+    fn frame(&mut self, f: &RgbFrame, top: usize, scale: usize) {
         let (fw, fh) = (f.width as usize, f.height as usize);
-        for y in 0..fh * SCALE {
-            for x in 0..fw * SCALE {
-                let i = 3 * ((y / SCALE) * fw + x / SCALE);
+        for y in 0..fh * scale {
+            for x in 0..fw * scale {
+                let i = 3 * ((y / scale) * fw + x / scale);
                 if let Some(p) = f.data.get(i..i + 3) {
                     self.set(x, top + y, [p[0], p[1], p[2]]);
                 }
             }
         }
     }
+}
+
+/// The scale of frames `width` pixels wide.
+fn scale_for(width: usize) -> usize {
+    MIN_WIDTH.div_ceil(width.max(1)).clamp(1, MAX_SCALE)
 }
 
 /// The caption's second line at frame `t` (frame 0: after the reset; frame
@@ -202,9 +210,10 @@ pub fn write_gif(
             ),
         ));
     }
+    let scale = scale_for(first.width as usize);
     let (w, h) = (
-        first.width as usize * SCALE,
-        first.height as usize * SCALE + BAND,
+        first.width as usize * scale,
+        first.height as usize * scale + BAND,
     );
     let (gw, gh) = (u16::try_from(w), u16::try_from(h));
     let (Ok(gw), Ok(gh)) = (gw, gh) else {
@@ -236,7 +245,7 @@ pub fn write_gif(
                 (chunk_caption(rec, t), [255, 220, 120])
             };
             c.text(3, 12, &line, colour);
-            c.frame(f, BAND);
+            c.frame(f, BAND, scale);
             let mut frame = gif::Frame::from_rgb_speed(gw, gh, &c.rgb, 10);
             frame.delay = if t == last { delay * HOLD } else { delay };
             enc.write_frame(&frame).map_err(gif_err)?;
@@ -298,7 +307,10 @@ mod tests {
         let mut opts = gif::DecodeOptions::new();
         opts.set_color_output(gif::ColorOutput::RGBA);
         let mut d = opts.read_info(std::fs::File::open(&path).unwrap()).unwrap();
-        assert_eq!((d.width(), d.height()), (8, 6 + BAND as u16));
+        assert_eq!(scale_for(4), MAX_SCALE);
+        assert_eq!((scale_for(96), scale_for(112), scale_for(400)), (3, 3, 1));
+        let s = MAX_SCALE as u16;
+        assert_eq!((d.width(), d.height()), (4 * s, 3 * s + BAND as u16));
         let mut delays = Vec::new();
         let mut last_pixel = 0;
         while let Some(f) = d.read_next_frame().unwrap() {
