@@ -12,8 +12,13 @@
 //!    interval of the ratio, episodes paired by reset seed);
 //! 2. its success is not significantly lower: Newcombe's 95% interval of
 //!    (pipelined − sequential) reaches 0 or above;
-//! 3. it is smooth: no hand-over moves the action further than the largest
-//!    step inside a chunk of the same run (the policy's own step size).
+//! 3. its hand-overs are not rougher than the sequential rollout's: the
+//!    mean action jump at a hand-over (the largest change of one action
+//!    dimension from the last action of a chunk to the first of the next),
+//!    pipelined / sequential, has a paired bootstrap 95% interval reaching 1
+//!    or below. (A binary gripper command jumps by its whole range when it
+//!    toggles, inside chunks as at hand-overs, so the largest jump says
+//!    nothing on such tasks; the mean over hand-overs does.)
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -220,6 +225,8 @@ pub struct ModeRow {
     pub episode_s: MeanStd,
     /// Action change at the hand-overs (over hand-overs).
     pub hand_over_jump: MeanStd,
+    /// Action change at the other steps, inside chunks (over those steps).
+    pub step_in_chunk: MeanStd,
     /// The largest action change at a hand-over.
     pub max_hand_over_jump: f64,
     /// The largest action change inside a chunk.
@@ -256,6 +263,7 @@ impl ModeRow {
             wait_ms: MeanStd::of(&wait),
             episode_s: MeanStd::of(&wall),
             hand_over_jump: MeanStd::of(&hand),
+            step_in_chunk: MeanStd::of(&inner),
             max_hand_over_jump: max(&hand),
             max_step_in_chunk: max(&inner),
         }
@@ -286,7 +294,11 @@ pub struct PipelineVerdict {
     pub wait_hidden: bool,
     /// The success interval reaches 0 or above.
     pub as_successful: bool,
-    /// No hand-over jump larger than the largest step inside a chunk.
+    /// Mean hand-over jump, pipelined / sequential (pooled over episodes).
+    pub jump_ratio: f64,
+    /// Paired bootstrap 95% interval of [`PipelineVerdict::jump_ratio`].
+    pub jump_ratio_ci: [f64; 2],
+    /// The jump interval reaches 1 or below: not significantly rougher.
     pub smooth: bool,
     /// All three.
     pub met: bool,
@@ -323,6 +335,25 @@ impl PipelineVerdict {
         let all: Vec<usize> = (0..sequential.len()).collect();
         let wait_ratio = ratio(&all);
         let wait_ratio_ci = paired_bootstrap(all.len(), BOOTSTRAP_RESAMPLES, 0, ratio);
+        // Per episode: (sum of hand-over jumps, hand-overs).
+        let jumps = |eps: &[PairedEpisode]| -> Vec<(f64, usize)> {
+            eps.iter()
+                .map(|e| {
+                    let h = e.jumps().0;
+                    (h.iter().sum(), h.len())
+                })
+                .collect()
+        };
+        let (js, jp) = (jumps(sequential), jumps(pipelined));
+        let mean_jump = |j: &[(f64, usize)], idx: &[usize]| {
+            let (sum, n) = idx
+                .iter()
+                .fold((0.0, 0), |(s, n), &i| (s + j[i].0, n + j[i].1));
+            sum / n as f64
+        };
+        let jump = |idx: &[usize]| mean_jump(&jp, idx) / mean_jump(&js, idx);
+        let jump_ratio = jump(&all);
+        let jump_ratio_ci = paired_bootstrap(all.len(), BOOTSTRAP_RESAMPLES, 1, jump);
         let (seq, pip) = (
             ModeRow::of("sequential", sequential),
             ModeRow::of(mode, pipelined),
@@ -332,7 +363,8 @@ impl PipelineVerdict {
         // NaN (no hand-over, or a sequential robot that never waited) is not hidden.
         let wait_hidden = wait_ratio_ci[1] <= WAIT_SHARE;
         let as_successful = success_difference[1] >= 0.0;
-        let smooth = pip.max_hand_over_jump <= pip.max_step_in_chunk;
+        // NaN (no hand-over to compare) is not smooth.
+        let smooth = jump_ratio_ci[0] <= 1.0;
         Ok(PipelineVerdict {
             variant: variant.to_string(),
             met: wait_hidden && as_successful && smooth,
@@ -343,6 +375,8 @@ impl PipelineVerdict {
             success_difference,
             wait_hidden,
             as_successful,
+            jump_ratio,
+            jump_ratio_ci,
             smooth,
         })
     }
@@ -370,7 +404,7 @@ impl PipelineBench {
     pub fn markdown(&self) -> String {
         let pct = |x: f64| format!("{:.1}", 100.0 * x);
         let mut s = format!(
-            "# Pipelined inference against the sequential rollout\n\nCheckpoint `{}`; {} episodes per variant and rollout (reset seeds {}..{}), the same seeds and noise in both; the robot paced to {:.0} ms per step of wall time. Pipeline: the next chunk predicted {} steps before the current one ends, {} actions blended at the hand-over.\n\nRobot wait: the time between the end of one step and the call of the next, per hand-over (the first chunk, before the robot starts, is not counted). Jumps: the largest change of one action dimension from one step to the next. Met: wait ≤ {:.0}% of the sequential rollout's (upper end of the paired bootstrap 95% interval), success not significantly lower (Newcombe 95%), no hand-over jump above the largest step inside a chunk.\n\n| variant | rollout | success [95%] | Δ success vs sequential [95%] | policy ms/chunk | robot wait ms/hand-over | episode s | hand-over jump mean / max | largest step in a chunk |\n|---|---|---|---|---:|---:|---:|---:|---:|\n",
+            "# Pipelined inference against the sequential rollout\n\nCheckpoint `{}`; {} episodes per variant and rollout (reset seeds {}..{}), the same seeds and noise in both; the robot paced to {:.0} ms per step of wall time. Pipeline: the next chunk predicted {} steps before the current one ends, {} actions blended at the hand-over.\n\nRobot wait: the time between the end of one step and the call of the next, per hand-over (the first chunk, before the robot starts, is not counted). Jumps: the largest change of one action dimension from one step to the next, at the hand-overs and at the steps inside chunks. Met: wait ≤ {:.0}% of the sequential rollout's (upper end of the paired bootstrap 95% interval), success not significantly lower (Newcombe 95%), hand-overs not significantly rougher (the interval of the mean hand-over jump, pipelined / sequential, reaches 1).\n\n| variant | rollout | success [95%] | Δ success vs sequential [95%] | policy ms/chunk | robot wait ms/hand-over | episode s | hand-over jump mean / max | step in a chunk mean / max |\n|---|---|---|---|---:|---:|---:|---:|---:|\n",
             self.checkpoint.display(),
             self.episodes,
             self.first_seed,
@@ -393,7 +427,7 @@ impl PipelineBench {
                 ),
             ] {
                 s.push_str(&format!(
-                    "| {} | {} | {}% [{}, {}] | {} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.1} | {:.3} / {:.3} | {:.3} |\n",
+                    "| {} | {} | {}% [{}, {}] | {} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.1} | {:.3} / {:.3} | {:.3} / {:.3} |\n",
                     v.variant,
                     r.mode,
                     pct(r.success()),
@@ -407,6 +441,7 @@ impl PipelineBench {
                     r.episode_s.mean,
                     r.hand_over_jump.mean,
                     r.max_hand_over_jump,
+                    r.step_in_chunk.mean,
                     r.max_step_in_chunk,
                 ));
             }
@@ -415,7 +450,7 @@ impl PipelineBench {
         let yes = |b: bool, y: &str, n: &str| if b { y.to_string() } else { format!("**{n}**") };
         for v in &self.verdicts {
             s.push_str(&format!(
-                "- **{}**: robot wait {:.3}× the sequential rollout's [{:.3}, {:.3}] ({}); Δ success [{}, {}] points ({}); largest hand-over jump {:.3} vs largest step in a chunk {:.3} ({}) → {}\n",
+                "- **{}**: robot wait {:.3}× the sequential rollout's [{:.3}, {:.3}] ({}); Δ success [{}, {}] points ({}); mean hand-over jump {:.2}× the sequential rollout's [{:.2}, {:.2}] ({}) → {}\n",
                 v.variant,
                 v.wait_ratio,
                 v.wait_ratio_ci[0],
@@ -424,9 +459,10 @@ impl PipelineBench {
                 pct(v.success_difference[0]),
                 pct(v.success_difference[1]),
                 yes(v.as_successful, "not lower", "lower"),
-                v.pipelined.max_hand_over_jump,
-                v.pipelined.max_step_in_chunk,
-                yes(v.smooth, "smooth", "a jump"),
+                v.jump_ratio,
+                v.jump_ratio_ci[0],
+                v.jump_ratio_ci[1],
+                yes(v.smooth, "not rougher", "rougher"),
                 if v.met { "met" } else { "**not met**" },
             ));
         }
@@ -661,8 +697,9 @@ mod tests {
         // Hidden but far less successful.
         let v = PipelineVerdict::judge("v", "p", &seq, &run(20, 2, 1.0, 0.05)).unwrap();
         assert!(v.wait_hidden && !v.as_successful && !v.met, "{v:?}");
-        // Hidden, as successful, but the hand-over jumps past the chunk's steps.
+        // Hidden, as successful, but every hand-over jumps 6x the sequential ones.
         let v = PipelineVerdict::judge("v", "p", &seq, &run(20, 15, 1.0, 0.3)).unwrap();
+        assert!((v.jump_ratio - 6.0).abs() < 1e-6, "{}", v.jump_ratio);
         assert!(
             v.wait_hidden && v.as_successful && !v.smooth && !v.met,
             "{v:?}"
