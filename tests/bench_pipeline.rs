@@ -93,6 +93,8 @@ fn both_rollouts_run_paced_on_the_same_seeds_and_are_judged() {
     }
     // Sequentially the robot waits out every chunk's inference.
     assert!(v.sequential.wait_ms.mean > 0.0, "{:?}", v.sequential);
+    assert!(v.jump_ratio.is_finite(), "{v:?}");
+    assert_eq!(v.smooth, v.jump_ratio_ci[0] <= 1.0, "{v:?}");
     assert_eq!(v.met, v.wait_hidden && v.as_successful && v.smooth, "{v:?}");
     let md = std::fs::read_to_string(out.join("bench-pipeline.md")).unwrap();
     assert!(

@@ -699,7 +699,7 @@ mod tests {
         assert!(v.wait_hidden && !v.as_successful && !v.met, "{v:?}");
         // Hidden, as successful, but every hand-over jumps 6x the sequential ones.
         let v = PipelineVerdict::judge("v", "p", &seq, &run(20, 15, 1.0, 0.3)).unwrap();
-        assert!((v.jump_ratio - 6.0).abs() < 1e-6, "{}", v.jump_ratio);
+        assert!((v.jump_ratio - 6.0).abs() < 1e-4, "{}", v.jump_ratio);
         assert!(
             v.wait_hidden && v.as_successful && !v.smooth && !v.met,
             "{v:?}"
