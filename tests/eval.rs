@@ -69,15 +69,24 @@ fn strip(r: &EpisodeRecord) -> (u64, bool, usize, u32, Vec<(usize, usize, usize)
     )
 }
 
-#[test]
-fn episode_records_do_not_depend_on_the_number_of_workers() {
+/// The config written into `dir` (`[eval]` as the config has it) and the
+/// checkpoint of its training, one libtorch thread.
+fn trained(dir: &std::path::Path) -> (std::path::PathBuf, std::path::PathBuf) {
     tch::set_num_threads(1);
-    let tmp = tempfile::tempdir().unwrap();
-    let file = tmp.path().join("run.toml");
+    let file = dir.join("run.toml");
     std::fs::write(&file, CONFIG.replace("WORKERS", "")).unwrap();
     let comp = vadf::Composition::load(&file).unwrap();
-    let s = vadf_runtime::train::train(&comp, &tmp.path().join("run"), None).unwrap();
-    let ck = s.last_checkpoint.unwrap();
+    let ck = vadf_runtime::train::train(&comp, &dir.join("run"), None)
+        .unwrap()
+        .last_checkpoint
+        .unwrap();
+    (file, ck)
+}
+
+#[test]
+fn episode_records_do_not_depend_on_the_number_of_workers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (file, ck) = trained(tmp.path());
 
     let mut runs = Vec::new();
     let settings = [
@@ -153,15 +162,8 @@ fn zero_workers_is_a_config_error() {
 /// two steps early and skips those two actions; the records say so.
 #[test]
 fn a_pipelined_evaluation_runs_on_the_sim_and_records_the_hand_overs() {
-    tch::set_num_threads(1);
     let tmp = tempfile::tempdir().unwrap();
-    let file = tmp.path().join("run.toml");
-    std::fs::write(&file, CONFIG.replace("WORKERS", "")).unwrap();
-    let comp = vadf::Composition::load(&file).unwrap();
-    let ck = vadf_runtime::train::train(&comp, &tmp.path().join("run"), None)
-        .unwrap()
-        .last_checkpoint
-        .unwrap();
+    let (file, ck) = trained(tmp.path());
     std::fs::write(
         &file,
         CONFIG.replace(
@@ -250,15 +252,8 @@ scheduler = {{ kind = "fixed", n_action_steps = 4, n_denoise_steps = 25 }}
 /// no frames is a clear error.
 #[test]
 fn episode_videos_hold_every_step_and_are_linked_from_the_report() {
-    tch::set_num_threads(1);
     let tmp = tempfile::tempdir().unwrap();
-    let file = tmp.path().join("run.toml");
-    std::fs::write(&file, CONFIG.replace("WORKERS", "")).unwrap();
-    let comp = vadf::Composition::load(&file).unwrap();
-    let ck = vadf_runtime::train::train(&comp, &tmp.path().join("run"), None)
-        .unwrap()
-        .last_checkpoint
-        .unwrap();
+    let (file, ck) = trained(tmp.path());
     let filmed = CONFIG
         .replace("WORKERS", "workers = 2\nvideos = 2")
         .replace("max_steps = 24\n", "max_steps = 24\nobs_image = true\n");

@@ -282,10 +282,22 @@ fn a_panicking_robot_is_an_error_and_is_stopped() {
 }
 
 /// A policy whose chunk encodes what it was predicted from: action `i` of a
-/// chunk predicted from the state `t` (the last observation) is `100 t + i`.
-struct StampPolicy;
+/// chunk predicted from the state `t` (the last observation) is
+/// `scale · t + i + shift`.
+struct Stamp {
+    scale: f32,
+    shift: f32,
+}
 
-impl ChunkPolicy for StampPolicy {
+/// Action `i` from state `t`: `100 t + i`.
+fn stamp() -> Stamp {
+    Stamp {
+        scale: 100.0,
+        shift: 0.0,
+    }
+}
+
+impl ChunkPolicy for Stamp {
     fn n_obs_steps(&self) -> usize {
         2
     }
@@ -296,7 +308,9 @@ impl ChunkPolicy for StampPolicy {
     ) -> vadf_runtime::Result<ActionChunk> {
         let t = history[1].state[0];
         Ok(ActionChunk {
-            actions: (0..16).map(|i| vec![100.0 * t + i as f32]).collect(),
+            actions: (0..16)
+                .map(|i| vec![self.scale * t + i as f32 + self.shift])
+                .collect(),
             budget,
         })
     }
@@ -326,7 +340,7 @@ fn pipelined(lead: usize, blend: usize) -> (LineRobot, vadf_runtime::rollout::Ep
     let mut sched = eight_steps();
     let rec = run_episode_pipelined(
         &mut robot,
-        &mut StampPolicy,
+        &mut stamp(),
         &mut sched,
         0,
         None,
@@ -361,7 +375,7 @@ fn a_pipelined_chunk_is_predicted_lead_steps_early_and_skips_them() {
     // The sequential loop on the same doubles: every chunk from the state at its start.
     let mut seq = clock_robot(20);
     let mut sched = eight_steps();
-    let r = run_episode(&mut seq, &mut StampPolicy, &mut sched, 0, None).unwrap();
+    let r = run_episode(&mut seq, &mut stamp(), &mut sched, 0, None).unwrap();
     assert_eq!(&seq.actions[8..10], [801.0, 802.0]);
     assert!(r
         .chunks
@@ -388,7 +402,7 @@ fn the_hand_over_blends_the_old_chunks_actions_into_the_new() {
     assert_eq!(a[10], 605.0, "after blend_steps: the new chunk alone");
 }
 
-/// [`StampPolicy`] that panics on its second call (the first one on the pipeline's worker).
+/// [`Stamp`] that panics on its second call (the first one on the pipeline's worker).
 struct PanicsSecond(usize);
 
 impl ChunkPolicy for PanicsSecond {
@@ -402,7 +416,7 @@ impl ChunkPolicy for PanicsSecond {
     ) -> vadf_runtime::Result<ActionChunk> {
         self.0 += 1;
         assert!(self.0 < 2, "scripted policy panic");
-        StampPolicy.predict(history, budget)
+        stamp().predict(history, budget)
     }
 }
 
@@ -452,36 +466,19 @@ impl Scheduler for Cycling {
     }
 }
 
-/// On the clock robot (state = steps taken), a chunk predicted from state
-/// `t` holds, at index `i`, the action for step `t + i - 1`: the value
-/// `t + i - 1`. A rollout that indexes every chunk right executes 0, 1, 2, ...
-struct ClockPolicy;
-
-impl ChunkPolicy for ClockPolicy {
-    fn n_obs_steps(&self) -> usize {
-        2
-    }
-    fn predict(
-        &mut self,
-        history: &[Observation],
-        budget: Budget,
-    ) -> vadf_runtime::Result<ActionChunk> {
-        let t = history[1].state[0];
-        Ok(ActionChunk {
-            actions: (0..16).map(|i| vec![t + i as f32 - 1.0]).collect(),
-            budget,
-        })
-    }
-}
-
 #[test]
 fn pipelined_hand_overs_continue_the_trajectory_when_n_a_changes_every_chunk() {
+    // On the clock robot (state = steps taken), action `i` from state `t` is
+    // `t + i - 1`, the step it is for: indexing every chunk right executes 0, 1, 2, ...
     for (lead, blend) in [(1, 0), (2, 2), (3, 1)] {
         let mut robot = clock_robot(40);
         let mut sched = Cycling(vec![8, 3, 12, 5, 4], 0);
         let rec = run_episode_pipelined(
             &mut robot,
-            &mut ClockPolicy,
+            &mut Stamp {
+                scale: 1.0,
+                shift: -1.0,
+            },
             &mut sched,
             0,
             None,
