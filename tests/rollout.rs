@@ -335,13 +335,18 @@ fn clock_robot(max_steps: usize) -> LineRobot {
     }
 }
 
-fn pipelined(lead: usize, blend: usize) -> (LineRobot, vadf_runtime::rollout::EpisodeRecord) {
-    let mut robot = clock_robot(20);
-    let mut sched = eight_steps();
-    let rec = run_episode_pipelined(
-        &mut robot,
-        &mut stamp(),
-        &mut sched,
+/// One pipelined episode of seed 0 with `lead` steps of lead and `blend` blended actions.
+fn run_pipelined(
+    robot: &mut LineRobot,
+    policy: &mut (dyn ChunkPolicy + Send),
+    sched: &mut dyn Scheduler,
+    lead: usize,
+    blend: usize,
+) -> vadf_runtime::Result<vadf_runtime::rollout::EpisodeRecord> {
+    run_episode_pipelined(
+        robot,
+        policy,
+        sched,
         0,
         None,
         PipelineOptions {
@@ -349,7 +354,11 @@ fn pipelined(lead: usize, blend: usize) -> (LineRobot, vadf_runtime::rollout::Ep
             blend_steps: blend,
         },
     )
-    .unwrap();
+}
+
+fn pipelined(lead: usize, blend: usize) -> (LineRobot, vadf_runtime::rollout::EpisodeRecord) {
+    let mut robot = clock_robot(20);
+    let rec = run_pipelined(&mut robot, &mut stamp(), &mut eight_steps(), lead, blend).unwrap();
     (robot, rec)
 }
 
@@ -423,19 +432,7 @@ impl ChunkPolicy for PanicsSecond {
 #[test]
 fn a_policy_panicking_on_the_pipeline_worker_is_an_error_and_the_robot_is_stopped() {
     let mut robot = clock_robot(20);
-    let mut sched = eight_steps();
-    let e = run_episode_pipelined(
-        &mut robot,
-        &mut PanicsSecond(0),
-        &mut sched,
-        0,
-        None,
-        PipelineOptions {
-            lead_steps: 2,
-            blend_steps: 0,
-        },
-    )
-    .unwrap_err();
+    let e = run_pipelined(&mut robot, &mut PanicsSecond(0), &mut eight_steps(), 2, 0).unwrap_err();
     assert!(e.to_string().contains("scripted policy panic"), "{e}");
     assert_eq!(robot.stops, 1);
 }
@@ -473,21 +470,11 @@ fn pipelined_hand_overs_continue_the_trajectory_when_n_a_changes_every_chunk() {
     for (lead, blend) in [(1, 0), (2, 2), (3, 1)] {
         let mut robot = clock_robot(40);
         let mut sched = Cycling(vec![8, 3, 12, 5, 4], 0);
-        let rec = run_episode_pipelined(
-            &mut robot,
-            &mut Stamp {
-                scale: 1.0,
-                shift: -1.0,
-            },
-            &mut sched,
-            0,
-            None,
-            PipelineOptions {
-                lead_steps: lead,
-                blend_steps: blend,
-            },
-        )
-        .unwrap();
+        let mut policy = Stamp {
+            scale: 1.0,
+            shift: -1.0,
+        };
+        let rec = run_pipelined(&mut robot, &mut policy, &mut sched, lead, blend).unwrap();
         let want: Vec<f32> = (0..40).map(|s| s as f32).collect();
         assert_eq!(
             robot.actions, want,
